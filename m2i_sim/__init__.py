@@ -1,0 +1,36 @@
+"""m2i_sim: closed-loop, counterfactual driving simulation with learned M2I interactive predictors.
+
+Top-level entry points are imported lazily so that `import m2i_sim` stays cheap.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+from m2i_sim.errors import (CheckpointError, DatasetError, FormatError, M2ISimError, ScenarioError,
+                            SpecError)
+from m2i_sim.scenario.types import AgentType, Relation, RelationLabel, RoadMap, RoadType, Scenario, Tracks
+
+__version__ = "0.1.0"
+
+
+def load_dataset(path: str | Path, split: str | None = None) -> Iterator[Scenario]:
+    """Yield the scenes of a dataset written by `m2i-sim generate` (optionally one split)."""
+    from m2i_sim.scenario.dataset import iter_dataset
+
+    return iter_dataset(Path(path), split=split)
+
+
+def load_womd(path: str | Path) -> Iterator[Scenario]:
+    """Yield the scenes of a WOMD file (Scenario protos or tf.Examples, plain or GZIP TFRecord)."""
+    from m2i_sim.scenario.womd import iter_womd
+
+    return iter_womd(Path(path))
+
+
+__all__ = [
+    "AgentType", "CheckpointError", "DatasetError", "FormatError", "M2ISimError", "Relation",
+    "RelationLabel", "RoadMap", "RoadType", "Scenario", "ScenarioError", "SpecError", "Tracks",
+    "load_dataset", "load_womd",
+]

@@ -1,0 +1,31 @@
+"""The project's error types: one small hierarchy, each naming what is wrong.
+
+Catch `M2ISimError` to handle any failure the toolkit reports on purpose; anything else
+escaping the library is a bug.
+"""
+
+from __future__ import annotations
+
+
+class M2ISimError(Exception):
+    """Base class of every error the toolkit raises on purpose."""
+
+
+class ScenarioError(M2ISimError, ValueError):
+    """A scene, track array or road map is malformed; the message names the field."""
+
+
+class SpecError(M2ISimError, ValueError):
+    """A configuration or scenario spec is invalid; the message names the field and why."""
+
+
+class FormatError(M2ISimError, ValueError):
+    """A file on disk is damaged or not what it claims to be; the message names file and record."""
+
+
+class DatasetError(FormatError):
+    """A dataset directory is inconsistent: damaged shard, foreign file, mismatched manifest."""
+
+
+class CheckpointError(M2ISimError, ValueError):
+    """A model checkpoint is damaged, of another format version, or built for another config."""

@@ -1,0 +1,1 @@
+"""Pure numpy metrics: motion prediction (WOMD), scene compliance, counterfactual fidelity."""

@@ -1,0 +1,353 @@
+"""The scene data model: frozen dataclasses of numpy arrays, validated on construction.
+
+Every layer above reads scenes through these types. Shapes use A = agents, T = time steps,
+P = map points, L = map polylines, S = traffic-signal lanes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+from typing import Any
+
+import numpy as np
+
+from m2i_sim.errors import ScenarioError
+
+DT_S = 0.1  # WOMD and our synthetic scenes: 10 Hz
+CURRENT_INDEX = 10  # 11 history steps (0..10), the last one is "now"
+NUM_FUTURE_STEPS = 80  # 8 s of future
+NUM_STEPS = CURRENT_INDEX + 1 + NUM_FUTURE_STEPS  # 91
+
+
+class AgentType(enum.IntEnum):
+    """Object types, numbered as in WOMD's `Track.object_type`."""
+
+    UNSET = 0
+    VEHICLE = 1
+    PEDESTRIAN = 2
+    CYCLIST = 3
+    OTHER = 4
+
+
+class RoadType(enum.IntEnum):
+    """Kinds of map polyline."""
+
+    LANE_CENTER = 1
+    ROAD_LINE = 2
+    ROAD_EDGE = 3
+    STOP_SIGN = 4
+    CROSSWALK = 5
+    SPEED_BUMP = 6
+    DRIVEWAY = 7
+
+
+class RelationLabel(enum.IntEnum):
+    """The relation of an ordered interacting pair (first, second), as the relation head predicts it.
+
+    The paper's PASS / YIELD / NONE seen from the first agent: PASS means the first agent
+    influences, YIELD means the second does.
+    """
+
+    FIRST_INFLUENCES = 0
+    SECOND_INFLUENCES = 1
+    NONE = 2
+
+
+def _fail(field: str, why: str) -> None:
+    raise ScenarioError(f"{field}: {why}")
+
+
+def _check_array(field: str, value: Any, shape: tuple[int | None, ...], kinds: str) -> np.ndarray:
+    """Check one array's dtype kind ('f' float, 'i' int, 'b' bool, 'u' unsigned) and shape.
+
+    `None` in `shape` matches any length. Float arrays must be finite everywhere.
+    """
+    if not isinstance(value, np.ndarray):
+        _fail(field, f"expected a numpy array, got {type(value).__name__}")
+    if value.ndim != len(shape) or any(s is not None and s != v for s, v in zip(shape, value.shape)):
+        want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
+        _fail(field, f"expected shape {want}, got {value.shape}")
+    if value.dtype.kind not in kinds:
+        _fail(field, f"expected dtype kind in {kinds!r}, got {value.dtype}")
+    if value.dtype.kind == "f" and value.size and not np.isfinite(value).all():
+        where = np.argwhere(~np.isfinite(value))[0].tolist()
+        _fail(field, f"non-finite value at index {tuple(where)}")
+    return value
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Tracks:
+    """Agent states over time.
+
+    Attributes:
+      x_m, y_m:      (A, T) float, centre position in the scene frame, metres.
+      heading_rad:   (A, T) float, yaw of the box, radians, counter-clockwise from +x.
+      vx_mps, vy_mps:(A, T) float, velocity in the scene frame, m/s.
+      valid:         (A, T) bool, whether the state was observed; invalid entries hold
+                     finite filler values and must be masked by consumers.
+      length_m, width_m: (A,) float, box size, metres (> 0).
+      agent_type:    (A,) int, `AgentType` values.
+      track_id:      (A,) int, identifiers unique within the scene.
+    """
+
+    x_m: np.ndarray
+    y_m: np.ndarray
+    heading_rad: np.ndarray
+    vx_mps: np.ndarray
+    vy_mps: np.ndarray
+    valid: np.ndarray
+    length_m: np.ndarray
+    width_m: np.ndarray
+    agent_type: np.ndarray
+    track_id: np.ndarray
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    @property
+    def num_agents(self) -> int:
+        return int(self.x_m.shape[0])
+
+    @property
+    def num_steps(self) -> int:
+        return int(self.x_m.shape[1])
+
+    @property
+    def xy_m(self) -> np.ndarray:
+        """(A, T, 2) positions."""
+        return np.stack([self.x_m, self.y_m], axis=-1)
+
+    @property
+    def speed_mps(self) -> np.ndarray:
+        """(A, T) speed."""
+        return np.hypot(self.vx_mps, self.vy_mps)
+
+    def validate(self) -> None:
+        if not isinstance(self.x_m, np.ndarray) or self.x_m.ndim != 2:
+            _fail("Tracks.x_m", "expected a 2-D (A, T) numpy array")
+        num_agents, num_steps = self.x_m.shape
+        for name in ("x_m", "y_m", "heading_rad", "vx_mps", "vy_mps"):
+            _check_array(f"Tracks.{name}", getattr(self, name), (num_agents, num_steps), "f")
+        _check_array("Tracks.valid", self.valid, (num_agents, num_steps), "b")
+        for name in ("length_m", "width_m"):
+            value = _check_array(f"Tracks.{name}", getattr(self, name), (num_agents,), "f")
+            if (value <= 0).any():
+                _fail(f"Tracks.{name}", f"sizes must be positive, agent {int(np.argmax(value <= 0))} has {value[value <= 0][0]}")
+        kinds = _check_array("Tracks.agent_type", self.agent_type, (num_agents,), "iu")
+        if kinds.size and (kinds.min() < 0 or kinds.max() > max(AgentType)):
+            _fail("Tracks.agent_type", f"values must be AgentType codes 0..{int(max(AgentType))}")
+        ids = _check_array("Tracks.track_id", self.track_id, (num_agents,), "iu")
+        if len(np.unique(ids)) != num_agents:
+            _fail("Tracks.track_id", "identifiers must be unique within the scene")
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class RoadMap:
+    """Map polylines, stored flat.
+
+    Attributes:
+      points_m:        (P, 2) float, all polyline vertices, metres.
+      polyline_start:  (L + 1,) int, polyline l is points_m[polyline_start[l]:polyline_start[l + 1]].
+      polyline_type:   (L,) int, `RoadType` values.
+      polyline_id:     (L,) int, map feature identifiers, unique.
+      lane_successors: (E, 2) int, optional lane connectivity as (from id, to id) pairs.
+    """
+
+    points_m: np.ndarray
+    polyline_start: np.ndarray
+    polyline_type: np.ndarray
+    polyline_id: np.ndarray
+    lane_successors: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 2), np.int64))
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    @property
+    def num_polylines(self) -> int:
+        return int(self.polyline_type.shape[0])
+
+    def polyline(self, index: int) -> np.ndarray:
+        """(n, 2) vertices of polyline `index`."""
+        return self.points_m[self.polyline_start[index] : self.polyline_start[index + 1]]
+
+    def polylines_of_type(self, road_type: RoadType) -> list[np.ndarray]:
+        return [self.polyline(i) for i in np.flatnonzero(self.polyline_type == road_type)]
+
+    def validate(self) -> None:
+        points = _check_array("RoadMap.points_m", self.points_m, (None, 2), "f")
+        types = _check_array("RoadMap.polyline_type", self.polyline_type, (None,), "iu")
+        num_lines = types.shape[0]
+        starts = _check_array("RoadMap.polyline_start", self.polyline_start, (num_lines + 1,), "iu")
+        if starts[0] != 0 or starts[-1] != points.shape[0] or (np.diff(starts) < 1).any():
+            _fail("RoadMap.polyline_start", "offsets must start at 0, end at len(points_m) and strictly increase")
+        ids = _check_array("RoadMap.polyline_id", self.polyline_id, (num_lines,), "iu")
+        if len(np.unique(ids)) != num_lines:
+            _fail("RoadMap.polyline_id", "identifiers must be unique")
+        if num_lines and (types.min() < min(RoadType) or types.max() > max(RoadType)):
+            _fail("RoadMap.polyline_type", f"values must be RoadType codes {int(min(RoadType))}..{int(max(RoadType))}")
+        _check_array("RoadMap.lane_successors", self.lane_successors, (None, 2), "iu")
+
+    @staticmethod
+    def from_polylines(polylines: list[np.ndarray], types: list[RoadType], ids: list[int] | None = None,
+                       lane_successors: np.ndarray | None = None) -> RoadMap:
+        """Build a map from a list of (n_l, 2) vertex arrays."""
+        if len(polylines) != len(types):
+            raise ScenarioError(f"RoadMap.polyline_type: {len(types)} types for {len(polylines)} polylines")
+        lengths = [len(p) for p in polylines]
+        starts = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+        points = (np.concatenate(polylines, axis=0) if polylines else np.zeros((0, 2))).astype(np.float32)
+        return RoadMap(
+            points_m=points,
+            polyline_start=starts,
+            polyline_type=np.asarray([int(t) for t in types], np.int8),
+            polyline_id=np.asarray(ids if ids is not None else range(len(polylines)), np.int64),
+            lane_successors=(np.zeros((0, 2), np.int64) if lane_successors is None
+                             else np.asarray(lane_successors, np.int64).reshape(-1, 2)),
+        )
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class TrafficLights:
+    """Traffic-signal states per controlled lane.
+
+    Attributes:
+      lane_id:      (S,) int, id of the controlled lane (a `RoadMap.polyline_id`).
+      state:        (T, S) int, WOMD signal state codes (0 = unknown / not reported).
+      stop_point_m: (S, 2) float, where the signal's stop line is.
+    """
+
+    lane_id: np.ndarray
+    state: np.ndarray
+    stop_point_m: np.ndarray
+
+    def __post_init__(self) -> None:
+        lanes = _check_array("TrafficLights.lane_id", self.lane_id, (None,), "iu")
+        _check_array("TrafficLights.state", self.state, (None, lanes.shape[0]), "iu")
+        _check_array("TrafficLights.stop_point_m", self.stop_point_m, (lanes.shape[0], 2), "f")
+
+
+@dataclasses.dataclass(frozen=True)
+class Relation:
+    """Who influences whom: indices into the scene's agents, or both -1 when the relation is NONE."""
+
+    influencer: int
+    reactor: int
+
+    def __post_init__(self) -> None:
+        if (self.influencer < 0) != (self.reactor < 0):
+            raise ScenarioError("Relation: influencer and reactor must both be set or both be -1 (NONE)")
+        if self.influencer >= 0 and self.influencer == self.reactor:
+            raise ScenarioError(f"Relation: agent {self.influencer} cannot influence itself")
+
+    @staticmethod
+    def none() -> Relation:
+        return Relation(-1, -1)
+
+    @property
+    def is_none(self) -> bool:
+        return self.influencer < 0
+
+    def label_for(self, first: int, second: int) -> RelationLabel:
+        """The `RelationLabel` of the ordered pair (first, second)."""
+        if self.is_none:
+            return RelationLabel.NONE
+        if (self.influencer, self.reactor) == (first, second):
+            return RelationLabel.FIRST_INFLUENCES
+        if (self.influencer, self.reactor) == (second, first):
+            return RelationLabel.SECOND_INFLUENCES
+        raise ScenarioError(f"Relation: {self} does not concern the pair ({first}, {second})")
+
+    @staticmethod
+    def from_label(label: RelationLabel, first: int, second: int) -> Relation:
+        if label == RelationLabel.FIRST_INFLUENCES:
+            return Relation(first, second)
+        if label == RelationLabel.SECOND_INFLUENCES:
+            return Relation(second, first)
+        return Relation.none()
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Scenario:
+    """One scene window: tracks, map, the interacting pair and (when known) their relation.
+
+    Attributes:
+      scenario_id:   unique name of the scene.
+      source:        where it came from: "synthetic/<family>/<seed>" or "womd/<file>".
+      tracks:        `Tracks` with T steps.
+      road:          `RoadMap`.
+      interacting:   (2,) int, the designated interacting pair (indices into agents).
+      relation:      `Relation` of that pair, or None when unknown.
+      dt_s:          step length, seconds.
+      current_index: index of "now" in T; earlier steps are history, later ones future.
+      tracks_to_predict: (K,) int, agent indices to predict (may be empty).
+      traffic_lights: optional `TrafficLights`.
+    """
+
+    scenario_id: str
+    source: str
+    tracks: Tracks
+    road: RoadMap
+    interacting: np.ndarray
+    relation: Relation | None = None
+    dt_s: float = DT_S
+    current_index: int = CURRENT_INDEX
+    tracks_to_predict: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, np.int64))
+    traffic_lights: TrafficLights | None = None
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        if not isinstance(self.tracks, Tracks):
+            _fail("Scenario.tracks", f"expected Tracks, got {type(self.tracks).__name__}")
+        if not isinstance(self.road, RoadMap):
+            _fail("Scenario.road", f"expected RoadMap, got {type(self.road).__name__}")
+        num_agents, num_steps = self.tracks.num_agents, self.tracks.num_steps
+        if not (isinstance(self.dt_s, float | int) and np.isfinite(self.dt_s) and self.dt_s > 0):
+            _fail("Scenario.dt_s", f"must be a positive finite number of seconds, got {self.dt_s!r}")
+        if not (isinstance(self.current_index, int | np.integer) and 0 <= self.current_index < num_steps):
+            _fail("Scenario.current_index", f"must be an index into the {num_steps} steps, got {self.current_index!r}")
+        pair = _check_array("Scenario.interacting", self.interacting, (2,), "iu")
+        if pair.min() < 0 or pair.max() >= num_agents or pair[0] == pair[1]:
+            _fail("Scenario.interacting", f"must be two distinct agent indices below {num_agents}, got {pair.tolist()}")
+        if self.relation is not None:
+            if not isinstance(self.relation, Relation):
+                _fail("Scenario.relation", f"expected Relation or None, got {type(self.relation).__name__}")
+            if not self.relation.is_none and {self.relation.influencer, self.relation.reactor} != set(pair.tolist()):
+                _fail("Scenario.relation", f"{self.relation} does not match the interacting pair {pair.tolist()}")
+        predict = _check_array("Scenario.tracks_to_predict", self.tracks_to_predict, (None,), "iu")
+        if predict.size and (predict.min() < 0 or predict.max() >= num_agents):
+            _fail("Scenario.tracks_to_predict", f"indices must be below {num_agents}")
+        if self.traffic_lights is not None and self.traffic_lights.state.shape[0] != num_steps:
+            _fail("Scenario.traffic_lights.state", f"expected {num_steps} steps, got {self.traffic_lights.state.shape[0]}")
+
+    @property
+    def relation_label(self) -> RelationLabel | None:
+        """The label of the ordered pair `interacting`, or None when the relation is unknown."""
+        if self.relation is None:
+            return None
+        return self.relation.label_for(int(self.interacting[0]), int(self.interacting[1]))
+
+    @property
+    def family(self) -> str:
+        """The synthetic family ("intersection", ...) or "womd"."""
+        parts = self.source.split("/")
+        return parts[1] if parts[0] == "synthetic" and len(parts) > 1 else parts[0]
+
+    def as_dict(self) -> dict[str, Any]:
+        """Plain numpy values for tools outside the project (keys as documented in the README)."""
+        relation = self.relation if self.relation is not None else Relation.none()
+        t = self.tracks
+        return {
+            "scenario_id": self.scenario_id,
+            "source": self.source,
+            "x": t.x_m.copy(), "y": t.y_m.copy(), "heading": t.heading_rad.copy(),
+            "vx": t.vx_mps.copy(), "vy": t.vy_mps.copy(), "valid": t.valid.copy(),
+            "length": t.length_m.copy(), "width": t.width_m.copy(),
+            "agent_type": t.agent_type.copy(), "track_id": t.track_id.copy(),
+            "dt_s": float(self.dt_s), "current_index": int(self.current_index),
+            "interacting": self.interacting.copy(),
+            "influencer": int(relation.influencer), "reactor": int(relation.reactor),
+            "relation_known": self.relation is not None,
+        }
