@@ -1,0 +1,1 @@
+"""Synthetic interactive scenes on highway-env road networks, driven by the oracle driver."""

@@ -1,0 +1,299 @@
+"""The oracle driver: route following, IDM car following and conflict-point gap acceptance.
+
+Every agent drives along its route (arc length s, speed v). Each step a driver
+  1. follows whoever occupies its path ahead (IDM on the gap to it),
+  2. for each conflict zone it shares with another agent (routes crossing or merging),
+     estimates when it could clear the zone and when the other will reach it, and either goes
+     or yields (an IDM stop line before the zone); when both would yield, the one with right
+     of way (then the earlier arrival) goes,
+  3. slows for curves ahead (the route's speed cap).
+Drivers differ in desired speed, acceleration, headway, critical gap (aggressiveness) and
+reaction time: they perceive the others as they were `reaction_steps` ago, extrapolated.
+Because it reacts to what the others actually do, re-running a scene with one agent's motion
+replaced (a perturbed influencer plan) gives the true counterfactual response of the rest.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+
+import numpy as np
+
+from m2i_sim.scenario.synthetic.routes import ROUTE_STEP_M, RouteTables
+
+MAX_DECEL_MPS2 = 8.0  # physical braking limit of the oracle's vehicles
+IDM_EXPONENT = 4.0
+LOOKAHEAD_M = 120.0
+MIN_SPEED_FOR_ETA_MPS = 0.5  # others' arrival times use at least this speed
+ZONE_ENTRY_MARGIN_M = 1.0  # a yielding driver stops its front this far before the zone
+ZONE_EXIT_MARGIN_M = 1.0  # a zone counts as cleared when the rear is this far past it
+LATERAL_CLEARANCE_M = 0.2
+
+
+class Behaviour(enum.IntEnum):
+    """Scripted deviations of one agent (the influencer candidate) from plain oracle driving."""
+
+    FREE = 0  # drives like everyone else
+    HESITATE = 1  # slows to a fraction of its desired speed for a while, then resumes
+    STOP = 2  # stops before the conflict zone and waits, then proceeds (still yielding)
+    LATE_BRAKE = 3  # approaches the conflict fast and brakes hard late to a stop, waits, proceeds
+    SPEED_UP = 4  # from some time on: faster, harder accelerating, accepts much smaller gaps
+
+
+@dataclasses.dataclass(frozen=True)
+class BehaviourSpec:
+    """One agent's scripted behaviour.
+
+    agent: index of the agent; partner: the agent whose conflict zone STOP / LATE_BRAKE act on;
+    start_s: when HESITATE / SPEED_UP begin (scene time, s); duration_s: how long HESITATE lasts or
+    how long STOP / LATE_BRAKE wait; factor: speed factor of HESITATE (< 1) or SPEED_UP (> 1);
+    decel_mps2: the late brake's deceleration.
+    """
+
+    kind: Behaviour = Behaviour.FREE
+    agent: int = 0
+    partner: int = 1
+    start_s: float = 0.0
+    duration_s: float = 0.0
+    factor: float = 1.0
+    decel_mps2: float = 5.0
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class DriverParams:
+    """Per-agent driver parameters, (A,) arrays."""
+
+    desired_speed_mps: np.ndarray
+    max_accel_mps2: np.ndarray
+    comfort_decel_mps2: np.ndarray
+    headway_s: np.ndarray
+    min_gap_m: np.ndarray
+    critical_gap_s: np.ndarray
+    reaction_steps: np.ndarray
+
+    @staticmethod
+    def sample(rng: np.random.Generator, num_agents: int, speed_range_mps: tuple[float, float]) -> DriverParams:
+        aggressiveness = rng.uniform(0.0, 1.0, num_agents)
+        return DriverParams(
+            desired_speed_mps=rng.uniform(*speed_range_mps, num_agents),
+            max_accel_mps2=1.2 + 1.3 * aggressiveness + rng.uniform(-0.2, 0.2, num_agents),
+            comfort_decel_mps2=rng.uniform(1.8, 3.0, num_agents),
+            headway_s=1.8 - 0.8 * aggressiveness,
+            min_gap_m=rng.uniform(2.0, 3.0, num_agents),
+            critical_gap_s=2.2 - 1.4 * aggressiveness,
+            reaction_steps=rng.integers(1, 5, num_agents),
+        )
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class DriverState:
+    """What drivers remember between steps.
+
+    phase, waited_s: progress of the scripted behaviour (0 approach, 1 braking, 2 waiting, 3 done).
+    go_locked: (N,) bool per conflict triple: the driver chose to go there while close to the
+    zone, and sticks to that choice (no last-moment flip-flopping) until the zone is behind it.
+    """
+
+    phase: int = 0
+    waited_s: float = 0.0
+    go_locked: np.ndarray | None = None
+
+
+def time_to_cover(distance_m: np.ndarray, speed_mps: np.ndarray, accel_mps2: np.ndarray,
+                  top_speed_mps: np.ndarray) -> np.ndarray:
+    """Time to drive `distance_m` from `speed_mps`, accelerating at `accel_mps2` up to `top_speed_mps`."""
+    v = np.maximum(speed_mps, 0.0)
+    top = np.maximum(np.maximum(top_speed_mps, v), MIN_SPEED_FOR_ETA_MPS)
+    d = np.maximum(distance_m, 0.0)
+    d_acc = (top**2 - v**2) / (2 * accel_mps2)
+    t_partial = (np.sqrt(v**2 + 2 * accel_mps2 * d) - v) / accel_mps2
+    t_full = (top - v) / accel_mps2 + (d - d_acc) / top
+    return np.where(d <= d_acc, t_partial, t_full)
+
+
+class OracleDriver:
+    """The oracle's decisions for all agents of one scene.
+
+    Args:
+      tables: the family's routes and conflict tables.
+      route_index: (A,) route of each agent.
+      length_m, width_m: (A,) vehicle sizes.
+      params: driver parameters.
+      behaviour: the scripted behaviour of one agent (FREE for none).
+      dt_s: step length.
+    """
+
+    def __init__(self, tables: RouteTables, route_index: np.ndarray, length_m: np.ndarray, width_m: np.ndarray,
+                 params: DriverParams, behaviour: BehaviourSpec, dt_s: float) -> None:
+        self.tables, self.route_index, self.params, self.behaviour, self.dt_s = tables, route_index, params, behaviour, dt_s
+        self.length_m, self.width_m = length_m, width_m
+        num = len(route_index)
+        self.routes = [tables.routes[r] for r in route_index]
+        ii, jj = np.nonzero(~np.eye(num, dtype=bool))
+        self.pair_i, self.pair_j = ii, jj  # all ordered pairs (A(A-1),)
+        # Conflict zones as flat triples (i, j, z).
+        kinds = tables.zone_kind[route_index[:, None], route_index[None, :]]  # (A, A, Z)
+        kinds[np.arange(num), np.arange(num)] = 0
+        zi, zj, zz = np.nonzero(kinds)
+        self.zone_i, self.zone_j = zi, zj
+        self.zone_kind = kinds[zi, zj, zz]
+        a_m = tables.zone_a_m[route_index[zi], route_index[zj], zz]  # (N, 2)
+        b_m = tables.zone_b_m[route_index[zi], route_index[zj], zz]
+        self.i_enter_m = a_m[:, 0] - 0.5 * length_m[zi] - ZONE_ENTRY_MARGIN_M
+        self.i_exit_m = a_m[:, 1] + 0.5 * length_m[zi] + ZONE_EXIT_MARGIN_M
+        self.j_enter_m = b_m[:, 0] - 0.5 * length_m[zj] - ZONE_ENTRY_MARGIN_M
+        self.j_exit_m = b_m[:, 1] + 0.5 * length_m[zj] + ZONE_EXIT_MARGIN_M
+        # The reverse triple (j, i, z) of each triple, for resolving mutual yields.
+        index_of = {(int(i), int(j), int(z)): n for n, (i, j, z) in enumerate(zip(zi, zj, zz))}
+        self.zone_reverse = np.array([index_of[(int(j), int(i), int(z))] for i, j, z in zip(zi, zj, zz)], np.int64)
+        self.zone_priority = tables.priority[route_index[zi]]
+        self.behaviour_zone = self._behaviour_zone()
+
+    def _behaviour_zone(self) -> int:
+        """The first conflict zone of the behaving agent against its partner, or -1."""
+        b = self.behaviour
+        hits = np.nonzero((self.zone_i == b.agent) & (self.zone_j == b.partner))[0]
+        return int(hits[np.argmin(self.i_enter_m[hits])]) if hits.size else -1
+
+    def _perceived(self, step: int, s_hist: np.ndarray, v_hist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(A, A) arc length and speed of agent j as perceived by driver i (delayed, extrapolated)."""
+        lag = np.minimum(self.params.reaction_steps, step)  # (A,)
+        rows = step - lag
+        s_seen = s_hist[rows[:, None], np.arange(s_hist.shape[1])[None, :]]  # (A, A)
+        v_seen = v_hist[rows[:, None], np.arange(s_hist.shape[1])[None, :]]
+        return s_seen + v_seen * (lag * self.dt_s)[:, None], v_seen
+
+    def initial_state(self) -> DriverState:
+        return DriverState(go_locked=np.zeros(len(self.zone_i), bool))
+
+    def accelerations(self, step: int, s_hist: np.ndarray, v_hist: np.ndarray,
+                      state: DriverState) -> tuple[np.ndarray, np.ndarray]:
+        """(A,) accelerations at `step` given all arc lengths and speeds so far ((steps, A)), and
+        the new (N,) go-locks to carry into `advance`."""
+        p, b = self.params, self.behaviour
+        s, v = s_hist[step], v_hist[step]
+        s_seen, v_seen = self._perceived(step, s_hist, v_hist)
+        time_s = step * self.dt_s
+
+        desired = p.desired_speed_mps.copy()
+        max_accel = p.max_accel_mps2.copy()
+        critical_gap = p.critical_gap_s.copy()
+        if b.kind == Behaviour.HESITATE and b.start_s <= time_s < b.start_s + b.duration_s:
+            desired[b.agent] *= b.factor
+        if b.kind == Behaviour.SPEED_UP and time_s >= b.start_s:
+            desired[b.agent] *= b.factor
+            max_accel[b.agent] *= 1.3
+            critical_gap[b.agent] *= 0.4
+        k = np.clip((s / ROUTE_STEP_M).astype(np.int64), 0, self.tables.num_samples[self.route_index] - 1)
+        cap = self.tables.speed_cap_mps[self.route_index, k]
+        desired = np.maximum(np.minimum(desired, cap), 0.1)
+        free = max_accel * (1.0 - (v / desired) ** IDM_EXPONENT)
+        free = np.maximum(free, -p.comfort_decel_mps2)
+
+        # Obstacles: (agent, gap_m, speed of the obstacle along the agent's path).
+        obst_agent, obst_gap, obst_speed = self._leaders(s, v, s_seen, v_seen)
+        yield_agent, yield_gap, go_locked = self._yields(s, v, s_seen, v_seen, desired, max_accel, critical_gap, state)
+        obst_agent = np.concatenate([obst_agent, yield_agent])
+        obst_gap = np.concatenate([obst_gap, yield_gap])
+        obst_speed = np.concatenate([obst_speed, np.zeros(len(yield_agent))])
+
+        interaction = np.zeros(len(s))
+        if len(obst_agent):
+            va = v[obst_agent]
+            dv = va - obst_speed
+            s_star = p.min_gap_m[obst_agent] + np.maximum(
+                0.0, va * p.headway_s[obst_agent]
+                + va * dv / (2 * np.sqrt(max_accel[obst_agent] * p.comfort_decel_mps2[obst_agent])))
+            term = -max_accel[obst_agent] * (s_star / np.maximum(obst_gap, 0.1)) ** 2
+            # IDM over-brakes when an obstacle is close but slow to close in; brake no harder than
+            # comfort or what stopping short of it takes, whichever is more (kinematic need).
+            need = np.maximum(dv, 0.0) ** 2 / (2 * np.maximum(obst_gap - 0.5, 0.1))
+            term = np.maximum(term, -np.maximum(p.comfort_decel_mps2[obst_agent], 1.5 * need))
+            np.minimum.at(interaction, obst_agent, term)
+        accel = free + interaction
+        accel = self._late_brake(accel, s, v, state)
+        return np.clip(accel, -MAX_DECEL_MPS2, max_accel), go_locked
+
+    def _leaders(self, s: np.ndarray, v: np.ndarray, s_seen: np.ndarray, v_seen: np.ndarray):
+        """Agents occupying each driver's path ahead: (driver, gap_m, speed along the driver's path)."""
+        i, j = self.pair_i, self.pair_j
+        ri, rj = self.route_index[i], self.route_index[j]
+        k_j = np.clip(np.round(s_seen[i, j] / ROUTE_STEP_M).astype(np.int64), 0, self.tables.num_samples[rj] - 1)
+        near = self.tables.proj_index[ri, rj, k_j]
+        lateral = self.tables.proj_dist_m[ri, rj, k_j]
+        heading_i = self.tables.heading_rad[ri, near]
+        heading_j = self.tables.heading_rad[rj, k_j]
+        cos, sin = np.abs(np.cos(heading_j - heading_i)), np.abs(np.sin(heading_j - heading_i))
+        across_j = 0.5 * (cos * self.width_m[j] + sin * self.length_m[j])
+        along_j = 0.5 * (cos * self.length_m[j] + sin * self.width_m[j])
+        ahead_m = near * ROUTE_STEP_M - s[i]
+        occupies = lateral < 0.5 * self.width_m[i] + across_j + LATERAL_CLEARANCE_M
+        gap = ahead_m - 0.5 * self.length_m[i] - along_j
+        keep = occupies & (ahead_m > 0) & (gap < LOOKAHEAD_M)
+        speed_along = np.maximum(v_seen[i, j] * np.cos(heading_j - heading_i), 0.0)
+        return i[keep], gap[keep], speed_along[keep]
+
+    def _yields(self, s, v, s_seen, v_seen, desired, max_accel, critical_gap, state: DriverState):
+        """Stop lines of the drivers that must yield at a conflict zone: (driver, gap_m to the line)."""
+        i, j = self.zone_i, self.zone_j
+        if not len(i):
+            return i, np.zeros(0), np.zeros(0, bool)
+        p = self.params
+        s_i, v_i = s[i], v[i]
+        s_j, v_j = s_seen[i, j], v_seen[i, j]
+        active = (s_i < self.i_exit_m) & (s_j < self.j_exit_m) & (self.i_enter_m - s_i < LOOKAHEAD_M)
+        i_inside = s_i >= self.i_enter_m
+        j_inside = s_j >= self.j_enter_m
+        to_line = self.i_enter_m - s_i
+        stopping = v_i**2 / (2 * 1.5 * p.comfort_decel_mps2[i])
+        committed = i_inside | (stopping > to_line)
+        t_i_clear = time_to_cover(self.i_exit_m - s_i, v_i, max_accel[i], desired[i])
+        t_i_arrive = np.maximum(to_line, 0.0) / np.maximum(v_i, MIN_SPEED_FOR_ETA_MPS)
+        speed_j = np.maximum(v_j, MIN_SPEED_FOR_ETA_MPS)
+        t_j_arrive = np.where(j_inside, 0.0, np.maximum(self.j_enter_m - s_j, 0.0) / speed_j)
+        t_j_clear = (self.j_exit_m - s_j) / speed_j
+        i_first = t_i_clear + critical_gap[i] < t_j_arrive
+        j_first = t_j_clear + critical_gap[i] < t_i_arrive  # it will be through before we get there
+        wants_yield = active & ~committed & ~i_first & ~j_first
+        # Both would yield: the one with right of way, then the earlier arrival, then the lower index goes.
+        rev = self.zone_reverse
+        mutual = wants_yield & wants_yield[rev]
+        pr_i, pr_j = self.zone_priority, self.zone_priority[rev]
+        arrive_i = t_i_arrive
+        arrive_j = t_i_arrive[rev]
+        wins = (pr_i > pr_j) | ((pr_i == pr_j) & ((arrive_i < arrive_j) | ((arrive_i == arrive_j) & (i < j))))
+        yields = wants_yield & ~(mutual & wins) & ~(state.go_locked & active)
+        near = to_line < v_i**2 / (2 * p.comfort_decel_mps2[i]) + 2.0 * v_i + 2.0
+        go_locked = active & ~yields & (near | state.go_locked)
+        b = self.behaviour
+        if b.kind == Behaviour.STOP and self.behaviour_zone >= 0 and state.phase < 3:
+            yields[self.behaviour_zone] = s_i[self.behaviour_zone] < self.i_enter_m[self.behaviour_zone]
+        if b.kind == Behaviour.LATE_BRAKE and self.behaviour_zone >= 0 and state.phase < 3:
+            yields[self.behaviour_zone] = False  # it brakes by itself, late
+        return i[yields], to_line[yields] + ZONE_ENTRY_MARGIN_M, go_locked
+
+    def _late_brake(self, accel: np.ndarray, s: np.ndarray, v: np.ndarray, state: DriverState) -> np.ndarray:
+        b = self.behaviour
+        if b.kind != Behaviour.LATE_BRAKE or self.behaviour_zone < 0 or state.phase >= 3:
+            return accel
+        to_line = self.i_enter_m[self.behaviour_zone] - s[b.agent]
+        if state.phase > 0 or (to_line > 0 and v[b.agent] ** 2 / (2 * b.decel_mps2) >= to_line - 0.5):
+            accel = accel.copy()
+            accel[b.agent] = min(accel[b.agent], -v[b.agent] ** 2 / (2 * max(to_line - 0.5, 0.3)))
+        return accel
+
+    def advance(self, state: DriverState, go_locked: np.ndarray, s: np.ndarray, v: np.ndarray) -> DriverState:
+        """The state after a step (a new object): go-locks, and the STOP / LATE_BRAKE state machine."""
+        b = self.behaviour
+        phase, waited = state.phase, state.waited_s
+        if b.kind in (Behaviour.STOP, Behaviour.LATE_BRAKE) and self.behaviour_zone >= 0 and phase < 3:
+            to_line = self.i_enter_m[self.behaviour_zone] - s[b.agent]
+            if to_line < -0.5:
+                phase = 3  # already past: nothing to script
+            elif phase == 0 and b.kind == Behaviour.LATE_BRAKE and v[b.agent] ** 2 / (2 * b.decel_mps2) >= to_line - 0.5:
+                phase, waited = 1, 0.0
+            elif v[b.agent] < 0.2 and to_line < 6.0:
+                waited += self.dt_s
+                phase = 3 if waited >= b.duration_s else 2
+        return DriverState(phase, waited, go_locked)

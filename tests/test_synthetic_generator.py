@@ -1,0 +1,120 @@
+"""The synthetic generator: determinism, physical cleanliness, label mix, counterfactual re-simulation."""
+
+from __future__ import annotations
+
+import collections
+
+import numpy as np
+import pytest
+
+from m2i_sim.errors import SpecError
+from m2i_sim.scenario.geometry import box_corners, boxes_overlap
+from m2i_sim.scenario.synthetic.generator import (ACCEL_LIMIT_MPS2, WARMUP_STEPS, SyntheticEpisodes,
+                                                  episode_rng, generate_episode, generate_scene,
+                                                  physics_problem, simulate, tracks_from_simulation)
+from m2i_sim.scenario.synthetic.layouts import Family
+from m2i_sim.scenario.synthetic.routes import route_tables
+from m2i_sim.scenario.types import CURRENT_INDEX, NUM_STEPS, RelationLabel
+
+
+@pytest.fixture(scope="module")
+def scenes():
+    """A few hundred scenes of the default mix (shared by the checks below)."""
+    return [generate_episode(seed) for seed in range(1000, 1240)]
+
+
+def test_same_seed_same_scene():
+    a, b = generate_episode(77), generate_episode(77)
+    for key, value in a.as_dict().items():
+        np.testing.assert_array_equal(np.asarray(value), np.asarray(b.as_dict()[key]), err_msg=key)
+    c = generate_episode(78)
+    assert not np.array_equal(a.tracks.x_m, c.tracks.x_m) or a.family != c.family
+
+
+def test_scene_shape_and_pair(scenes):
+    for scene in scenes:
+        assert scene.tracks.num_steps == NUM_STEPS == 91
+        assert scene.current_index == CURRENT_INDEX == 10
+        assert 2 <= scene.tracks.num_agents <= 12
+        assert scene.relation is not None
+        assert scene.tracks.valid.all()
+
+
+def test_no_overlaps_no_teleports_bounded_acceleration(scenes):
+    for scene in scenes:
+        t = scene.tracks
+        # An independent brute-force overlap check over every pair and step.
+        corners = box_corners(t.x_m, t.y_m, t.heading_rad, t.length_m[:, None], t.width_m[:, None])  # (A, T, 4, 2)
+        ii, jj = np.triu_indices(t.num_agents, 1)
+        assert not boxes_overlap(corners[ii], corners[jj]).any(), scene.scenario_id
+        vel = np.stack([t.vx_mps, t.vy_mps], -1)
+        accel = np.linalg.norm(np.diff(vel, axis=1), axis=-1) / scene.dt_s
+        assert accel.max() <= ACCEL_LIMIT_MPS2 + 1e-3, scene.scenario_id
+        step = np.linalg.norm(np.diff(t.xy_m, axis=1), axis=-1)
+        assert step.max() <= 4.0, scene.scenario_id  # 40 m/s at 10 Hz
+        # Positions agree with the velocities (no silent jumps).
+        np.testing.assert_allclose(np.diff(t.xy_m, axis=1) / scene.dt_s, 0.5 * (vel[:, 1:] + vel[:, :-1]), atol=0.6)
+
+
+def test_label_mix_within_bounds(scenes):
+    counts = collections.Counter(scene.relation_label for scene in scenes)
+    for label in RelationLabel:
+        share = counts[label] / len(scenes)
+        assert 0.15 <= share <= 0.70, (label, share)
+
+
+def test_every_family_appears(scenes):
+    assert {scene.family for scene in scenes} == {f.value for f in Family}
+
+
+def test_influencer_reaches_conflict_first(scenes):
+    """The labeller's influencer is the one that arrives first at the closest point."""
+    for scene in scenes:
+        if scene.relation.is_none:
+            continue
+        xy = scene.tracks.xy_m[:, scene.current_index + 1:]
+        inf, rea = scene.relation.influencer, scene.relation.reactor
+        d = np.linalg.norm(xy[inf][:, None] - xy[rea][None], axis=-1)
+        t_inf, t_rea = np.unravel_index(d.argmin(), d.shape)
+        assert t_inf < t_rea
+
+
+def test_counterfactual_reactor_reacts_to_forced_influencer():
+    """Hold one of the pair still before the conflict: the other's future changes, and nobody collides."""
+    found = 0
+    for seed in range(300):
+        rng = episode_rng(seed)
+        scene, setup = generate_scene(Family.INTERSECTION, rng, seed)
+        if scene.relation.is_none:
+            continue
+        tables = route_tables(Family.INTERSECTION)
+        base = simulate(setup, tables)
+        inf = scene.relation.influencer
+        reactor = scene.relation.reactor
+        # The influencer keeps its recorded motion until now, then stops dead where it is (a plan).
+        plan = base.s_m[:, inf].copy()
+        now = WARMUP_STEPS + CURRENT_INDEX
+        plan[now:] = plan[now]
+        other = simulate(setup, tables, forced_s_m={inf: plan})
+        if np.allclose(other.s_m[:, reactor], base.s_m[:, reactor]):
+            continue
+        tracks = tracks_from_simulation(setup, tables, other)
+        problem = physics_problem(tracks)
+        assert problem is None or "acceleration" in problem, problem
+        # The reactor no longer has to wait for an influencer that never comes: it gets further.
+        assert other.s_m[-1, reactor] >= base.s_m[-1, reactor] - 1.0
+        found += 1
+        if found >= 3:
+            break
+    assert found >= 3
+
+
+def test_unknown_family_is_a_spec_error():
+    with pytest.raises(SpecError, match="family"):
+        Family.parse("racetrack")
+
+
+def test_episode_maker_is_deterministic_and_restricted():
+    maker = SyntheticEpisodes((Family.MERGE,))
+    assert maker(5).family == "merge"
+    np.testing.assert_array_equal(maker(5).tracks.x_m, maker(5).tracks.x_m)
