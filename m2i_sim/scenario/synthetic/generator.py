@@ -17,7 +17,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from m2i_sim.errors import ScenarioError
-from m2i_sim.scenario.geometry import box_corners, boxes_overlap
+from m2i_sim.scenario.geometry import boxes_overlap
 from m2i_sim.scenario.relation_labels import label_pair
 from m2i_sim.scenario.synthetic.layouts import Family, Maneuver, layout_for
 from m2i_sim.scenario.synthetic.oracle import (Behaviour, BehaviourSpec, DriverParams,
@@ -267,9 +267,8 @@ def physics_problem(tracks: Tracks, accel_mps2: np.ndarray | None = None) -> str
     if near.any():
         p, t = np.nonzero(near)
         a, b = ii[p], jj[p]
-        corners_a = box_corners(tracks.x_m[a, t], tracks.y_m[a, t], tracks.heading_rad[a, t], tracks.length_m[a], tracks.width_m[a])
-        corners_b = box_corners(tracks.x_m[b, t], tracks.y_m[b, t], tracks.heading_rad[b, t], tracks.length_m[b], tracks.width_m[b])
-        hit = boxes_overlap(corners_a, corners_b)
+        hit = boxes_overlap(xy[a, t], tracks.heading_rad[a, t], tracks.length_m[a], tracks.width_m[a],
+                            xy[b, t], tracks.heading_rad[b, t], tracks.length_m[b], tracks.width_m[b])
         if hit.any():
             k = int(np.argmax(hit))
             return f"overlap of agents {a[k]} and {b[k]} at step {t[k]}"
