@@ -1,0 +1,48 @@
+"""Scenes generated per second per core, per family and for the default mix.
+
+    python benchmarks/bench_generate.py [--scenes 200] [--seed 500000]
+
+Runs in one process with one thread (one core); route tables are built before timing starts.
+Prints the median of three repeats per family.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import time
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+from m2i_sim.scenario.synthetic.generator import generate_episode  # noqa: E402
+from m2i_sim.scenario.synthetic.layouts import Family  # noqa: E402
+from m2i_sim.scenario.synthetic.routes import route_tables  # noqa: E402
+
+
+def rate(families: tuple[Family, ...], scenes: int, seed: int) -> float:
+    start = time.perf_counter()
+    for episode in range(seed, seed + scenes):
+        generate_episode(episode, families)
+    return scenes / (time.perf_counter() - start)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scenes", type=int, default=200)
+    parser.add_argument("--seed", type=int, default=500_000)
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args()
+    start = time.perf_counter()
+    for family in Family:
+        route_tables(family)
+    print(f"route tables for {len(Family)} families: {time.perf_counter() - start:.2f} s (once per process)")
+    print(f"{'families':<14} {'scenes/s/core':>14}   (median of {args.repeats}, {args.scenes} scenes each)")
+    for name, families in [(f.value, (f,)) for f in Family] + [("default mix", tuple(Family))]:
+        rates = [rate(families, args.scenes, args.seed + r * args.scenes) for r in range(args.repeats)]
+        print(f"{name:<14} {statistics.median(rates):>14.1f}")
+
+
+if __name__ == "__main__":
+    main()
