@@ -66,7 +66,7 @@ def _check_array(field: str, value: Any, shape: tuple[int | None, ...], kinds: s
     if not isinstance(value, np.ndarray):
         _fail(field, f"expected a numpy array, got {type(value).__name__}")
     if value.ndim != len(shape) or any(s is not None and s != v for s, v in zip(shape, value.shape)):
-        want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
+        want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ("," if len(shape) == 1 else "") + ")"
         _fail(field, f"expected shape {want}, got {value.shape}")
     if value.dtype.kind not in kinds:
         _fail(field, f"expected dtype kind in {kinds!r}, got {value.dtype}")
