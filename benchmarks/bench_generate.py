@@ -9,6 +9,7 @@ Prints the median of three repeats per family.
 from __future__ import annotations
 
 import argparse
+import collections
 import os
 import statistics
 import time
@@ -21,10 +22,10 @@ from m2i_sim.scenario.synthetic.layouts import Family  # noqa: E402
 from m2i_sim.scenario.synthetic.routes import route_tables  # noqa: E402
 
 
-def rate(families: tuple[Family, ...], scenes: int, seed: int) -> float:
+def rate(families: tuple[Family, ...], scenes: int, seed: int, rejections: collections.Counter[str]) -> float:
     start = time.perf_counter()
     for episode in range(seed, seed + scenes):
-        generate_episode(episode, families)
+        generate_episode(episode, families, rejections)
     return scenes / (time.perf_counter() - start)
 
 
@@ -38,10 +39,13 @@ def main() -> None:
     for family in Family:
         route_tables(family)
     print(f"route tables for {len(Family)} families: {time.perf_counter() - start:.2f} s (once per process)")
-    print(f"{'families':<14} {'scenes/s/core':>14}   (median of {args.repeats}, {args.scenes} scenes each)")
+    print(f"{'families':<14} {'scenes/s/core':>14}  rejected draws per scene (median of {args.repeats}, {args.scenes} scenes each)")
     for name, families in [(f.value, (f,)) for f in Family] + [("default mix", tuple(Family))]:
-        rates = [rate(families, args.scenes, args.seed + r * args.scenes) for r in range(args.repeats)]
-        print(f"{name:<14} {statistics.median(rates):>14.1f}")
+        rejections: collections.Counter[str] = collections.Counter()
+        rates = [rate(families, args.scenes, args.seed + r * args.scenes, rejections) for r in range(args.repeats)]
+        total = args.scenes * args.repeats
+        why = ", ".join(f"{reason} {count / total:.2f}" for reason, count in rejections.most_common()) or "none"
+        print(f"{name:<14} {statistics.median(rates):>14.1f}  {why}")
 
 
 if __name__ == "__main__":

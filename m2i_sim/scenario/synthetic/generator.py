@@ -11,6 +11,7 @@ gives the same scene.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 from collections.abc import Sequence
 
@@ -291,18 +292,28 @@ def tracks_from_simulation(setup: SceneSetup, tables: RouteTables, sim: Simulati
     )
 
 
-def generate_scene(family: Family, rng: np.random.Generator, scene_seed: int = 0) -> tuple[Scenario, SceneSetup]:
-    """One physically clean, labelled scene of a family, and the setup that reproduces it."""
+def generate_scene(family: Family, rng: np.random.Generator, scene_seed: int = 0,
+                   rejections: collections.Counter[str] | None = None) -> tuple[Scenario, SceneSetup]:
+    """One physically clean, labelled scene of a family, and the setup that reproduces it.
+
+    `rejections`, when given, counts the discarded draws by reason ("placement", "route end",
+    "overlap", "acceleration", "teleport").
+    """
     tables = route_tables(family)
+    rejections = rejections if rejections is not None else collections.Counter()
     for _ in range(MAX_ATTEMPTS):
         setup = sample_setup(family, rng)
         if setup is None:
+            rejections["placement"] += 1
             continue
         sim = simulate(setup, tables)
         if (sim.s_m.max(axis=0) > np.array([tables.routes[r].length_m for r in setup.route_index]) - 1.0).any():
+            rejections["route end"] += 1
             continue
         tracks = tracks_from_simulation(setup, tables, sim)
-        if physics_problem(tracks) is not None:
+        problem = physics_problem(tracks)
+        if problem is not None:
+            rejections[problem.split()[0]] += 1
             continue
         order = setup.pair if rng.uniform() < 0.5 else setup.pair[::-1]
         relation = label_pair(tracks, order[0], order[1], CURRENT_INDEX)
@@ -324,13 +335,14 @@ def episode_rng(episode_seed: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([0x6D3269, episode_seed]))
 
 
-def generate_episode(episode_seed: int, families: Sequence[Family] = DEFAULT_FAMILIES) -> Scenario:
+def generate_episode(episode_seed: int, families: Sequence[Family] = DEFAULT_FAMILIES,
+                     rejections: collections.Counter[str] | None = None) -> Scenario:
     """The scene of one episode seed: the family is drawn uniformly from `families`."""
     if not families:
         raise ScenarioError("families: at least one family is needed")
     rng = episode_rng(episode_seed)
     family = families[int(rng.integers(len(families)))]
-    return generate_scene(family, rng, episode_seed)[0]
+    return generate_scene(family, rng, episode_seed, rejections)[0]
 
 
 @dataclasses.dataclass(frozen=True)

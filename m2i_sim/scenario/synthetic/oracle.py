@@ -129,7 +129,7 @@ class OracleDriver:
         self.tables, self.route_index, self.params, self.behaviour, self.dt_s = tables, route_index, params, behaviour, dt_s
         self.length_m, self.width_m = length_m, width_m
         num = len(route_index)
-        self.routes = [tables.routes[r] for r in route_index]
+        self.last_sample = tables.num_samples[route_index] - 1  # (A,)
         ii, jj = np.nonzero(~np.eye(num, dtype=bool))
         self.pair_i, self.pair_j = ii, jj  # all ordered pairs (A(A-1),)
         # Conflict zones as flat triples (i, j, z).
@@ -185,7 +185,8 @@ class OracleDriver:
             desired[b.agent] *= b.factor
             max_accel[b.agent] *= 1.3
             critical_gap[b.agent] *= 0.4
-        k = np.clip((s / ROUTE_STEP_M).astype(np.int64), 0, self.tables.num_samples[self.route_index] - 1)
+        # (np.minimum/np.maximum rather than np.clip: this runs ~100 times per scene on tiny arrays)
+        k = np.minimum(np.maximum(s / ROUTE_STEP_M, 0).astype(np.int64), self.last_sample)
         cap = self.tables.speed_cap_mps[self.route_index, k]
         desired = np.maximum(np.minimum(desired, cap), 0.1)
         free = max_accel * (1.0 - (v / desired) ** IDM_EXPONENT)
@@ -213,13 +214,13 @@ class OracleDriver:
             np.minimum.at(interaction, obst_agent, term)
         accel = free + interaction
         accel = self._late_brake(accel, s, v, state)
-        return np.clip(accel, -MAX_DECEL_MPS2, max_accel), go_locked
+        return np.minimum(np.maximum(accel, -MAX_DECEL_MPS2), max_accel), go_locked
 
     def _leaders(self, s: np.ndarray, v: np.ndarray, s_seen: np.ndarray, v_seen: np.ndarray):
         """Agents occupying each driver's path ahead: (driver, gap_m, speed along the driver's path)."""
         i, j = self.pair_i, self.pair_j
         ri, rj = self.route_index[i], self.route_index[j]
-        k_j = np.clip(np.round(s_seen[i, j] / ROUTE_STEP_M).astype(np.int64), 0, self.tables.num_samples[rj] - 1)
+        k_j = np.minimum(np.maximum(np.rint(s_seen[i, j] / ROUTE_STEP_M), 0).astype(np.int64), self.last_sample[j])
         near = self.tables.proj_index[ri, rj, k_j]
         lateral = self.tables.proj_dist_m[ri, rj, k_j]
         heading_i = self.tables.heading_rad[ri, near]
