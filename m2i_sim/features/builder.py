@@ -1,0 +1,268 @@
+"""The feature builder: one Scenario window + a target agent -> one agent-centric `AgentSample`.
+
+Two entry points share it: dataset scenes (`training.py` makes the relation / marginal / conditional
+samples) and the live simulator (`window.py` turns recent simulator states into the same Scenario window).
+`collate` pads samples into the `FeatureBatch` the models read.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+
+import numpy as np
+
+from m2i_sim.errors import ScenarioError, SpecError
+from m2i_sim.features import raster as raster_lib
+from m2i_sim.features.batch import FeatureBatch
+from m2i_sim.features.config import NUM_HISTORY_STEPS, FeatureConfig
+from m2i_sim.features.frame import AgentFrame
+from m2i_sim.features.goals import goal_candidates, nearest_goal
+from m2i_sim.features.vectors import (NUM_CHANNELS, ROLE_CONTEXT, ROLE_OTHER, ROLE_TARGET, Polyline,
+                                      agent_polyline, influencer_future_polyline, road_pieces,
+                                      road_polylines)
+from m2i_sim.scenario.types import NUM_FUTURE_STEPS, Scenario
+
+POLYLINE_ROAD = -1  # `AgentSample.polyline_agent` of a road polyline
+POLYLINE_INFLUENCER_FUTURE = -2  # ... of the influencer-future polyline
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class AgentSample:
+    """One unpadded agent-centric sample (P_s <= P polylines, G_s <= G goals), in the agent's frame.
+
+    Attributes:
+      vectors:        (P_s, V, C) float32; polyline 0 is the target agent's history.
+      vector_mask:    (P_s, V) bool.
+      polyline_agent: (P_s,) int, the agent index of each agent polyline, POLYLINE_ROAD or POLYLINE_INFLUENCER_FUTURE.
+      raster:         (R, H, W) uint8 in {0, 1} (collate makes it float32).
+      goals_m:        (G_s, 2) float32, nearest first.
+      speed_mps:      target agent's speed now.
+      future_m:       (T_f, 2) float32 ground-truth future of the target (zeros where not valid / unknown).
+      future_valid:   (T_f,) bool.
+      goal_target:    index into goals_m of the candidate nearest the last valid future position, or -1.
+      relation_label: `RelationLabel` of (agent, other) when known, else -1.
+      influencer_future_m: (T_f, 2) float32, the conditioning future in this frame (zeros if none / invalid).
+      has_influencer: whether the sample is conditioned.
+      frame:          the `AgentFrame` (to map predictions back into the scene).
+      scenario_id, agent, other: where the sample came from.
+    """
+
+    vectors: np.ndarray
+    vector_mask: np.ndarray
+    polyline_agent: np.ndarray
+    raster: np.ndarray
+    goals_m: np.ndarray
+    speed_mps: float
+    future_m: np.ndarray
+    future_valid: np.ndarray
+    goal_target: int
+    relation_label: int
+    influencer_future_m: np.ndarray
+    has_influencer: bool
+    frame: AgentFrame
+    scenario_id: str
+    agent: int
+    other: int | None
+
+
+def _check_index(name: str, value: object, num_agents: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer):
+        raise ScenarioError(f"{name}: expected an agent index (int), got {type(value).__name__}")
+    if not 0 <= int(value) < num_agents:
+        raise ScenarioError(f"{name}: agent index {int(value)} out of range for {num_agents} agents")
+    return int(value)
+
+
+def _check_influencer(future: object, valid: object) -> tuple[np.ndarray, np.ndarray]:
+    want = (NUM_FUTURE_STEPS, 2)
+    if not isinstance(future, np.ndarray) or future.shape != want or future.dtype.kind not in "fiu":
+        shape = getattr(future, "shape", type(future).__name__)
+        raise ScenarioError(f"influencer_future_xy_m: expected a numeric array of shape {want}, got {shape}")
+    if valid is None:
+        valid = np.ones(NUM_FUTURE_STEPS, bool)
+    if not isinstance(valid, np.ndarray) or valid.shape != (NUM_FUTURE_STEPS,) or valid.dtype != bool:
+        raise ScenarioError(f"influencer_future_valid: expected a bool array of shape ({NUM_FUTURE_STEPS},)")
+    bad = ~np.isfinite(future).all(-1) & valid
+    if bad.any():
+        raise ScenarioError(f"influencer_future_xy_m: non-finite value at valid step {int(np.argmax(bad))}")
+    return np.where(valid[:, None], future, 0.0).astype(np.float64), valid
+
+
+def _road_in_reach(scene: Scenario, frame: AgentFrame, reach_m: float) -> tuple[list[np.ndarray], list[int]]:
+    """Road polylines (agent frame) that may come within reach_m: a cheap conservative filter.
+
+    A segment's closest point to the origin is within half its length of one of its ends, so a polyline
+    whose nearest vertex is farther than reach_m + (longest segment) / 2 cannot reach.
+    """
+    road = scene.road
+    if road.num_polylines == 0:
+        return [], []
+    points = frame.points_to_local(road.points_m)  # (N, 2)
+    starts = road.polyline_start
+    dist = np.hypot(points[:, 0], points[:, 1])  # (N,)
+    seg = np.concatenate([np.hypot(*np.diff(points, axis=0).T), [0.0]])  # (N,): segment from point i to i+1
+    seg[starts[1:] - 1] = 0.0  # no segment across polyline boundaries
+    min_dist = np.minimum.reduceat(dist, starts[:-1])  # (L,)
+    max_seg = np.maximum.reduceat(seg, starts[:-1])  # (L,)
+    near = np.flatnonzero(min_dist - max_seg / 2.0 <= reach_m)
+    return ([points[starts[i]:starts[i + 1]] for i in near], [int(road.polyline_type[i]) for i in near])
+
+
+def build_sample(scene: Scenario, agent: int, config: FeatureConfig, *,
+                 influencer_future_xy_m: np.ndarray | None = None,
+                 influencer_future_valid: np.ndarray | None = None,
+                 other: int | None = None) -> AgentSample:
+    """Features of `agent` at the scene's current step.
+
+    Args:
+      scene: a dataset scene or a live window (`window.window_from_states`); only steps up to
+        current_index are read for inputs, later steps (when present) become the ground truth.
+      agent: the target agent's index; it must be valid now.
+      config: sizes; `config.conditional` must be True to pass an influencer future.
+      influencer_future_xy_m: (80, 2) the influencer's future positions in the SCENE frame (teacher forcing
+        or a marginal prediction), steps current+1 .. current+80.
+      influencer_future_valid: (80,) bool, default all True; invalid steps are ignored (may hold NaN).
+      other: the other interacting agent (its role in vectors and raster, and the pair for relation_label);
+        with an influencer future, it is taken to be the influencer (its size and type label the future).
+    """
+    tracks = scene.tracks
+    num_agents = tracks.num_agents
+    agent = _check_index("agent", agent, num_agents)
+    if other is not None:
+        other = _check_index("other", other, num_agents)
+        if other == agent:
+            raise ScenarioError(f"other: must differ from agent, both are {agent}")
+    has_influencer = influencer_future_xy_m is not None
+    if has_influencer and not config.conditional:
+        raise ScenarioError("influencer_future_xy_m: given, but FeatureConfig.conditional is False")
+    if influencer_future_valid is not None and not has_influencer:
+        raise ScenarioError("influencer_future_valid: given without influencer_future_xy_m")
+    now = int(scene.current_index)
+    if not tracks.valid[agent, now]:
+        raise ScenarioError(f"agent: agent {agent} is not valid at the current step {now}")
+    frame = AgentFrame.of(tracks.x_m[agent, now], tracks.y_m[agent, now], tracks.heading_rad[agent, now])
+    history = np.arange(now - NUM_HISTORY_STEPS + 1, now + 1)  # (11,) scene steps
+    history = np.where(history >= 0, history, -1)
+    dt_s = float(scene.dt_s)
+
+    # --- polylines in this order: target, other, influencer future, context agents (nearest first, at most
+    # half of what is left of P, so a crowded scene still leaves room for the road), road (nearest first)
+    polylines: list[Polyline] = []
+    owners: list[int] = []
+    context = []
+    first = [agent] + ([other] if other is not None else [])
+    candidates = first + [a for a in range(num_agents) if a not in first]
+    for a in candidates:
+        role = ROLE_TARGET if a == agent else ROLE_OTHER if a == other else ROLE_CONTEXT
+        line = agent_polyline(tracks, a, history, frame, role, config, dt_s)  # the target always has one
+        if line is None or (role == ROLE_CONTEXT and line.distance_m > config.radius_m):
+            continue
+        if role == ROLE_CONTEXT:
+            context.append((line.distance_m, a, line))
+        else:
+            polylines.append(line)
+            owners.append(a)
+    influencer_local = np.zeros((NUM_FUTURE_STEPS, 2))
+    if has_influencer:
+        future, influencer_valid = _check_influencer(influencer_future_xy_m, influencer_future_valid)
+        influencer_local = np.where(influencer_valid[:, None], frame.points_to_local(future), 0.0)  # (80, 2)
+        size = (float(tracks.length_m[other]), float(tracks.width_m[other])) if other is not None else (0.0, 0.0)
+        line = influencer_future_polyline(influencer_local, influencer_valid, config, dt_s, *size,
+                                          agent_type=None if other is None else int(tracks.agent_type[other]))
+        if line is not None:
+            polylines.append(line)
+            owners.append(POLYLINE_INFLUENCER_FUTURE)
+    context.sort(key=lambda item: item[:2])
+    for _, a, line in context[: max((config.max_polylines - len(polylines)) // 2, 0)]:
+        polylines.append(line)
+        owners.append(a)
+
+    # --- road
+    raster_reach_m = config.raster_size_px * config.raster_resolution_m / np.sqrt(2.0)  # half diagonal
+    road_points, road_types = _road_in_reach(scene, frame, raster_reach_m)  # for the raster only
+    road_vectors, road_mask, road_dist = road_polylines(road_pieces(scene.road, config.road_vector_length_m),
+                                                        frame, config)  # (L_r, V, C), (L_r, V), (L_r,)
+    order = np.argsort(road_dist, kind="stable")[: max(config.max_polylines - len(polylines), 0)]
+    agent_vectors = np.stack([p.vectors for p in polylines])  # (P_a, V, C)
+    agent_mask = np.stack([p.mask for p in polylines])  # (P_a, V)
+    vectors = np.concatenate([agent_vectors, road_vectors[order]])[: config.max_polylines]  # (P_s, V, C)
+    vector_mask = np.concatenate([agent_mask, road_mask[order]])[: config.max_polylines]  # (P_s, V)
+    owners = (owners + [POLYLINE_ROAD] * len(order))[: config.max_polylines]
+
+    # --- raster
+    steps = np.where(history >= 0, history, 0)
+    exists = history >= 0
+    xy_hist = frame.points_to_local(np.stack([tracks.x_m[:, steps], tracks.y_m[:, steps]], -1))  # (A, 11, 2)
+    heading_hist = frame.headings_to_local(tracks.heading_rad[:, steps])  # (A, 11)
+    valid_hist = tracks.valid[:, steps] & exists[None]  # (A, 11)
+    groups = np.array([raster_lib.agent_group(int(tracks.agent_type[a]), a == agent, a == other)
+                       for a in range(num_agents)])
+    sizes = np.stack([tracks.length_m, tracks.width_m], -1)  # (A, 2)
+    raster = raster_lib.rasterize(
+        config, road_points, road_types, xy_hist, heading_hist, valid_hist, sizes, groups,
+        influencer_local if has_influencer else None, influencer_valid if has_influencer else None,
+        float(tracks.width_m[other]) if other is not None else 2.0)  # (R, H, W)
+
+    # --- goals and ground truth
+    goals = goal_candidates(scene.road, frame, config)  # (G_s, 2)
+    future_steps = np.arange(now + 1, now + 1 + NUM_FUTURE_STEPS)  # (80,)
+    in_scene = future_steps < tracks.num_steps
+    fs = np.where(in_scene, future_steps, 0)
+    future_valid = in_scene & tracks.valid[agent, fs]  # (80,)
+    future = frame.points_to_local(np.stack([tracks.x_m[agent, fs], tracks.y_m[agent, fs]], -1))  # (80, 2)
+    future = np.where(future_valid[:, None], future, 0.0)
+    goal_target = nearest_goal(goals, future[np.flatnonzero(future_valid)[-1]]) if future_valid.any() else -1
+
+    return AgentSample(
+        vectors=vectors, vector_mask=vector_mask, polyline_agent=np.asarray(owners, np.int64), raster=raster,
+        goals_m=goals, speed_mps=float(tracks.speed_mps[agent, now]), future_m=future.astype(np.float32),
+        future_valid=future_valid, goal_target=goal_target, relation_label=_relation_label(scene, agent, other),
+        influencer_future_m=influencer_local.astype(np.float32), has_influencer=has_influencer, frame=frame,
+        scenario_id=scene.scenario_id, agent=agent, other=other)
+
+
+def _relation_label(scene: Scenario, agent: int, other: int | None) -> int:
+    if other is None or scene.relation is None or {agent, other} != set(scene.interacting.tolist()):
+        return -1
+    return int(scene.relation.label_for(agent, other))
+
+
+def collate(samples: Sequence[AgentSample], config: FeatureConfig) -> FeatureBatch:
+    """Pad samples to (P, V, G) of `config` and stack them into a `FeatureBatch`."""
+    if not samples:
+        raise SpecError("samples: cannot collate an empty list")
+    B, P, V, G = len(samples), config.max_polylines, config.max_vectors, config.max_goals
+    size = config.raster_size_px
+    raster_shape = (config.raster_channels, size, size)
+    vectors = np.zeros((B, P, V, NUM_CHANNELS), np.float32)
+    vector_mask = np.zeros((B, P, V), bool)
+    goals = np.zeros((B, G, 2), np.float32)
+    goal_mask = np.zeros((B, G), bool)
+    raster = np.zeros((B, *raster_shape), np.float32)
+    for b, s in enumerate(samples):
+        p, v = s.vectors.shape[:2]
+        if p > P or v != V or s.raster.shape != raster_shape or len(s.goals_m) > G:
+            raise SpecError(f"samples[{b}]: built with another FeatureConfig (vectors {s.vectors.shape}, "
+                            f"raster {s.raster.shape}, goals {s.goals_m.shape}) than "
+                            f"(P={P}, V={V}, R,H,W={raster_shape}, G={G})")
+        vectors[b, :p] = s.vectors
+        vector_mask[b, :p] = s.vector_mask
+        raster[b] = s.raster
+        goals[b, : len(s.goals_m)] = s.goals_m
+        goal_mask[b, : len(s.goals_m)] = True
+    return FeatureBatch(
+        vectors=vectors,  # (B, P, V, C)
+        vector_mask=vector_mask,  # (B, P, V)
+        polyline_mask=vector_mask.any(-1),  # (B, P)
+        raster=raster,  # (B, R, H, W)
+        goals_m=goals,  # (B, G, 2)
+        goal_mask=goal_mask,  # (B, G)
+        speed_mps=np.array([s.speed_mps for s in samples], np.float32),  # (B,)
+        future_m=np.stack([s.future_m for s in samples]),  # (B, T_f, 2)
+        future_valid=np.stack([s.future_valid for s in samples]),  # (B, T_f)
+        goal_target=np.array([s.goal_target for s in samples], np.int64),  # (B,)
+        relation_label=np.array([s.relation_label for s in samples], np.int64),  # (B,)
+        influencer_future_m=np.stack([s.influencer_future_m for s in samples]),  # (B, T_f, 2)
+        has_influencer=np.array([s.has_influencer for s in samples], bool),  # (B,)
+    )

@@ -1,0 +1,166 @@
+"""The OpenCV raster in the agent frame: map, agents' boxes over the history, influencer future.
+
+Image axes: the target agent sits at the centre of the image, its heading (+x) points up (towards row 0) and
++y (its left) points left (towards column 0). Channels, in order (see `raster_channel_names`):
+
+  road (5):    lane centres, road lines, road edges, areas (crosswalk / speed bump / driveway, filled),
+               stop signs (discs)
+  history (history_groups x 5 agent groups): for each group of consecutive history steps (oldest first),
+               filled boxes of the target agent, the other interacting agent, other vehicles (and
+               unset / other types), pedestrians, cyclists, in that order
+  influencer (influencer_groups, only when conditional): discs of the influencer's width at its future
+               positions, one channel per group of consecutive future steps
+
+paper: 5 + 11 x 5 = 60 channels, +80 = 140 conditional. cpu: 5 + 2 x 5 = 15, +8 = 23 conditional.
+Values are 0 or 1: uint8 in an `AgentSample`, float32 in a `FeatureBatch`.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from m2i_sim.features.config import NUM_HISTORY_STEPS, FeatureConfig
+from m2i_sim.scenario.geometry import box_corners
+from m2i_sim.scenario.types import NUM_FUTURE_STEPS, AgentType, RoadType
+
+ROAD_GROUPS: tuple[tuple[str, tuple[RoadType, ...]], ...] = (
+    ("lane_center", (RoadType.LANE_CENTER,)),
+    ("road_line", (RoadType.ROAD_LINE,)),
+    ("road_edge", (RoadType.ROAD_EDGE,)),
+    ("area", (RoadType.CROSSWALK, RoadType.SPEED_BUMP, RoadType.DRIVEWAY)),
+    ("stop_sign", (RoadType.STOP_SIGN,)),
+)
+AGENT_GROUPS = ("target", "other", "vehicle", "pedestrian", "cyclist")
+GROUP_TARGET, GROUP_OTHER, GROUP_VEHICLE, GROUP_PEDESTRIAN, GROUP_CYCLIST = range(5)
+_AREA_TYPES = {int(t) for t in ROAD_GROUPS[3][1]}
+_SHIFT = 3  # fixed-point bits for sub-pixel OpenCV drawing
+_ONE = 1 << _SHIFT
+
+
+def history_step_groups(config: FeatureConfig) -> list[np.ndarray]:
+    """The history slots (0..10) of each history channel group."""
+    return np.array_split(np.arange(NUM_HISTORY_STEPS), config.raster_history_groups)
+
+
+def influencer_step_groups(config: FeatureConfig) -> list[np.ndarray]:
+    """The future steps (0..79) of each influencer channel group."""
+    return np.array_split(np.arange(NUM_FUTURE_STEPS), config.raster_influencer_groups)
+
+
+def raster_channel_names(config: FeatureConfig) -> list[str]:
+    """Names of the R channels, in order."""
+    names = [f"road/{name}" for name, _ in ROAD_GROUPS]
+    for g, slots in enumerate(history_step_groups(config)):
+        names += [f"history{g}[{slots[0]}..{slots[-1]}]/{who}" for who in AGENT_GROUPS]
+    if config.conditional:
+        names += [f"influencer[{s[0]}..{s[-1]}]" for s in influencer_step_groups(config)]
+    return names
+
+
+def agent_group(agent_type: int, is_target: bool, is_other: bool) -> int:
+    if is_target:
+        return GROUP_TARGET
+    if is_other:
+        return GROUP_OTHER
+    if agent_type == AgentType.PEDESTRIAN:
+        return GROUP_PEDESTRIAN
+    if agent_type == AgentType.CYCLIST:
+        return GROUP_CYCLIST
+    return GROUP_VEHICLE
+
+
+def to_pixels(xy_local_m: np.ndarray, config: FeatureConfig) -> np.ndarray:
+    """(..., 2) agent-frame metres -> (..., 2) float (col, row) pixel coordinates.
+
+    OpenCV puts pixel i's centre at coordinate i, so the image spans -0.5 .. size - 0.5 and its centre,
+    where the agent sits, is (size - 1) / 2: the image covers +-size * resolution / 2 metres exactly.
+    """
+    half = (config.raster_size_px - 1) / 2.0
+    col = half - xy_local_m[..., 1] / config.raster_resolution_m
+    row = half - xy_local_m[..., 0] / config.raster_resolution_m
+    return np.stack([col, row], -1)
+
+
+def _fixed(pixels: np.ndarray) -> np.ndarray:
+    """Float pixels -> int32 fixed-point coordinates for cv2 (clipped far outside to stay in int range)."""
+    return np.round(np.clip(pixels, -1e4, 1e4) * _ONE).astype(np.int32)
+
+
+def draw_road(planes: np.ndarray, road_points_local: list[np.ndarray], road_types: list[int],
+              config: FeatureConfig) -> None:
+    """Draw road polylines into planes[0:5] (uint8, in place)."""
+    group_of = {int(t): g for g, (_, types) in enumerate(ROAD_GROUPS) for t in types}
+    lines: dict[int, list[np.ndarray]] = {}
+    for points, road_type in zip(road_points_local, road_types):
+        g = group_of[int(road_type)]
+        pix = _fixed(to_pixels(points, config))  # (n, 2)
+        if len(points) == 1 or road_type == RoadType.STOP_SIGN:
+            for p in pix:
+                cv2.circle(planes[g], (int(p[0]), int(p[1])), 2 * _ONE, 1, -1, cv2.LINE_8, _SHIFT)
+        elif int(road_type) in _AREA_TYPES and len(points) >= 3:
+            cv2.fillPoly(planes[g], [pix], 1, cv2.LINE_8, _SHIFT)
+        else:
+            lines.setdefault(g, []).append(pix)
+    for g, pts in lines.items():
+        cv2.polylines(planes[g], pts, False, 1, 1, cv2.LINE_8, _SHIFT)
+
+
+def draw_discs(plane: np.ndarray, centres_m: np.ndarray, radius_m: float, config: FeatureConfig) -> None:
+    """Filled discs at (n, 2) agent-frame points (at least one pixel across); off-image ones are skipped."""
+    radius = max(int(round(radius_m / config.raster_resolution_m * _ONE)), _ONE // 2)
+    pixels = to_pixels(centres_m, config)  # (n, 2)
+    margin = radius / _ONE + 1
+    inside = ((pixels > -margin) & (pixels < config.raster_size_px + margin)).all(-1)
+    for p in _fixed(pixels[inside]).tolist():
+        cv2.circle(plane, (p[0], p[1]), radius, 1, -1, cv2.LINE_8, _SHIFT)
+
+
+def empty_planes(config: FeatureConfig) -> np.ndarray:
+    """(R, H, W) uint8 zeros."""
+    size = config.raster_size_px
+    return np.zeros((config.raster_channels, size, size), np.uint8)
+
+
+def history_channel(group: int, agent_group_index: int) -> int:
+    """Index of the (history group, agent group) channel."""
+    return len(ROAD_GROUPS) + group * len(AGENT_GROUPS) + agent_group_index
+
+
+def influencer_channel(config: FeatureConfig, group: int) -> int:
+    return len(ROAD_GROUPS) + config.raster_history_groups * len(AGENT_GROUPS) + group
+
+
+def rasterize(config: FeatureConfig, road_points_local: list[np.ndarray], road_types: list[int],
+              agent_xy_m: np.ndarray, agent_heading_rad: np.ndarray, agent_valid: np.ndarray,
+              agent_size_m: np.ndarray, agent_groups: np.ndarray,
+              influencer_future_m: np.ndarray | None = None, influencer_valid: np.ndarray | None = None,
+              influencer_width_m: float = 2.0) -> np.ndarray:
+    """Draw one sample's raster.
+
+    Args (agent frame, N agents, 11 history slots):
+      agent_xy_m: (N, 11, 2); agent_heading_rad: (N, 11); agent_valid: (N, 11) bool;
+      agent_size_m: (N, 2) length, width; agent_groups: (N,) AGENT_GROUPS index.
+      influencer_future_m: (T_f, 2) and influencer_valid (T_f,), only with a conditional config.
+    Returns (R, H, W) uint8 in {0, 1} (4x smaller to keep; `collate` turns it into float32).
+    """
+    planes = empty_planes(config)  # (R, H, W) uint8
+    draw_road(planes, road_points_local, road_types, config)
+    N = len(agent_groups)
+    if N:
+        corners = box_corners(agent_xy_m[..., 0], agent_xy_m[..., 1], agent_heading_rad,
+                              agent_size_m[:, None, 0], agent_size_m[:, None, 1])  # (N, 11, 4, 2)
+        pixels = _fixed(to_pixels(corners, config))  # (N, 11, 4, 2) fixed-point (col, row)
+        for g, slots in enumerate(history_step_groups(config)):
+            for who in np.unique(agent_groups):
+                mine = agent_groups == who
+                boxes = pixels[mine][:, slots][agent_valid[mine][:, slots]]  # (k, 4, 2)
+                plane = planes[history_channel(g, int(who))]
+                for box in boxes:  # one call per box: fillPoly on a list would XOR overlapping boxes
+                    cv2.fillConvexPoly(plane, box, 1, cv2.LINE_8, _SHIFT)
+    if config.conditional and influencer_future_m is not None:
+        for g, steps in enumerate(influencer_step_groups(config)):
+            steps = steps[influencer_valid[steps]]
+            draw_discs(planes[influencer_channel(config, g)], influencer_future_m[steps],
+                       influencer_width_m / 2.0, config)
+    return planes  # (R, H, W) uint8

@@ -1,0 +1,52 @@
+"""The three kinds of training sample M2I needs, from one labelled dataset Scenario.
+
+- relation: target = first agent of `interacting`, other = second, label = the pair's `RelationLabel`.
+- marginal: each interacting agent as target (the other as `other`), no conditioning.
+- conditional: target = the reactor, conditioned on the influencer's ground-truth future (teacher
+  forcing); only scenes with a known, non-NONE relation.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from m2i_sim.errors import ScenarioError, SpecError
+from m2i_sim.features.builder import AgentSample, build_sample
+from m2i_sim.features.config import FeatureConfig
+from m2i_sim.scenario.types import NUM_FUTURE_STEPS, Scenario
+
+
+def relation_samples(scene: Scenario, config: FeatureConfig) -> list[AgentSample]:
+    """One sample for the relation predictor, or [] when the relation is unknown."""
+    if scene.relation is None:
+        return []
+    first, second = (int(i) for i in scene.interacting)
+    return [build_sample(scene, first, config, other=second)]
+
+
+def marginal_samples(scene: Scenario, config: FeatureConfig) -> list[AgentSample]:
+    """Two samples, one per interacting agent, for the marginal predictor."""
+    first, second = (int(i) for i in scene.interacting)
+    return [build_sample(scene, first, config, other=second), build_sample(scene, second, config, other=first)]
+
+
+def ground_truth_future(scene: Scenario, agent: int) -> tuple[np.ndarray, np.ndarray]:
+    """(80, 2) scene-frame future positions of `agent` after the current step, and (80,) validity."""
+    t = scene.tracks
+    steps = np.arange(scene.current_index + 1, scene.current_index + 1 + NUM_FUTURE_STEPS)
+    if steps[-1] >= t.num_steps:
+        raise ScenarioError(f"Scenario.tracks: {t.num_steps} steps hold no {NUM_FUTURE_STEPS}-step future")
+    xy = np.stack([t.x_m[agent, steps], t.y_m[agent, steps]], -1).astype(np.float64)  # (80, 2)
+    return xy, t.valid[agent, steps].copy()
+
+
+def conditional_samples(scene: Scenario, config: FeatureConfig) -> list[AgentSample]:
+    """The reactor conditioned on the influencer's true future, or [] for NONE / unknown relations."""
+    if not config.conditional:
+        raise SpecError("FeatureConfig.conditional: conditional samples need a conditional config")
+    if scene.relation is None or scene.relation.is_none:
+        return []
+    influencer, reactor = scene.relation.influencer, scene.relation.reactor
+    future, valid = ground_truth_future(scene, influencer)
+    return [build_sample(scene, reactor, config, influencer_future_xy_m=future, influencer_future_valid=valid,
+                         other=influencer)]
