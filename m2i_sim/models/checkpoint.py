@@ -1,0 +1,163 @@
+"""Checkpoints: one torch file holding the weights with the config and kind that built them.
+
+Layout (plain types only, so `torch.load(weights_only=True)` reads it):
+  {"format_version": int, "kind": "relation" | "marginal" | "conditional", "config": dict,
+   "state_dict": {name: tensor}, "extra": dict}
+Written atomically (temporary file in the same folder, then `os.replace`): a crash never leaves a
+half-written checkpoint under the real name. Every problem on load is a `CheckpointError` naming
+the file and what is wrong.
+"""
+
+from __future__ import annotations
+
+import enum
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from m2i_sim.errors import CheckpointError, SpecError
+from m2i_sim.models.config import ModelConfig
+from m2i_sim.models.predictors import RelationPredictor, TrajectoryPredictor
+
+FORMAT_VERSION = 1
+REQUIRED_KEYS = ("format_version", "kind", "config", "state_dict", "extra")
+
+
+class ModelKind(str, enum.Enum):
+    """Which of the three M2I predictors a checkpoint holds; stored by value."""
+
+    RELATION = "relation"
+    MARGINAL = "marginal"
+    CONDITIONAL = "conditional"
+
+
+def build_model(kind: ModelKind | str, config: ModelConfig) -> nn.Module:
+    """A fresh model of `kind` for `config`."""
+    kind = ModelKind(kind)
+    return RelationPredictor(config) if kind is ModelKind.RELATION else TrajectoryPredictor(config)
+
+
+def _check_model_kind(model: nn.Module, kind: ModelKind) -> None:
+    expected = RelationPredictor if kind is ModelKind.RELATION else TrajectoryPredictor
+    if not isinstance(model, expected):
+        raise CheckpointError(f"kind {kind.value!r} needs a {expected.__name__}, got {type(model).__name__}")
+
+
+def _check_plain(value: Any, where: str) -> None:
+    """`torch.load(weights_only=True)` reads only these types back; refuse anything else at save time."""
+    if value is None or isinstance(value, (bool, int, float, str, torch.Tensor)):
+        return
+    if isinstance(value, (list, tuple)):
+        for i, item in enumerate(value):
+            _check_plain(item, f"{where}[{i}]")
+        return
+    if isinstance(value, dict):
+        for key, item in value.items():
+            if not isinstance(key, (str, int)):
+                raise CheckpointError(f"{where}: key {key!r} is not a str or int")
+            _check_plain(item, f"{where}[{key!r}]")
+        return
+    raise CheckpointError(f"{where}: {type(value).__name__} cannot be stored (plain types only)")
+
+
+def save_checkpoint(path: str | Path, model: nn.Module, kind: ModelKind | str, config: ModelConfig,
+                    extra: dict[str, Any] | None = None) -> Path:
+    """Write `model`'s weights with its kind and config to `path` atomically; returns the path.
+
+    `extra` (epoch, metrics, dataset id, ...) must hold plain types only: dicts, lists, numbers,
+    strings, booleans, None, tensors.
+    """
+    path = Path(path)
+    try:
+        kind = ModelKind(kind)
+    except ValueError:
+        raise CheckpointError(f"{path}: unknown model kind {kind!r}; expected one of "
+                              f"{[k.value for k in ModelKind]}") from None
+    _check_model_kind(model, kind)
+    _check_plain(dict(extra or {}), f"{path}: extra")
+    if getattr(model, "config", config) != config:
+        raise CheckpointError(f"{path}: the model was built with another config than the one given "
+                              f"(fields {model.config.differences(config)})")
+    payload = {"format_version": FORMAT_VERSION, "kind": kind.value, "config": config.to_dict(),
+               "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+               "extra": dict(extra or {})}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        with open(tmp, "wb") as f:
+            torch.save(payload, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
+
+
+def load_checkpoint(path: str | Path, expected_kind: ModelKind | str | None = None,
+                    expected_config: ModelConfig | None = None,
+                    map_location: torch.device | str = "cpu") -> tuple[nn.Module, dict[str, Any]]:
+    """Rebuild the model saved at `path` (in eval mode) -> (model, meta).
+
+    meta: {"format_version", "kind" (a `ModelKind`), "config" (a `ModelConfig`), "extra"}.
+    Raises `CheckpointError` when the file is missing, not a torch file, truncated or damaged, lacks
+    a key, has another format version, holds another kind than `expected_kind`, another config than
+    `expected_config` (naming the differing fields), or weights that do not fit its config.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    try:
+        payload = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as exc:  # torch raises RuntimeError, UnpicklingError, EOFError, zipfile errors ...
+        raise CheckpointError(f"{path}: not a readable torch checkpoint (truncated or damaged?): "
+                              f"{type(exc).__name__}: {exc}") from exc
+    if not isinstance(payload, dict):
+        raise CheckpointError(f"{path}: expected a dict checkpoint, got {type(payload).__name__}")
+    missing = [k for k in REQUIRED_KEYS if k not in payload]
+    if missing:
+        raise CheckpointError(f"{path}: missing key(s) {missing}")
+    version = payload["format_version"]
+    if version != FORMAT_VERSION:
+        raise CheckpointError(f"{path}: format version {version!r}, this code reads version {FORMAT_VERSION}")
+    try:
+        kind = ModelKind(payload["kind"])
+    except ValueError:
+        raise CheckpointError(f"{path}: unknown model kind {payload['kind']!r}") from None
+    if expected_kind is not None and kind is not ModelKind(expected_kind):
+        raise CheckpointError(f"{path}: holds a {kind.value!r} model, expected {ModelKind(expected_kind).value!r}")
+    try:
+        config = ModelConfig.from_dict(payload["config"])
+    except (SpecError, TypeError) as exc:
+        raise CheckpointError(f"{path}: bad config: {exc}") from exc
+    if expected_config is not None:
+        diff = config.differences(expected_config)
+        if diff:
+            details = ", ".join(f"{name}: checkpoint {getattr(config, name)!r} != expected "
+                                f"{getattr(expected_config, name)!r}" for name in diff)
+            raise CheckpointError(f"{path}: config mismatch ({details})")
+    state = payload["state_dict"]
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise CheckpointError(f"{path}: state_dict is not a dict of tensors")
+    if not isinstance(payload["extra"], dict):
+        raise CheckpointError(f"{path}: extra is not a dict")
+    model = build_model(kind, config)
+    own = model.state_dict()
+    absent = sorted(set(own) - set(state))
+    if absent:
+        raise CheckpointError(f"{path}: state_dict lacks parameter {absent[0]!r} ({len(absent)} missing)")
+    unexpected = sorted(set(state) - set(own))
+    if unexpected:
+        raise CheckpointError(f"{path}: state_dict has unexpected parameter {unexpected[0]!r}")
+    for name, tensor in own.items():
+        if state[name].shape != tensor.shape:
+            raise CheckpointError(f"{path}: parameter {name!r} has shape {tuple(state[name].shape)}, "
+                                  f"the config builds {tuple(tensor.shape)}")
+    model.load_state_dict(state)
+    model.to(map_location).eval()
+    meta = {"format_version": version, "kind": kind, "config": config, "extra": payload["extra"]}
+    return model, meta

@@ -1,0 +1,116 @@
+"""Model sizes and head settings: one frozen config shared by the relation, marginal and conditional models.
+
+The conditional predictor is the marginal predictor with a different config: the influencer's
+future is already in the features (an extra polyline inside `vectors`, extra raster channels), so
+its config simply has more `raster_channels`. A checkpoint stores this config as a plain dict.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+from m2i_sim.errors import SpecError
+
+RASTER_BACKBONES = ("small", "vgg16")
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """Sizes of the context encoder and the heads.
+
+    Take `vector_channels` and `raster_channels` from the feature config (they are C and R of
+    `FeatureBatch`); the rest are model choices.
+    """
+
+    # --- inputs (from the feature config) ---
+    vector_channels: int  # C: channels of one polyline vector
+    raster_channels: int  # R: raster channels (the conditional model has the influencer's future ones too)
+    raster_size_px: int = 64  # H = W of the raster the features produce; checked on every batch
+    future_steps: int = 80  # T_f: 8 s at 10 Hz
+    dt_s: float = 0.1  # future step length; only used by the constant-velocity fallback goal
+    # --- context encoder ---
+    hidden: int = 64  # width of every embedding (paper: 128)
+    subgraph_layers: int = 2  # per-vector MLP + max-pool rounds inside a polyline (paper: 3)
+    attention_layers: int = 1  # global self-attention blocks over polylines
+    attention_heads: int = 2  # hidden must divide by it
+    raster_backbone: str = "small"  # "small": a few strided convs; "vgg16": VGG16-shaped, from scratch
+    raster_widths: tuple[int, ...] = (16, 32, 64, 64)  # channels of the "small" backbone's stride-2 convs
+    dropout: float = 0.0  # none in the paper; kept as a field so a sweep can try it
+    # --- heads ---
+    goal_scale_m: float = 50.0  # goal coordinates are divided by this before the goal MLP (O(1) inputs)
+    relation_hidden: int = 128  # the relation head's one MLP layer (paper: 128)
+    num_modes: int = 6  # N trajectory samples per agent (paper: 6)
+    nms_radius_m: float = 2.0  # NMS radius at the reference speed
+    nms_reference_speed_mps: float = 10.0  # radius = nms_radius_m * clip(speed / this, min, max)
+    nms_min_scale: float = 0.5  # a stopped car's goals may be closer together ...
+    nms_max_scale: float = 2.0  # ... a fast car's goals must be further apart
+
+    def __post_init__(self) -> None:
+        positive = ("vector_channels", "raster_channels", "raster_size_px", "future_steps", "hidden",
+                    "subgraph_layers", "attention_heads", "relation_hidden", "num_modes")
+        for name in positive:
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
+                raise SpecError(f"ModelConfig.{name}: expected a positive int, got {value!r}")
+        if not isinstance(self.attention_layers, int) or self.attention_layers < 0:
+            raise SpecError(f"ModelConfig.attention_layers: expected an int >= 0, got {self.attention_layers!r}")
+        if self.hidden % self.attention_heads:
+            raise SpecError(f"ModelConfig.attention_heads: hidden {self.hidden} does not divide by "
+                            f"{self.attention_heads} heads")
+        if self.raster_backbone not in RASTER_BACKBONES:
+            raise SpecError(f"ModelConfig.raster_backbone: expected one of {RASTER_BACKBONES}, "
+                            f"got {self.raster_backbone!r}")
+        if not self.raster_widths or any(not isinstance(w, int) or w <= 0 for w in self.raster_widths):
+            raise SpecError(f"ModelConfig.raster_widths: expected positive ints, got {self.raster_widths!r}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise SpecError(f"ModelConfig.dropout: expected 0 <= p < 1, got {self.dropout}")
+        for name in ("dt_s", "goal_scale_m", "nms_radius_m", "nms_reference_speed_mps", "nms_min_scale",
+                     "nms_max_scale"):
+            if not getattr(self, name) > 0:
+                raise SpecError(f"ModelConfig.{name}: expected > 0, got {getattr(self, name)}")
+        if self.nms_min_scale > self.nms_max_scale:
+            raise SpecError(f"ModelConfig.nms_min_scale: {self.nms_min_scale} > nms_max_scale "
+                            f"{self.nms_max_scale}")
+
+    @classmethod
+    def cpu(cls, vector_channels: int, raster_channels: int, **overrides: Any) -> ModelConfig:
+        """The default: trains on a 2-core CPU in minutes; a 64x64 raster and a small CNN."""
+        return cls(vector_channels=vector_channels, raster_channels=raster_channels, **overrides)
+
+    @classmethod
+    def paper(cls, vector_channels: int, raster_channels: int, **overrides: Any) -> ModelConfig:
+        """Faithful sizes: hidden 128, 3 subgraph layers, a VGG16-shaped backbone on a 224x224 raster."""
+        sizes: dict[str, Any] = dict(hidden=128, subgraph_layers=3, attention_layers=1, attention_heads=2,
+                                     raster_backbone="vgg16", raster_size_px=224)
+        sizes.update(overrides)
+        return cls(vector_channels=vector_channels, raster_channels=raster_channels, **sizes)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain types only (ints, floats, strings, lists): loadable with `torch.load(weights_only=True)`."""
+        out = dataclasses.asdict(self)
+        out["raster_widths"] = list(self.raster_widths)
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
+        """Inverse of `to_dict`; an unknown or missing field is a `SpecError` naming it."""
+        if not isinstance(data, dict):
+            raise SpecError(f"ModelConfig: expected a dict, got {type(data).__name__}")
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - set(fields))
+        if unknown:
+            raise SpecError(f"ModelConfig.{unknown[0]}: unknown field")
+        required = [n for n, f in fields.items()
+                    if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING]
+        missing = [n for n in required if n not in data]
+        if missing:
+            raise SpecError(f"ModelConfig.{missing[0]}: missing field")
+        values = dict(data)
+        if "raster_widths" in values:
+            values["raster_widths"] = tuple(values["raster_widths"])
+        return cls(**values)
+
+    def differences(self, other: ModelConfig) -> list[str]:
+        """Names of the fields whose values differ (empty when equal)."""
+        return [f.name for f in dataclasses.fields(self) if getattr(self, f.name) != getattr(other, f.name)]

@@ -1,0 +1,151 @@
+"""The three M2I predictors built from one encoder: relation, marginal and conditional trajectory.
+
+`RelationPredictor`: context encoder + relation head (Linear(hidden, 128) -> LayerNorm -> ReLU ->
+Linear(128, 3)), cross-entropy over `relation_label` (`RelationLabel` values, -1 ignored).
+`TrajectoryPredictor`: context encoder + DenseTNT head. The marginal and the conditional predictor
+are the same class; the conditional one's config has the influencer-future raster channels (and its
+features carry the influencer's future as an extra polyline).
+
+Both take either a `FeatureBatch` (numpy; checked against the config, then moved to the model's
+device) or the dict that `to_tensors` returns. Polyline 0 of every sample is the target agent's
+history (for the relation model: the first agent of the ordered pair).
+"""
+
+from __future__ import annotations
+
+from typing import Union
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from m2i_sim.errors import SpecError
+from m2i_sim.features.batch import FeatureBatch
+from m2i_sim.models.config import ModelConfig
+from m2i_sim.models.dense_tnt import DenseTNTHead
+from m2i_sim.models.encoder import ContextEncoder
+
+Batch = Union[FeatureBatch, dict[str, torch.Tensor]]
+
+_FLOAT = ("vectors", "raster", "goals_m", "speed_mps", "future_m", "influencer_future_m")
+_BOOL = ("vector_mask", "polyline_mask", "goal_mask", "future_valid", "has_influencer")
+_INT = ("goal_target", "relation_label")
+
+
+def check_batch(batch: FeatureBatch, config: ModelConfig) -> None:
+    """Raise `SpecError` naming the field when a batch does not fit the config or itself."""
+    def fail(field: str, why: str) -> None:
+        raise SpecError(f"FeatureBatch.{field}: {why}")
+
+    if batch.vectors.ndim != 4:
+        fail("vectors", f"expected (B, P, V, C), got shape {batch.vectors.shape}")
+    B, P, V, C = batch.vectors.shape
+    if C != config.vector_channels:
+        fail("vectors", f"{C} channels but the model's config has vector_channels={config.vector_channels}")
+    T = config.future_steps
+    if batch.goals_m.ndim != 3 or batch.goals_m.shape[0] != B or batch.goals_m.shape[2] != 2:
+        fail("goals_m", f"expected ({B}, G, 2), got {batch.goals_m.shape}")
+    G = batch.goals_m.shape[1]
+    R, S = config.raster_channels, config.raster_size_px
+    expected = {"vector_mask": (B, P, V), "polyline_mask": (B, P), "raster": (B, R, S, S), "goal_mask": (B, G),
+                "speed_mps": (B,), "future_m": (B, T, 2), "future_valid": (B, T), "goal_target": (B,),
+                "relation_label": (B,), "influencer_future_m": (B, T, 2), "has_influencer": (B,)}
+    for field, shape in expected.items():
+        value = getattr(batch, field)
+        if value.shape != shape:
+            fail(field, f"expected shape {shape} for this model's config, got {value.shape}")
+    kinds = {**{f: "f" for f in _FLOAT}, **{f: "b" for f in _BOOL}, **{f: "iu" for f in _INT}}
+    for field, kind in kinds.items():
+        if getattr(batch, field).dtype.kind not in kind:
+            fail(field, f"unexpected dtype {getattr(batch, field).dtype}")
+    target = batch.goal_target
+    if ((target < -1) | (target >= G)).any():
+        fail("goal_target", f"indices must lie in [-1, {G}), got {target.min()}..{target.max()}")
+    has = target >= 0
+    if has.any() and not batch.goal_mask[np.nonzero(has)[0], target[has]].all():
+        fail("goal_target", "points at a padded (masked) goal candidate")
+    if ((batch.relation_label < -1) | (batch.relation_label > 2)).any():
+        fail("relation_label", "values must be -1 (unknown) or a RelationLabel (0, 1, 2)")
+
+
+def to_tensors(batch: FeatureBatch, device: torch.device | str = "cpu") -> dict[str, torch.Tensor]:
+    """numpy `FeatureBatch` -> dict of tensors on `device` (float32, bool, int64), same field names."""
+    out: dict[str, torch.Tensor] = {}
+    for field in _FLOAT:
+        out[field] = torch.from_numpy(np.ascontiguousarray(getattr(batch, field), dtype=np.float32)).to(device)
+    for field in _BOOL:
+        out[field] = torch.from_numpy(np.ascontiguousarray(getattr(batch, field), dtype=bool)).to(device)
+    for field in _INT:
+        out[field] = torch.from_numpy(np.ascontiguousarray(getattr(batch, field), dtype=np.int64)).to(device)
+    return out
+
+
+class _Predictor(nn.Module):
+    config: ModelConfig
+
+    def _tensors(self, batch: Batch) -> dict[str, torch.Tensor]:
+        if isinstance(batch, FeatureBatch):
+            check_batch(batch, self.config)
+            return to_tensors(batch, next(self.parameters()).device)
+        return batch
+
+
+class RelationPredictor(_Predictor):
+    """Relation of the sample's ordered pair: logits over `RelationLabel` (FIRST, SECOND influences, NONE)."""
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.encoder = ContextEncoder(config)
+        self.head = nn.Sequential(nn.Linear(config.hidden, config.relation_hidden),
+                                  nn.LayerNorm(config.relation_hidden), nn.ReLU(),
+                                  nn.Linear(config.relation_hidden, 3))
+
+    def forward(self, batch: Batch) -> torch.Tensor:
+        t = self._tensors(batch)
+        context, _, _ = self.encoder(t)  # (B, H)
+        return self.head(context)  # (B, 3)
+
+    def loss(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
+        t = self._tensors(batch)
+        logits = self(t)  # (B, 3)
+        label = t["relation_label"]
+        known = label >= 0
+        loss = F.cross_entropy(logits, label, ignore_index=-1) if bool(known.any()) else logits.sum() * 0.0
+        accuracy = ((logits.argmax(dim=1) == label) & known).sum() / known.sum().clamp(min=1)
+        return loss, {"loss": float(loss.detach()), "relation_accuracy": float(accuracy)}
+
+    @torch.no_grad()
+    def predict(self, batch: Batch) -> torch.Tensor:
+        """-> log-probs (B, 3) over `RelationLabel`."""
+        return self(batch).log_softmax(dim=1)
+
+
+class TrajectoryPredictor(_Predictor):
+    """N goal-conditioned trajectories with scores for the target agent (marginal or conditional)."""
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.encoder = ContextEncoder(config)
+        self.head = DenseTNTHead(config)
+
+    def goal_log_probs(self, batch: Batch) -> torch.Tensor:
+        """-> (B, G) log-probs over the goal candidates, -inf on padded ones."""
+        t = self._tensors(batch)
+        context, polylines, mask = self.encoder(t)
+        return self.head.goal_log_probs(context, polylines, mask, t["goals_m"], t["goal_mask"])
+
+    def loss(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
+        t = self._tensors(batch)
+        context, polylines, mask = self.encoder(t)
+        loss, metrics = self.head.loss(context, polylines, mask, t)
+        return loss, {"loss": float(loss.detach()), **metrics}
+
+    @torch.no_grad()
+    def predict(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
+        """-> trajectories (B, N, T_f, 2) in the target's frame (metres), log-probs (B, N) over the N samples."""
+        t = self._tensors(batch)
+        context, polylines, mask = self.encoder(t)
+        return self.head.predict(context, polylines, mask, t)
