@@ -80,34 +80,51 @@ def test_influencer_reaches_conflict_first(scenes):
         assert t_inf < t_rea
 
 
-def test_counterfactual_reactor_reacts_to_forced_influencer():
-    """Hold one of the pair still before the conflict: the other's future changes, and nobody collides."""
-    found = 0
-    for seed in range(300):
-        rng = episode_rng(seed)
-        scene, setup = generate_scene(Family.INTERSECTION, rng, seed)
-        if scene.relation.is_none:
-            continue
-        tables = route_tables(Family.INTERSECTION)
+def _interactive_scenes(family: Family, count: int):
+    """(scene, setup) pairs of a family whose relation is not NONE."""
+    found = []
+    for seed in range(400):
+        scene, setup = generate_scene(family, episode_rng(seed), seed)
+        if not scene.relation.is_none:
+            found.append((scene, setup))
+        if len(found) == count:
+            return found
+    raise AssertionError("too few interactive scenes")
+
+
+@pytest.mark.parametrize("family", list(Family))
+def test_forcing_the_recorded_plan_reproduces_the_scene(family):
+    """Replaying the influencer's own motion as a plan leaves the reactor where it was."""
+    tables = route_tables(family)
+    for scene, setup in _interactive_scenes(family, 2):
         base = simulate(setup, tables)
-        inf = scene.relation.influencer
-        reactor = scene.relation.reactor
-        # The influencer keeps its recorded motion until now, then stops dead where it is (a plan).
+        inf, reactor = scene.relation.influencer, scene.relation.reactor
+        again = simulate(setup, tables, forced_s_m={inf: base.s_m[:, inf].copy()})
+        np.testing.assert_allclose(again.s_m[:, inf], base.s_m[:, inf])
+        assert np.abs(again.s_m[:, reactor] - base.s_m[:, reactor]).max() < 1.0
+
+
+def test_counterfactual_reactor_reacts_to_a_stopped_influencer():
+    """Stop the influencer before the conflict zone: the reactor no longer waits for it, and nobody collides."""
+    tables = route_tables(Family.INTERSECTION)
+    now = WARMUP_STEPS + CURRENT_INDEX
+    changed = 0
+    for scene, setup in _interactive_scenes(Family.INTERSECTION, 12):
+        inf, reactor = scene.relation.influencer, scene.relation.reactor
+        base = simulate(setup, tables)
+        r_inf, r_rea = setup.route_index[inf], setup.route_index[reactor]
+        zone_in = tables.zone_a_m[r_inf, r_rea, 0, 0]
+        if not tables.zone_kind[r_inf, r_rea, 0] or base.s_m[now, inf] > zone_in - 15.0:
+            continue  # it must still be able to stop well before the zone
         plan = base.s_m[:, inf].copy()
-        now = WARMUP_STEPS + CURRENT_INDEX
         plan[now:] = plan[now]
         other = simulate(setup, tables, forced_s_m={inf: plan})
-        if np.allclose(other.s_m[:, reactor], base.s_m[:, reactor]):
-            continue
-        tracks = tracks_from_simulation(setup, tables, other)
-        problem = physics_problem(tracks)
+        problem = physics_problem(tracks_from_simulation(setup, tables, other))
         assert problem is None or "acceleration" in problem, problem
-        # The reactor no longer has to wait for an influencer that never comes: it gets further.
-        assert other.s_m[-1, reactor] >= base.s_m[-1, reactor] - 1.0
-        found += 1
-        if found >= 3:
-            break
-    assert found >= 3
+        if not np.allclose(other.s_m[:, reactor], base.s_m[:, reactor], atol=0.5):
+            changed += 1
+            assert other.s_m[-1, reactor] >= base.s_m[-1, reactor] - 1.0
+    assert changed >= 2
 
 
 def test_unknown_family_is_a_spec_error():

@@ -192,8 +192,8 @@ def sample_setup(family: Family, rng: np.random.Generator) -> SceneSetup | None:
     routes, s0, v0 = [route_a, route_b], [], []
     zone = np.nonzero(tables.zone_kind[route_a, route_b])[0]
     if zone.size:
-        arrive_a = rng.uniform(0.5, 7.0)
-        arrive = (arrive_a, arrive_a + rng.uniform(-3.5, 3.5))
+        arrive_a = rng.uniform(0.0, 5.5)
+        arrive = (arrive_a, arrive_a + rng.uniform(-2.5, 2.5))
         zone_in = (tables.zone_a_m[route_a, route_b, zone[0], 0], tables.zone_b_m[route_a, route_b, zone[0], 0])
         for k, r in enumerate((route_a, route_b)):
             v = driver.desired_speed_mps[k] * rng.uniform(0.75, 1.0)

@@ -20,15 +20,16 @@ import enum
 
 import numpy as np
 
-from m2i_sim.scenario.synthetic.routes import ROUTE_STEP_M, RouteTables
+from m2i_sim.scenario.synthetic.routes import ROUTE_STEP_M, RouteTables, ZoneKind
 
 MAX_DECEL_MPS2 = 8.0  # physical braking limit of the oracle's vehicles
 IDM_EXPONENT = 4.0
 LOOKAHEAD_M = 120.0
 MIN_SPEED_FOR_ETA_MPS = 0.5  # others' arrival times use at least this speed
-ZONE_ENTRY_MARGIN_M = 1.0  # a yielding driver stops its front this far before the zone
-ZONE_EXIT_MARGIN_M = 1.0  # a zone counts as cleared when the rear is this far past it
+ZONE_ENTRY_MARGIN_M = 1.0  # a yielding driver stops this far before the zone
+ZONE_EXIT_MARGIN_M = 0.5  # a zone counts as cleared this far past its end
 LATERAL_CLEARANCE_M = 0.2
+MERGE_HORIZON_S = 10.0  # a vehicle further than this (in time) from a merge point does not order it yet
 
 
 class Behaviour(enum.IntEnum):
@@ -140,10 +141,16 @@ class OracleDriver:
         self.zone_kind = kinds[zi, zj, zz]
         a_m = tables.zone_a_m[route_index[zi], route_index[zj], zz]  # (N, 2)
         b_m = tables.zone_b_m[route_index[zi], route_index[zj], zz]
-        self.i_enter_m = a_m[:, 0] - 0.5 * length_m[zi] - ZONE_ENTRY_MARGIN_M
-        self.i_exit_m = a_m[:, 1] + 0.5 * length_m[zi] + ZONE_EXIT_MARGIN_M
-        self.j_enter_m = b_m[:, 0] - 0.5 * length_m[zj] - ZONE_ENTRY_MARGIN_M
-        self.j_exit_m = b_m[:, 1] + 0.5 * length_m[zj] + ZONE_EXIT_MARGIN_M
+        # Zones are where bodies can touch (centre arc lengths), so no vehicle length is added.
+        self.i_enter_m = a_m[:, 0] - ZONE_ENTRY_MARGIN_M
+        self.i_exit_m = a_m[:, 1] + ZONE_EXIT_MARGIN_M
+        self.j_enter_m = b_m[:, 0] - ZONE_ENTRY_MARGIN_M
+        self.j_exit_m = b_m[:, 1] + ZONE_EXIT_MARGIN_M
+        self.i_merge_m, self.j_merge_m = a_m[:, 1], b_m[:, 1]  # for merges: where the lanes have joined
+        self.is_merge = self.zone_kind == ZoneKind.MERGE
+        self.i_minor = tables.zone_a_minor[route_index[zi], route_index[zj], zz]
+        self.j_minor = tables.zone_a_minor[route_index[zj], route_index[zi], zz]
+        self.half_lengths_m = 0.5 * (length_m[zi] + length_m[zj])
         # The reverse triple (j, i, z) of each triple, for resolving mutual yields.
         index_of = {(int(i), int(j), int(z)): n for n, (i, j, z) in enumerate(zip(zi, zj, zz))}
         self.zone_reverse = np.array([index_of[(int(j), int(i), int(z))] for i, j, z in zip(zi, zj, zz)], np.int64)
@@ -195,24 +202,25 @@ class OracleDriver:
         # Obstacles: (agent, gap_m, speed of the obstacle along the agent's path).
         obst_agent, obst_gap, obst_speed = self._leaders(s, v, s_seen, v_seen)
         yield_agent, yield_gap, go_locked = self._yields(s, v, s_seen, v_seen, desired, max_accel, critical_gap, state)
-        obst_agent = np.concatenate([obst_agent, yield_agent])
-        obst_gap = np.concatenate([obst_gap, yield_gap])
-        obst_speed = np.concatenate([obst_speed, np.zeros(len(yield_agent))])
+        merge_agent, merge_gap, merge_speed, merge_need = self._merge_leaders(s, v, s_seen, v_seen, critical_gap)
+        obst_agent = np.concatenate([obst_agent, yield_agent, merge_agent])
+        obst_gap = np.concatenate([obst_gap, yield_gap, merge_gap])
+        obst_speed = np.concatenate([obst_speed, np.zeros(len(yield_agent)), merge_speed])
 
-        interaction = np.zeros(len(s))
+        accel = free.copy()
         if len(obst_agent):
             va = v[obst_agent]
             dv = va - obst_speed
             s_star = p.min_gap_m[obst_agent] + np.maximum(
                 0.0, va * p.headway_s[obst_agent]
                 + va * dv / (2 * np.sqrt(max_accel[obst_agent] * p.comfort_decel_mps2[obst_agent])))
-            term = -max_accel[obst_agent] * (s_star / np.maximum(obst_gap, 0.1)) ** 2
+            idm = free[obst_agent] - max_accel[obst_agent] * (s_star / np.maximum(obst_gap, 0.1)) ** 2
             # IDM over-brakes when an obstacle is close but slow to close in; brake no harder than
             # comfort or what stopping short of it takes, whichever is more (kinematic need).
             need = np.maximum(dv, 0.0) ** 2 / (2 * np.maximum(obst_gap - 0.5, 0.1))
-            term = np.maximum(term, -np.maximum(p.comfort_decel_mps2[obst_agent], 1.5 * need))
-            np.minimum.at(interaction, obst_agent, term)
-        accel = free + interaction
+            need[len(need) - len(merge_need):] = merge_need
+            idm = np.maximum(idm, -np.maximum(p.comfort_decel_mps2[obst_agent], need))
+            np.minimum.at(accel, obst_agent, idm)
         accel = self._late_brake(accel, s, v, state)
         return np.minimum(np.maximum(accel, -MAX_DECEL_MPS2), max_accel), go_locked
 
@@ -248,7 +256,8 @@ class OracleDriver:
         j_inside = s_j >= self.j_enter_m
         to_line = self.i_enter_m - s_i
         stopping = v_i**2 / (2 * 1.5 * p.comfort_decel_mps2[i])
-        committed = i_inside | (stopping > to_line)
+        # Too close to stop comfortably: keep going, unless the other is already in the zone.
+        committed = i_inside | ((stopping > to_line) & ~j_inside)
         t_i_clear = time_to_cover(self.i_exit_m - s_i, v_i, max_accel[i], desired[i])
         t_i_arrive = np.maximum(to_line, 0.0) / np.maximum(v_i, MIN_SPEED_FOR_ETA_MPS)
         speed_j = np.maximum(v_j, MIN_SPEED_FOR_ETA_MPS)
@@ -256,7 +265,9 @@ class OracleDriver:
         t_j_clear = (self.j_exit_m - s_j) / speed_j
         i_first = t_i_clear + critical_gap[i] < t_j_arrive
         j_first = t_j_clear + critical_gap[i] < t_i_arrive  # it will be through before we get there
-        wants_yield = active & ~committed & ~i_first & ~j_first
+        # Merges are not gap-accepted at a stop line: the driver falls in behind whoever is nearer
+        # the merge point (`_merge_leaders`), like zip merging.
+        wants_yield = active & ~committed & ~i_first & ~j_first & ~self.is_merge
         # Both would yield: the one with right of way, then the earlier arrival, then the lower index goes.
         rev = self.zone_reverse
         mutual = wants_yield & wants_yield[rev]
@@ -265,14 +276,53 @@ class OracleDriver:
         arrive_j = t_i_arrive[rev]
         wins = (pr_i > pr_j) | ((pr_i == pr_j) & ((arrive_i < arrive_j) | ((arrive_i == arrive_j) & (i < j))))
         yields = wants_yield & ~(mutual & wins) & ~(state.go_locked & active)
+        # Both already in the zone (one stalled there): the one further through goes, the other stops.
+        progress = (s_i - self.i_enter_m) / (self.i_exit_m - self.i_enter_m)
+        behind = (progress < progress[rev]) | ((progress == progress[rev]) & (i > j))
+        yields |= active & i_inside & j_inside & behind & ~self.is_merge
         near = to_line < v_i**2 / (2 * p.comfort_decel_mps2[i]) + 2.0 * v_i + 2.0
-        go_locked = active & ~yields & (near | state.go_locked)
+        # Only a choice to pass first is kept; "it will be through before I get there" is re-checked
+        # every step, since the other may stall in the zone.
+        go_locked = active & ~yields & ((near & i_first) | state.go_locked)
         b = self.behaviour
         if b.kind == Behaviour.STOP and self.behaviour_zone >= 0 and state.phase < 3:
             yields[self.behaviour_zone] = s_i[self.behaviour_zone] < self.i_enter_m[self.behaviour_zone]
         if b.kind == Behaviour.LATE_BRAKE and self.behaviour_zone >= 0 and state.phase < 3:
             yields[self.behaviour_zone] = False  # it brakes by itself, late
         return i[yields], to_line[yields] + ZONE_ENTRY_MARGIN_M, go_locked
+
+    def _merge_leaders(self, s: np.ndarray, v: np.ndarray, s_seen: np.ndarray, v_seen: np.ndarray,
+                       critical_gap: np.ndarray):
+        """Virtual leaders at merges, measured by distance to the merge point.
+
+        Before the merge point the two are in different lanes, where plain car following cannot
+        see the other. Who goes first is decided by arrival time at the merge point: the side that
+        bends in (ramp, lane change, roundabout entry) goes first only if it arrives half its
+        critical gap earlier; the main side lets a merging vehicle in only when it is clearly ahead;
+        alike sides zip by arrival. The later one follows the earlier one, the gap being the
+        difference of their distances to the merge point. Returns (driver, gap_m, leader speed,
+        the deceleration the situation justifies).
+        """
+        m = np.nonzero(self.is_merge)[0]
+        i, j = self.zone_i[m], self.zone_j[m]
+        to_merge_i = self.i_merge_m[m] - s[i]
+        to_merge_j = self.j_merge_m[m] - s_seen[i, j]
+        ahead_by = to_merge_i - to_merge_j  # > 0: the other is nearer the merge point
+        half = self.half_lengths_m[m]
+        # Arrival order at the merge point (a vehicle stopped far from it is not in the way).
+        t_i = to_merge_i / np.maximum(v[i], 1.0)
+        t_j = np.maximum(to_merge_j, 0.0) / np.maximum(v_seen[i, j], MIN_SPEED_FOR_ETA_MPS)
+        i_goes_first = np.where(self.i_minor[m], t_i + 0.5 * critical_gap[i] < t_j,
+                                np.where(self.j_minor[m], ~((t_j + 0.5 < t_i) & (ahead_by > half)), t_i < t_j))
+        keep = ((to_merge_i > 0) & (to_merge_i < LOOKAHEAD_M) & (to_merge_j > -LOOKAHEAD_M)
+                & (t_j < MERGE_HORIZON_S) & ~i_goes_first)
+        gap = ahead_by - half
+        # Falling back behind the leader only has to be done by the time the merge point is reached.
+        time_left = np.maximum(to_merge_i / np.maximum(v[i], 1.0), 0.5)
+        deficit = np.maximum(self.params.min_gap_m[i] - gap, 0.0)
+        closing = np.maximum(v[i] - v_seen[i, j], 0.0)
+        need = 2 * deficit / time_left**2 + closing**2 / (2 * np.maximum(gap + to_merge_j.clip(min=0), 1.0))
+        return i[keep], gap[keep], v_seen[i, j][keep], need[keep]
 
     def _late_brake(self, accel: np.ndarray, s: np.ndarray, v: np.ndarray, state: DriverState) -> np.ndarray:
         b = self.behaviour

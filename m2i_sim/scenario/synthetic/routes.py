@@ -3,7 +3,7 @@
 A `Route` is a lane sequence resampled every `ROUTE_STEP_M` metres of arc length, with
 heading, curvature and the speed a comfortable driver can take there. `RouteTables` holds, for
 every ordered pair of a family's routes, where one route's samples project onto the other
-(for car following) and the conflict zones where their centre lines come close (for gap
+(for car following) and the conflict zones where two vehicles on them could touch (for gap
 acceptance). Both are computed once per family.
 """
 
@@ -16,16 +16,18 @@ import functools
 import cv2
 import numpy as np
 
+from m2i_sim.scenario.geometry import boxes_overlap
 from m2i_sim.scenario.synthetic.layouts import Family, RoadLayout, RouteSpec, layout_for
 
 ROUTE_STEP_M = 1.0
 MAX_LATERAL_ACCEL_MPS2 = 2.5  # comfortable cornering; sets the curve speed caps
 CAP_DECEL_MPS2 = 2.0  # drivers slow down for curves ahead at most this hard
 MAX_ROUTE_SPEED_MPS = 30.0
-CONFLICT_DISTANCE_M = 3.0  # centre lines closer than this: the routes conflict there
+ZONE_BODY_LENGTH_M, ZONE_BODY_WIDTH_M = 5.6, 2.4  # a box a little larger than any synthetic vehicle
 MERGE_POINT_DISTANCE_M = 1.0  # centre lines closer than this: the routes have merged
 MIN_SHARED_LENGTH_M = 10.0  # routes within MERGE_POINT_DISTANCE_M for this long share a lane: a merge
 MAX_ZONES = 4
+MINOR_TURN_MARGIN_RAD = 0.05  # a merging side must bend this much more than the other to be the minor one
 
 
 class ZoneKind(enum.IntEnum):
@@ -118,6 +120,9 @@ class RouteTables:
       zone_a_m:     (R, R, Z, 2) float, arc lengths on route a where zone z starts and ends (for a
                     merge: where it starts and where the centre lines have merged).
       zone_b_m:     (R, R, Z, 2) float, the same on route b.
+      zone_a_minor: (R, R, Z) bool, at a merge: route a is the side that bends into the other's lane
+                    (ramp, lane change, roundabout entry) and has to find a gap; False on the main side
+                    and where both bend alike.
       priority:     (R,) int, right of way of each route.
       heading_rad:  (R, n) float, each route's heading per sample (padded with the last value).
       speed_cap_mps:(R, n) float, each route's speed cap per sample (padded with the last value).
@@ -130,6 +135,7 @@ class RouteTables:
     zone_kind: np.ndarray
     zone_a_m: np.ndarray
     zone_b_m: np.ndarray
+    zone_a_minor: np.ndarray
     priority: np.ndarray
     heading_rad: np.ndarray
     speed_cap_mps: np.ndarray
@@ -143,7 +149,14 @@ class RouteTables:
 
 def _zones(route_a: Route, route_b: Route, dist: np.ndarray) -> list[tuple[ZoneKind, float, float, float, float]]:
     """Conflict zones of two routes from their (n_a, n_b) distance matrix."""
-    mask = (dist < CONFLICT_DISTANCE_M).astype(np.uint8)
+    # Where two vehicles of (slightly more than) the largest size would overlap, one at a's sample
+    # k_a and one at b's sample k_b: a zone is where bodies, not just centre lines, can meet.
+    reach_m = float(np.hypot(ZONE_BODY_LENGTH_M, ZONE_BODY_WIDTH_M))
+    rows, cols = np.nonzero(dist < reach_m)
+    overlap = boxes_overlap(route_a.xy_m[rows], route_a.heading_rad[rows], ZONE_BODY_LENGTH_M, ZONE_BODY_WIDTH_M,
+                            route_b.xy_m[cols], route_b.heading_rad[cols], ZONE_BODY_LENGTH_M, ZONE_BODY_WIDTH_M)
+    mask = np.zeros(dist.shape, np.uint8)
+    mask[rows[overlap], cols[overlap]] = 1
     count, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
     zones = []
     for label in range(1, count):
@@ -164,6 +177,13 @@ def _zones(route_a: Route, route_b: Route, dist: np.ndarray) -> list[tuple[ZoneK
     return zones[:MAX_ZONES]
 
 
+def _turn_rad(route: Route, start_m: float, end_m: float) -> float:
+    """How much a route bends over [start_m - 20 m, end_m]: large for the side that merges in."""
+    k0 = int(max(start_m - 20.0, 0.0) / ROUTE_STEP_M)
+    k1 = max(int(end_m / ROUTE_STEP_M), k0 + 1)
+    return float(np.abs(np.diff(route.heading_rad[k0:k1 + 1])).sum())
+
+
 @functools.cache
 def route_tables(family: Family) -> RouteTables:
     """The (memoised) routes and pairwise conflict tables of a family."""
@@ -176,6 +196,7 @@ def route_tables(family: Family) -> RouteTables:
     zone_kind = np.zeros((num, num, MAX_ZONES), np.int8)
     zone_a = np.zeros((num, num, MAX_ZONES, 2))
     zone_b = np.zeros((num, num, MAX_ZONES, 2))
+    zone_minor = np.zeros((num, num, MAX_ZONES), bool)
     for a, route_a in enumerate(routes):
         for b, route_b in enumerate(routes):
             dist = np.linalg.norm(route_a.xy_m[:, None, :] - route_b.xy_m[None, :, :], axis=-1)  # (n_a, n_b)
@@ -188,6 +209,11 @@ def route_tables(family: Family) -> RouteTables:
                 zone_kind[a, b, z] = zone_kind[b, a, z] = kind
                 zone_a[a, b, z] = zone_b[b, a, z] = (a_in, a_out)
                 zone_b[a, b, z] = zone_a[b, a, z] = (b_in, b_out)
+                if kind == ZoneKind.MERGE:
+                    turn_a = _turn_rad(route_a, a_in, a_out)
+                    turn_b = _turn_rad(route_b, b_in, b_out)
+                    zone_minor[a, b, z] = turn_a > turn_b + MINOR_TURN_MARGIN_RAD
+                    zone_minor[b, a, z] = turn_b > turn_a + MINOR_TURN_MARGIN_RAD
     return RouteTables(
         routes=routes,
         num_samples=np.array([len(r.xy_m) for r in routes]),
@@ -196,6 +222,7 @@ def route_tables(family: Family) -> RouteTables:
         zone_kind=zone_kind,
         zone_a_m=zone_a,
         zone_b_m=zone_b,
+        zone_a_minor=zone_minor,
         priority=np.array([r.spec.priority for r in routes]),
         heading_rad=np.stack([np.pad(r.heading_rad, (0, n_max - len(r.xy_m)), mode="edge") for r in routes]),
         speed_cap_mps=np.stack([np.pad(r.speed_cap_mps, (0, n_max - len(r.xy_m)), mode="edge") for r in routes]),
