@@ -33,6 +33,47 @@ def _describe(args: argparse.Namespace) -> int:
     return 0
 
 
+def _evaluate(args: argparse.Namespace) -> int:
+    from m2i_sim.predict.evaluation import evaluate, format_tables, write_json_atomic
+
+    result = evaluate(args.data, args.split, checkpoints=args.checkpoints, limit=args.limit, progress=not args.quiet)
+    print(format_tables(result))
+    write_json_atomic(args.json, result)
+    print(f"metrics written to {args.json}")
+    return 0
+
+
+def _train_config(args: argparse.Namespace):
+    from m2i_sim.training.config import TrainConfig
+
+    overrides = {name: getattr(args, name) for name in ("epochs", "num_workers", "max_samples", "seed")
+                 if getattr(args, name, None) is not None}
+    return TrainConfig.preset(args.preset, **overrides)
+
+
+def _train(args: argparse.Namespace) -> int:
+    import os
+
+    from m2i_sim.training.train import train_kind
+
+    result = train_kind(args.kind, args.data, args.out, preset=args.preset, train_config=_train_config(args),
+                        resume=args.resume, progress=not args.quiet)
+    if result.history and os.environ.get("RANK", "0") == "0":
+        last = result.history[-1]
+        shown = ", ".join(f"{k} {v:.3f}" for k, v in last["val"].items())
+        print(f"{args.kind}: epoch {last['epoch']}, val {shown or '(no samples)'}")
+        print(f"checkpoint written to {result.checkpoint}")
+    return 0
+
+
+def _train_all(args: argparse.Namespace) -> int:
+    from m2i_sim.training.train_all import train_all
+
+    train_all(args.out, episodes=args.episodes, seed=args.seed, workers=args.workers, epochs=args.epochs,
+              preset=args.preset, max_samples=args.max_samples, ship=args.ship, progress=not args.quiet)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="m2i-sim", description=__doc__.splitlines()[0] if __doc__ else None)
     commands = parser.add_subparsers(dest="command", required=True)
@@ -52,6 +93,44 @@ def build_parser() -> argparse.ArgumentParser:
     desc = commands.add_parser("describe", help="print the summary of a dataset")
     desc.add_argument("data", type=Path, help="dataset directory")
     desc.set_defaults(handler=_describe)
+
+    train = commands.add_parser("train", help="train one model (relation, marginal, conditional or joint) on a dataset")
+    train.add_argument("kind", choices=("relation", "marginal", "conditional", "joint"), help="which model")
+    train.add_argument("--data", type=Path, required=True, help="dataset directory (from `generate`)")
+    train.add_argument("--out", type=Path, required=True, help="run directory: last.pt, <kind>.pt, history.json")
+    train.add_argument("--preset", choices=("cpu", "paper"), default="cpu", help="model, feature and schedule sizes")
+    train.add_argument("--epochs", type=int, help="epochs (default: the preset's)")
+    train.add_argument("--seed", type=int, help="initialisation and shuffle seed (default 0)")
+    train.add_argument("--workers", dest="num_workers", type=int, metavar="W",
+                       help="feature-building processes (default 2)")
+    train.add_argument("--max-samples", type=int, help="use only the first N training samples")
+    train.add_argument("--resume", action="store_true", help="continue the run in --out from its last.pt")
+    train.add_argument("--quiet", action="store_true", help="no progress bars")
+    train.set_defaults(handler=_train)
+
+    train_all = commands.add_parser("train-all", help="generate the default dataset and train all four models")
+    train_all.add_argument("--out", type=Path, default=Path("runs/train-all"), help="default runs/train-all")
+    train_all.add_argument("--episodes", type=int, default=4000, help="scenes to generate (default 4000)")
+    train_all.add_argument("--seed", type=int, default=0, help="first episode seed (default 0)")
+    train_all.add_argument("--workers", type=int, default=2, help="processes for generation and features (default 2)")
+    train_all.add_argument("--epochs", type=int, help="epochs per model (default: the preset's)")
+    train_all.add_argument("--preset", choices=("cpu", "paper"), default="cpu", help="sizes (default cpu)")
+    train_all.add_argument("--max-samples", type=int, help="use only the first N training samples per model")
+    train_all.add_argument("--ship", action="store_true",
+                           help="copy the checkpoints into the package (m2i_sim/checkpoints/, at most 25 MB)")
+    train_all.add_argument("--quiet", action="store_true", help="no progress bars")
+    train_all.set_defaults(handler=_train_all)
+
+    ev = commands.add_parser("evaluate", help="evaluate M2I and baselines on a dataset split (paper Tables 1 and 3)")
+    ev.add_argument("--data", type=Path, required=True, help="dataset directory (from `m2i-sim generate`)")
+    ev.add_argument("--checkpoints", type=Path, default=None,
+                    help="directory with relation.pt, marginal.pt, conditional.pt [, joint.pt] "
+                         "(default: the shipped m2i_sim/checkpoints/)")
+    ev.add_argument("--json", type=Path, required=True, help="where to write the metrics (JSON, written atomically)")
+    ev.add_argument("--split", default="test", help="dataset split (default test)")
+    ev.add_argument("--limit", type=int, default=None, help="evaluate at most N scenes")
+    ev.add_argument("--quiet", action="store_true", help="no progress bar")
+    ev.set_defaults(handler=_evaluate)
     return parser
 
 

@@ -1,7 +1,7 @@
 """Checkpoints: one torch file holding the weights with the config and kind that built them.
 
 Layout (plain types only, so `torch.load(weights_only=True)` reads it):
-  {"format_version": int, "kind": "relation" | "marginal" | "conditional", "config": dict,
+  {"format_version": int, "kind": "relation" | "marginal" | "conditional" | "joint", "config": dict,
    "state_dict": {name: tensor}, "extra": dict}
 Written atomically (temporary file in the same folder, then `os.replace`): a crash never leaves a
 half-written checkpoint under the real name. Every problem on load is a `CheckpointError` naming
@@ -11,15 +11,16 @@ the file and what is wrong.
 from __future__ import annotations
 
 import enum
-import os
 from pathlib import Path
 from typing import Any
 
 import torch
 from torch import nn
 
+from m2i_sim.atomic_write import write_atomically
 from m2i_sim.errors import CheckpointError, SpecError
 from m2i_sim.models.config import ModelConfig
+from m2i_sim.models.joint_baseline import JointBaselinePredictor
 from m2i_sim.models.predictors import RelationPredictor, TrajectoryPredictor
 
 FORMAT_VERSION = 1
@@ -32,16 +33,20 @@ class ModelKind(str, enum.Enum):
     RELATION = "relation"
     MARGINAL = "marginal"
     CONDITIONAL = "conditional"
+    JOINT = "joint"  # the Baseline Joint model (models/joint_baseline.py)
 
 
 def build_model(kind: ModelKind | str, config: ModelConfig) -> nn.Module:
     """A fresh model of `kind` for `config`."""
     kind = ModelKind(kind)
+    if kind is ModelKind.JOINT:
+        return JointBaselinePredictor(config)
     return RelationPredictor(config) if kind is ModelKind.RELATION else TrajectoryPredictor(config)
 
 
 def _check_model_kind(model: nn.Module, kind: ModelKind) -> None:
-    expected = RelationPredictor if kind is ModelKind.RELATION else TrajectoryPredictor
+    expected = {ModelKind.RELATION: RelationPredictor,
+                ModelKind.JOINT: JointBaselinePredictor}.get(kind, TrajectoryPredictor)
     if not isinstance(model, expected):
         raise CheckpointError(f"kind {kind.value!r} needs a {expected.__name__}, got {type(model).__name__}")
 
@@ -84,17 +89,7 @@ def save_checkpoint(path: str | Path, model: nn.Module, kind: ModelKind | str, c
     payload = {"format_version": FORMAT_VERSION, "kind": kind.value, "config": config.to_dict(),
                "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
                "extra": dict(extra or {})}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            torch.save(payload, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    write_atomically(path, lambda f: torch.save(payload, f))
     return path
 
 

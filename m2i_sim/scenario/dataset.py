@@ -34,7 +34,6 @@ import io
 import json
 import math
 import multiprocessing
-import os
 import pickle
 import re
 import warnings
@@ -46,6 +45,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from m2i_sim.atomic_write import write_atomically
 from m2i_sim.errors import DatasetError, ScenarioError, SpecError
 from m2i_sim.scenario.types import Relation, RelationLabel, RoadMap, Scenario, TrafficLights, Tracks
 
@@ -215,25 +215,6 @@ def _npz_bytes(arrays: Mapping[str, np.ndarray]) -> bytes:
     return buffer.getvalue()
 
 
-def _tmp_path(path: Path) -> Path:
-    """Where `path` is written before being moved into place; matches `TMP_NAME_RE` for our files."""
-    return path.with_name(f".{path.name}.tmp-{os.getpid()}")
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    """Write `data` to a temporary file next to `path`, fsync it, then `os.replace` it onto `path`."""
-    tmp = _tmp_path(path)
-    try:
-        with open(tmp, "wb") as handle:
-            handle.write(data)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
 def write_shard(path: str | Path, scenes: list[Scenario]) -> str:
     """Write `scenes` as one shard file at `path`, atomically.
 
@@ -241,7 +222,7 @@ def write_shard(path: str | Path, scenes: list[Scenario]) -> str:
       the sha256 hex digest of the written file.
     """
     data = _npz_bytes(encode_shard(scenes))
-    _atomic_write(Path(path), data)
+    write_atomically(Path(path), lambda handle: handle.write(data))
     return hashlib.sha256(data).hexdigest()
 
 
@@ -705,7 +686,7 @@ def read_manifest(path: str | Path) -> Manifest:
 
 
 def _write_manifest(directory: Path, manifest: Manifest) -> None:
-    _atomic_write(directory / MANIFEST_NAME, manifest.to_json().encode("utf-8"))
+    write_atomically(directory / MANIFEST_NAME, lambda handle: handle.write(manifest.to_json().encode("utf-8")))
 
 
 def describe(manifest: Manifest) -> str:

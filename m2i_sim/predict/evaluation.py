@@ -1,0 +1,305 @@
+"""Evaluate M2I and its baselines on a dataset split: the paper's Table 1 (joint) and Table 3 (reactor).
+
+Result keys (a nested dict that json-dumps as is; undefined numbers are None):
+  relation.{accuracy, num_scenes, confusion, labels}: the relation model on every scene with a known
+      relation; confusion[true][predicted] in `RelationLabel` order.
+  reactor.{marginal, conditional_gt, conditional_p1}: the ground-truth reactor of scenes with a
+      non-NONE true relation, predicted by the marginal model, by the conditional model given the TRUE
+      influencer future, and given the influencer's most likely marginal sample (the true relation).
+  joint.{cv, marginal, joint, m2i, m2i_gt_relation}: both agents of every scene as K joint samples:
+      constant velocity, Baseline Marginal, Baseline Joint (None when unavailable, see `missing`), M2I
+      with its predicted relation, and M2I with the true relation (an oracle upper bound of the relation step).
+  Each method: {minADE, minFDE, MR, OR, mAP} at the 8 s headline horizon, `num_scenes` (scenes fed), and
+      `by_horizon` {"3s", "5s", "8s"} -> the same five plus `num_scenes` (scenes valid at that horizon).
+  Also: num_scenes, num_skipped, num_interactive_scenes, split, dataset, checkpoint_dir, horizons_s,
+      headline_horizon_s, num_joint_samples, missing, seconds.
+Metrics are those of `m2i_sim.metrics.motion`; overlap is tested against every other agent's ground-truth box.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import time
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from m2i_sim.atomic_write import write_atomically
+from m2i_sim.errors import SpecError
+from m2i_sim.features.training import ground_truth_future
+from m2i_sim.metrics.motion import MotionMetricsAccumulator, MotionMetricsConfig, MotionScene
+from m2i_sim.predict.baselines import ConstantVelocityPredictor, JointBaselinePairPredictor
+from m2i_sim.predict.checkpoints import JOINT_FILE
+from m2i_sim.predict.m2i import (ConditionalQuery, M2IPredictor, MarginalQuery, combine_conditional,
+                                 combine_independent)
+from m2i_sim.predict.types import JointPrediction, MarginalPrediction
+from m2i_sim.scenario.types import NUM_FUTURE_STEPS, Relation, RelationLabel, Scenario
+
+HEADLINE_HORIZON_S = 8.0
+METRICS = ("minADE", "minFDE", "MR", "OR", "mAP")
+REACTOR_METHODS = ("marginal", "conditional_gt", "conditional_p1")
+JOINT_METHODS = ("cv", "marginal", "joint", "m2i", "m2i_gt_relation")
+SCORE_FLOOR = -1e9  # MotionScene needs finite scores; a -inf (impossible) sample ranks last instead
+
+
+def _future_slice(scene: Scenario) -> np.ndarray:
+    now = int(scene.current_index)
+    return np.arange(now + 1, now + 1 + NUM_FUTURE_STEPS)
+
+
+def motion_scene(scene: Scenario, agents: Sequence[int], pred_xy_m: np.ndarray, log_probs: np.ndarray) -> MotionScene:
+    """The metrics' view of a prediction of `agents` ((K, M, T_f, 2), (K,)) against the scene's ground truth.
+
+    Every agent outside `agents` is an "other" object for the overlap rate.
+    """
+    t = scene.tracks
+    steps = _future_slice(scene)
+    now = int(scene.current_index)
+    rows = np.asarray(agents, np.int64)
+    others = np.setdiff1d(np.arange(t.num_agents), rows)
+    speed = t.speed_mps
+    return MotionScene(
+        pred_xy_m=pred_xy_m, scores=np.maximum(np.asarray(log_probs, np.float64), SCORE_FLOOR),
+        gt_xy_m=t.xy_m[rows][:, steps], gt_heading_rad=t.heading_rad[rows][:, steps],
+        gt_speed_mps=speed[rows][:, steps], gt_valid=t.valid[rows][:, steps],
+        current_xy_m=t.xy_m[rows, now], current_heading_rad=t.heading_rad[rows, now],
+        current_speed_mps=speed[rows, now], length_m=t.length_m[rows], width_m=t.width_m[rows],
+        others_xy_m=t.xy_m[others][:, steps], others_heading_rad=t.heading_rad[others][:, steps],
+        others_length_m=t.length_m[others], others_width_m=t.width_m[others], others_valid=t.valid[others][:, steps])
+
+
+def _eligible(scene: Scenario, dt_s: float) -> bool:
+    """Both interacting agents valid now, a full 8 s future stored, the metrics' step length."""
+    now = int(scene.current_index)
+    pair = scene.interacting
+    return (bool(scene.tracks.valid[pair, now].all()) and scene.tracks.num_steps >= now + 1 + NUM_FUTURE_STEPS
+            and abs(float(scene.dt_s) - dt_s) < 1e-9)
+
+
+def _number(value: float) -> float | None:
+    return None if value is None or not math.isfinite(value) else float(value)
+
+
+def _summary(acc: MotionMetricsAccumulator) -> dict[str, Any]:
+    by_horizon = {}
+    for horizon_s, metrics in acc.summary().items():
+        row = {name: _number(metrics[name]) for name in METRICS}
+        row["num_scenes"] = int(metrics["num_scenes"])
+        by_horizon[f"{horizon_s:g}s"] = row
+    headline = by_horizon[f"{HEADLINE_HORIZON_S:g}s"]
+    return {**{name: headline[name] for name in METRICS}, "num_scenes": len(acc), "by_horizon": by_horizon}
+
+
+class _Evaluator:
+    """Holds the accumulators; `add_chunk` runs every model once per chunk of scenes."""
+
+    def __init__(self, predictor: M2IPredictor, joint_baseline: Any, metrics_config: MotionMetricsConfig) -> None:
+        self.predictor = predictor
+        self.joint_baseline = joint_baseline
+        self.cv = ConstantVelocityPredictor()
+        new = lambda: MotionMetricsAccumulator(metrics_config)  # noqa: E731
+        self.reactor = {name: new() for name in REACTOR_METHODS}
+        self.joint = {name: new() for name in JOINT_METHODS if name != "joint" or joint_baseline is not None}
+        self.confusion = np.zeros((3, 3), np.int64)
+        self.num_scenes = 0
+        self.num_interactive = 0
+
+    def _add_joint(self, name: str, scene: Scenario, prediction: JointPrediction) -> None:
+        self.joint[name].add(motion_scene(scene, prediction.agents, prediction.trajectories, prediction.log_probs))
+
+    def _add_reactor(self, name: str, scene: Scenario, prediction: MarginalPrediction) -> None:
+        self.reactor[name].add(motion_scene(scene, [prediction.agent], prediction.trajectories[:, None],
+                                            prediction.log_probs))
+
+    def add_chunk(self, scenes: Sequence[Scenario]) -> None:
+        p, k = self.predictor, self.predictor.num_joint_samples
+        pairs = [(int(s.interacting[0]), int(s.interacting[1])) for s in scenes]
+        rel_lp = p.relation_log_probs(list(zip(scenes, pairs)))  # (B, 3)
+        predicted = [Relation.from_label(RelationLabel(int(np.argmax(lp))), *pair) for lp, pair in zip(rel_lp, pairs)]
+        truth = [s.relation for s in scenes]
+
+        # one marginal forward: both agents of every scene
+        marginal_list = p.marginals([q for s, (a, b) in zip(scenes, pairs)
+                                     for q in (MarginalQuery(s, a, b), MarginalQuery(s, b, a))])
+        marginals = [{a: marginal_list[2 * i], b: marginal_list[2 * i + 1]} for i, (a, b) in enumerate(pairs)]
+
+        # one conditional forward: each needed (influencer -> reactor) direction given the influencer's N
+        # samples (predicted and true relations, deduplicated), plus the reactor given the TRUE future
+        directions = sorted({(i, rel.influencer, rel.reactor) for i in range(len(scenes))
+                             for rel in (predicted[i], truth[i]) if rel is not None and not rel.is_none})
+        queries, keys = [], []
+        for i, inf, rea in directions:
+            for n, future in enumerate(marginals[i][inf].trajectories):
+                queries.append(ConditionalQuery(scenes[i], rea, inf, future))
+                keys.append((i, inf, rea, n))
+        for i, rel in enumerate(truth):
+            if rel is not None and not rel.is_none:
+                future, valid = ground_truth_future(scenes[i], rel.influencer)
+                queries.append(ConditionalQuery(scenes[i], rel.reactor, rel.influencer, future, valid))
+                keys.append((i, rel.influencer, rel.reactor, "gt"))
+        conditional = dict(zip(keys, p.conditionals(queries)))
+
+        def joint_under(i: int, relation: Relation, lp: np.ndarray | None) -> JointPrediction:
+            a, b = pairs[i]
+            if relation.is_none:
+                return combine_independent(pairs[i], marginals[i][a], marginals[i][b], k, lp)
+            rows = [conditional[(i, relation.influencer, relation.reactor, n)]
+                    for n in range(marginals[i][relation.influencer].num_samples)]
+            return combine_conditional(pairs[i], relation, marginals[i][relation.influencer], rows, k, lp)
+
+        joint_baseline = (self.joint_baseline.predict_pairs([(s, pair) for s, pair in zip(scenes, pairs)])
+                          if self.joint_baseline is not None else None)
+        for i, scene in enumerate(scenes):
+            a, b = pairs[i]
+            self.num_scenes += 1
+            gt = truth[i]
+            if gt is not None:
+                self.confusion[int(gt.label_for(a, b)), int(predicted[i].label_for(a, b))] += 1
+            self._add_joint("cv", scene, self.cv.predict_pair(scene, pairs[i]))
+            self._add_joint("marginal", scene, combine_independent(pairs[i], marginals[i][a], marginals[i][b], k))
+            self._add_joint("m2i", scene, joint_under(i, predicted[i], rel_lp[i]))
+            if gt is not None:
+                self._add_joint("m2i_gt_relation", scene, joint_under(i, gt, None))
+            if joint_baseline is not None:
+                self._add_joint("joint", scene, joint_baseline[i])
+            if gt is not None and not gt.is_none:
+                self.num_interactive += 1
+                influencer = marginals[i][gt.influencer]
+                self._add_reactor("marginal", scene, marginals[i][gt.reactor])
+                self._add_reactor("conditional_gt", scene, conditional[(i, gt.influencer, gt.reactor, "gt")])
+                self._add_reactor("conditional_p1", scene,
+                                  conditional[(i, gt.influencer, gt.reactor, influencer.best)])
+
+    def result(self) -> dict[str, Any]:
+        known = int(self.confusion.sum())
+        relation = {"accuracy": _number(np.trace(self.confusion) / known) if known else None,
+                    "num_scenes": known, "confusion": self.confusion.tolist(),
+                    "labels": [label.name for label in RelationLabel]}
+        joint: dict[str, Any] = {name: _summary(acc) for name, acc in self.joint.items()}
+        joint.setdefault("joint", None)
+        return {"relation": relation, "reactor": {name: _summary(acc) for name, acc in self.reactor.items()},
+                "joint": {name: joint[name] for name in JOINT_METHODS},
+                "num_scenes": self.num_scenes, "num_interactive_scenes": self.num_interactive}
+
+
+def _chunks(items: Iterable[Scenario], size: int) -> Iterable[list[Scenario]]:
+    iterator = iter(items)
+    while chunk := list(itertools.islice(iterator, size)):
+        yield chunk
+
+
+def joint_baseline_from_checkpoints(directory: Path) -> tuple[Any, str | None]:
+    """(Baseline Joint predictor from `directory/joint.pt` or None, why it is missing)."""
+    path = directory / JOINT_FILE
+    if not path.is_file():
+        return None, f"joint.joint: no Baseline Joint checkpoint {path}"
+    return JointBaselinePairPredictor.from_checkpoint(path), None
+
+
+def evaluate(dataset_path: str | Path, split: str | None = "test", predictor: M2IPredictor | None = None, *,
+             checkpoints: str | Path | None = None, joint_baseline: Any = None, limit: int | None = None,
+             progress: bool = True, chunk_scenes: int = 8,
+             metrics_config: MotionMetricsConfig | None = None) -> dict[str, Any]:
+    """Evaluate on the scenes of `split` (None: all) of a dataset written by `m2i-sim generate`.
+
+    Args:
+      predictor: the M2I models; default `M2IPredictor.from_checkpoints(checkpoints)` (None: shipped ones).
+      joint_baseline: an object with `predict_pairs([(scene, pair)]) -> [JointPrediction]`; default: the
+        Baseline Joint of `checkpoints` when available (else `joint.joint` is None and `missing` says why).
+      limit: evaluate at most this many (eligible) scenes.
+      chunk_scenes: scenes per model call (every model runs once per chunk).
+    Scenes whose interacting agents are not valid now, or that lack an 8 s future, are skipped (`num_skipped`).
+    """
+    from m2i_sim import load_dataset
+
+    if limit is not None and (isinstance(limit, bool) or not isinstance(limit, int) or limit < 1):
+        raise SpecError(f"limit: expected a positive int or None, got {limit!r}")
+    if isinstance(chunk_scenes, bool) or not isinstance(chunk_scenes, int) or chunk_scenes < 1:
+        raise SpecError(f"chunk_scenes: expected a positive int, got {chunk_scenes!r}")
+    config = metrics_config or MotionMetricsConfig()
+    if HEADLINE_HORIZON_S not in config.horizons_s:
+        raise SpecError(f"metrics_config.horizons_s: must include the {HEADLINE_HORIZON_S} s headline horizon")
+    started = time.perf_counter()
+    scenes = load_dataset(dataset_path, split)  # checks the manifest and the split now
+    if predictor is None:
+        predictor = M2IPredictor.from_checkpoints(checkpoints)
+    missing = []
+    if joint_baseline is None:
+        if predictor.checkpoint_dir is not None:
+            joint_baseline, why = joint_baseline_from_checkpoints(predictor.checkpoint_dir)
+        else:
+            why = "joint.joint: no Baseline Joint given and no checkpoint directory to load one from"
+        if why:
+            missing.append(why)
+    evaluator = _Evaluator(predictor, joint_baseline, config)
+    skipped = 0
+
+    def eligible() -> Iterable[Scenario]:
+        nonlocal skipped
+        for scene in scenes:
+            if _eligible(scene, config.dt_s):
+                yield scene
+            else:
+                skipped += 1
+
+    stream = eligible() if limit is None else itertools.islice(eligible(), limit)
+    with tqdm(total=limit, unit="scene", disable=not progress, desc="evaluate") as bar:
+        for chunk in _chunks(stream, chunk_scenes):
+            evaluator.add_chunk(chunk)
+            bar.update(len(chunk))
+    result = evaluator.result()
+    return {**result, "num_skipped": skipped, "split": split, "dataset": str(dataset_path),
+            "checkpoint_dir": None if predictor.checkpoint_dir is None else str(predictor.checkpoint_dir),
+            "horizons_s": list(config.horizons_s), "headline_horizon_s": HEADLINE_HORIZON_S,
+            "num_joint_samples": predictor.num_joint_samples, "missing": missing,
+            "seconds": round(time.perf_counter() - started, 3)}
+
+
+def _cell(value: float | None, percent: bool = False) -> str:
+    if value is None:
+        return "-"
+    return f"{100 * value:.1f}%" if percent else f"{value:.3f}"
+
+
+def _table(title: str, methods: dict[str, Any], metrics: Sequence[str]) -> list[str]:
+    lines = [title, f"  {'method':<18}{'horizon':>8}" + "".join(f"{m:>10}" for m in metrics) + f"{'scenes':>8}"]
+    for name, entry in methods.items():
+        if entry is None:
+            lines.append(f"  {name:<18}{'':>8}  (not available)")
+            continue
+        for horizon, row in entry["by_horizon"].items():
+            cells = "".join(f"{_cell(row[m], m in ('MR', 'OR')):>10}" for m in metrics)
+            lines.append(f"  {name:<18}{horizon:>8}{cells}{row['num_scenes']:>8}")
+    return lines
+
+
+def format_tables(result: dict[str, Any]) -> str:
+    """The evaluation result as readable text tables (relation, Table 3 reactor, Table 1 joint)."""
+    rel = result["relation"]
+    lines = [f"split {result.get('split')}: {result['num_scenes']} scenes "
+             f"({result['num_interactive_scenes']} with an interactive true relation, "
+             f"{result.get('num_skipped', 0)} skipped); checkpoints {result.get('checkpoint_dir')}",
+             f"relation accuracy: {_cell(rel['accuracy'], True)} on {rel['num_scenes']} scenes "
+             f"(confusion rows = true {'/'.join(rel['labels'])}: {rel['confusion']})", ""]
+    lines += _table("reactor (scenes with a true influencer; paper Table 3)", result["reactor"],
+                    ("minADE", "minFDE", "MR", "OR", "mAP"))
+    lines.append("")
+    lines += _table(f"joint (both agents, K={result.get('num_joint_samples')}; paper Table 1)", result["joint"],
+                    ("minADE", "minFDE", "MR", "OR", "mAP"))
+    for note in result.get("missing", []):
+        lines.append(f"missing: {note}")
+    return "\n".join(lines)
+
+
+def write_json_atomic(path: str | Path, data: Any) -> Path:
+    """Write `data` as JSON to a temporary file next to `path`, then rename it into place."""
+    def dump(handle) -> None:
+        json.dump(data, handle, indent=2, allow_nan=False)
+        handle.write("\n")
+
+    return write_atomically(path, dump, mode="w")

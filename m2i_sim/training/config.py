@@ -1,0 +1,128 @@
+"""Training settings, and the feature config as a plain dict (so a checkpoint can rebuild it).
+
+Two presets, as everywhere in the project:
+  `cpu` (the default): sized so that `m2i-sim train-all` (4000 scenes, four models) finishes in
+    well under an hour on a 2-core machine: 5 epochs, learning rate x0.3 every 2 epochs
+    (measured rates and the estimate: benchmarks/bench_training.py).
+  `paper`: the released M2I schedule: 30 epochs, x0.3 every 5 epochs (the paper's text says
+    "decayed by 30%", its code multiplies by 0.3; we follow the code).
+Both: Adam, lr 1e-3, batch 64.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+from m2i_sim.errors import SpecError
+from m2i_sim.features.config import FeatureConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """One training run's schedule and data-loading settings.
+
+    Fields:
+      epochs: passes over the training samples.
+      batch_size: samples per optimiser step (the global batch under DistributedDataParallel:
+        each of W ranks takes ceil(batch_size / W) per step).
+      lr: Adam's initial learning rate.
+      lr_decay_every_epochs: StepLR step size, in epochs.
+      lr_decay_factor: StepLR gamma (the released M2I code: 0.3).
+      seed: seeds model initialisation (torch) and the per-epoch shuffle (numpy, seed + epoch).
+      num_workers: processes building feature samples (1: in this process).
+      max_samples: keep only the first N training samples (None: all); validation keeps at most
+        max(1, N // 4). For smoke tests and benchmarks.
+    """
+
+    epochs: int = 5
+    batch_size: int = 64
+    lr: float = 1e-3
+    lr_decay_every_epochs: int = 2
+    lr_decay_factor: float = 0.3
+    seed: int = 0
+    num_workers: int = 2
+    max_samples: int | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("epochs", "batch_size", "lr_decay_every_epochs", "num_workers"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise SpecError(f"TrainConfig.{name}: expected a positive int, got {value!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int):
+            raise SpecError(f"TrainConfig.seed: expected an int, got {self.seed!r}")
+        if not (isinstance(self.lr, (int, float)) and self.lr > 0):
+            raise SpecError(f"TrainConfig.lr: expected > 0, got {self.lr!r}")
+        if not (isinstance(self.lr_decay_factor, (int, float)) and 0 < self.lr_decay_factor <= 1):
+            raise SpecError(f"TrainConfig.lr_decay_factor: expected in (0, 1], got {self.lr_decay_factor!r}")
+        if self.max_samples is not None and (isinstance(self.max_samples, bool)
+                                             or not isinstance(self.max_samples, int) or self.max_samples < 1):
+            raise SpecError(f"TrainConfig.max_samples: expected None or a positive int, got {self.max_samples!r}")
+
+    @classmethod
+    def cpu(cls, **overrides: Any) -> TrainConfig:
+        """The default: 5 epochs, decay x0.3 every 2; see the module docstring for the budget."""
+        return cls(**overrides)
+
+    @classmethod
+    def paper(cls, **overrides: Any) -> TrainConfig:
+        """The released M2I schedule: 30 epochs, decay x0.3 every 5, batch 64, Adam 1e-3."""
+        values: dict[str, Any] = dict(epochs=30, lr_decay_every_epochs=5)
+        values.update(overrides)
+        return cls(**values)
+
+    @classmethod
+    def preset(cls, name: str, **overrides: Any) -> TrainConfig:
+        if name not in PRESETS:
+            raise SpecError(f"preset: expected one of {', '.join(PRESETS)}, got {name!r}")
+        return getattr(cls, name)(**overrides)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: Any) -> TrainConfig:
+        return cls(**_checked_fields(cls, data))
+
+    def differences(self, other: TrainConfig, ignore: tuple[str, ...] = ()) -> list[str]:
+        return [f.name for f in dataclasses.fields(self)
+                if f.name not in ignore and getattr(self, f.name) != getattr(other, f.name)]
+
+
+PRESETS = ("cpu", "paper")
+
+
+def _checked_fields(cls: type, data: Any) -> dict[str, Any]:
+    """`data` as constructor kwargs of dataclass `cls`; unknown or missing fields -> SpecError naming them."""
+    if not isinstance(data, dict):
+        raise SpecError(f"{cls.__name__}: expected a dict, got {type(data).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise SpecError(f"{cls.__name__}.{unknown[0]}: unknown field")
+    missing = [n for n, f in fields.items() if n not in data]
+    if missing:
+        raise SpecError(f"{cls.__name__}.{missing[0]}: missing field")
+    return dict(data)
+
+
+def feature_config_to_dict(config: FeatureConfig) -> dict[str, Any]:
+    """Every `FeatureConfig` field as plain types (what a checkpoint's extra["feature_config"] holds)."""
+    return dataclasses.asdict(config)
+
+
+def feature_config_from_dict(data: Any) -> FeatureConfig:
+    """Inverse of `feature_config_to_dict`: every field must be present; an unknown, missing or
+    invalid field is a `SpecError` naming it."""
+    values = _checked_fields(FeatureConfig, data)
+    for field in dataclasses.fields(FeatureConfig):
+        value, default = values[field.name], field.default
+        if isinstance(default, bool):
+            ok = isinstance(value, bool)
+        elif isinstance(default, int):
+            ok = isinstance(value, int) and not isinstance(value, bool)
+        else:
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+        if not ok:
+            raise SpecError(f"FeatureConfig.{field.name}: expected a {type(default).__name__}, got {value!r}")
+    return FeatureConfig(**values)

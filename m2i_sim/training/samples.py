@@ -1,0 +1,154 @@
+"""Dataset split -> in-memory training samples of one model kind, built by worker processes.
+
+Samples are built once per training run and reused every epoch (rasters stay uint8 until
+`collate`). Scenes are read in this process, cut into chunks of `CHUNK_SCENES` and sent to a
+process pool ("spawn", one torch/OpenCV thread per worker); results are taken back in chunk order,
+so the sample list is the same for any number of workers.
+
+Kinds and their samples (features/training.py, features/pair.py):
+  relation:    one sample per scene with a known relation (first interacting agent as target).
+  marginal:    two samples per scene, one per interacting agent.
+  conditional: the reactor, teacher-forced on the influencer's ground-truth future (non-NONE scenes).
+  joint:       one `PairSample` per scene (both interacting agents, `interacting` order).
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import functools
+import multiprocessing
+import sys
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+from m2i_sim.errors import SpecError
+from m2i_sim.features.builder import collate
+from m2i_sim.features.config import FeatureConfig
+from m2i_sim.features.pair import collate_pairs, joint_samples
+from m2i_sim.features.training import conditional_samples, marginal_samples, relation_samples
+from m2i_sim.scenario.types import Scenario
+
+KINDS = ("relation", "marginal", "conditional", "joint")
+CHUNK_SCENES = 32  # scenes per worker task
+
+_BUILDERS: dict[str, Callable[[Scenario, FeatureConfig], list[Any]]] = {
+    "relation": relation_samples, "marginal": marginal_samples,
+    "conditional": conditional_samples, "joint": joint_samples,
+}
+
+
+def check_kind(kind: str) -> str:
+    kind = getattr(kind, "value", kind)
+    if kind not in KINDS:
+        raise SpecError(f"kind: expected one of {', '.join(KINDS)}, got {kind!r}")
+    return kind
+
+
+def feature_config_for(kind: str, preset: str = "cpu") -> FeatureConfig:
+    """The feature config a kind trains on: conditional for `conditional`, marginal otherwise."""
+    kind = check_kind(kind)
+    if preset not in ("cpu", "paper"):
+        raise SpecError(f"preset: expected cpu or paper, got {preset!r}")
+    return getattr(FeatureConfig, preset)(conditional=kind == "conditional")
+
+
+def collate_fn_for(kind: str, config: FeatureConfig) -> Callable[[Sequence[Any]], Any]:
+    """samples -> batch (`FeatureBatch`, or `PairBatch` for joint); picklable."""
+    return functools.partial(collate_pairs if check_kind(kind) == "joint" else collate, config=config)
+
+
+def _init_worker() -> None:
+    """One thread per worker: the machine's cores are the pool's, not each worker's."""
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(1)
+    try:
+        import cv2
+
+        cv2.setNumThreads(1)
+    except ImportError:  # pragma: no cover - OpenCV is a dependency
+        pass
+
+
+def _build_chunk(kind: str, config: FeatureConfig, scenes: list[Scenario]) -> list[Any]:
+    builder = _BUILDERS[kind]
+    return [sample for scene in scenes for sample in builder(scene, config)]
+
+
+def _chunks(scenes: Iterable[Scenario], size: int) -> Iterator[list[Scenario]]:
+    chunk: list[Scenario] = []
+    for scene in scenes:
+        chunk.append(scene)
+        if len(chunk) == size:
+            yield chunk
+            chunk = []
+    if chunk:
+        yield chunk
+
+
+def build_samples(scenes: Iterable[Scenario], kind: str, config: FeatureConfig, *, workers: int = 1,
+                  max_samples: int | None = None, progress: bool = True, desc: str | None = None,
+                  total: int | None = None) -> list[Any]:
+    """Feature samples of `kind` for `scenes`, in scene order; at most `max_samples` (the first ones).
+
+    `workers` > 1 builds chunks of scenes in that many spawned processes (at most 2 chunks per
+    worker in flight, so memory stays bounded); the result does not depend on `workers`.
+    """
+    kind = check_kind(kind)
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise SpecError(f"workers: expected a positive int, got {workers!r}")
+    if kind == "conditional" and not config.conditional:
+        raise SpecError("FeatureConfig.conditional: the conditional kind needs a conditional feature config")
+    if kind != "conditional" and config.conditional:
+        raise SpecError(f"FeatureConfig.conditional: the {kind} kind needs a non-conditional feature config")
+    samples: list[Any] = []
+    bar = tqdm(total=total, desc=desc or f"{kind} samples", unit="scene", disable=not progress, leave=False)
+
+    def take(built: list[Any], count: int) -> bool:
+        samples.extend(built)
+        bar.update(count)
+        bar.set_postfix(samples=len(samples))
+        return max_samples is not None and len(samples) >= max_samples
+
+    try:
+        if workers == 1:
+            for chunk in _chunks(scenes, CHUNK_SCENES):
+                if take(_build_chunk(kind, config, chunk), len(chunk)):
+                    break
+        else:
+            context = multiprocessing.get_context("spawn")
+            with concurrent.futures.ProcessPoolExecutor(workers, mp_context=context,
+                                                        initializer=_init_worker) as pool:
+                pending: deque[tuple[concurrent.futures.Future, int]] = deque()
+                chunks = _chunks(scenes, CHUNK_SCENES)
+                done = False
+                while not done:
+                    while len(pending) < 2 * workers:
+                        chunk = next(chunks, None)
+                        if chunk is None:
+                            break
+                        pending.append((pool.submit(_build_chunk, kind, config, chunk), len(chunk)))
+                    if not pending:
+                        break
+                    future, count = pending.popleft()
+                    done = take(future.result(), count)
+                for future, _ in pending:
+                    future.cancel()
+    finally:
+        bar.close()
+    return samples[:max_samples] if max_samples is not None else samples
+
+
+def load_split_samples(data_dir: str | Path, split: str, kind: str, config: FeatureConfig, *, workers: int = 1,
+                       max_samples: int | None = None, progress: bool = True) -> list[Any]:
+    """`build_samples` over one split of a dataset written by `m2i-sim generate`."""
+    from m2i_sim.scenario.dataset import iter_dataset, read_manifest
+
+    data_dir = Path(data_dir)
+    manifest = read_manifest(data_dir)
+    total = sum(r.num_scenes for r in manifest.shards if r.split == split)
+    return build_samples(iter_dataset(data_dir, split), kind, config, workers=workers, max_samples=max_samples,
+                         progress=progress, desc=f"{kind} {split} samples", total=total)

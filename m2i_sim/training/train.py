@@ -1,0 +1,76 @@
+"""Train one model kind on a dataset directory: samples -> model -> `fit` (what `m2i-sim train` runs)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from m2i_sim.errors import SpecError
+from m2i_sim.features import vectors
+from m2i_sim.features.config import FeatureConfig
+from m2i_sim.models.checkpoint import build_model
+from m2i_sim.models.config import ModelConfig
+from m2i_sim.models.joint_baseline import JointBaselinePredictor
+from m2i_sim.training import distributed
+from m2i_sim.training.config import PRESETS, TrainConfig, feature_config_to_dict
+from m2i_sim.training.loop import FitResult, fit
+from m2i_sim.training.samples import check_kind, collate_fn_for, feature_config_for, load_split_samples
+
+
+def model_config_for(feature_config: FeatureConfig, preset: str = "cpu") -> ModelConfig:
+    """The `ModelConfig` preset whose inputs (C, R, raster size) match `feature_config`."""
+    if preset not in PRESETS:
+        raise SpecError(f"preset: expected one of {', '.join(PRESETS)}, got {preset!r}")
+    make = ModelConfig.paper if preset == "paper" else ModelConfig.cpu
+    return make(vectors.NUM_CHANNELS, feature_config.raster_channels, raster_size_px=feature_config.raster_size_px)
+
+
+def new_model(kind: str, config: ModelConfig, seed: int) -> torch.nn.Module:
+    """A freshly initialised model; the weights depend only on `seed` (global RNG state untouched)."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return build_model(kind, config)
+
+
+def _dataset_identity(data_dir: Path) -> dict[str, Any]:
+    from m2i_sim.scenario.dataset import read_manifest
+
+    manifest = read_manifest(data_dir)
+    return {"seed": manifest.seed, "episodes": manifest.episodes, "generator_version": manifest.generator_version}
+
+
+def train_kind(kind: str, data_dir: str | Path, out_dir: str | Path, *, preset: str = "cpu",
+               train_config: TrainConfig | None = None, resume: bool = False, progress: bool = True) -> FitResult:
+    """Build the train / val samples of `kind` from `data_dir` and train a fresh (or resumed) model into
+    `out_dir` (last.pt, <kind>.pt, history.json). Under torchrun (WORLD_SIZE > 1) it trains with
+    DistributedDataParallel on the gloo backend; only rank 0 writes files and shows progress."""
+    kind = check_kind(kind)
+    data_dir = Path(data_dir)
+    if not data_dir.is_dir():
+        raise SpecError(f"data: {data_dir} is not a dataset directory (run `m2i-sim generate` first)")
+    config = train_config or TrainConfig.preset(preset)
+    identity = _dataset_identity(data_dir)
+    context = distributed.init_from_env()
+    try:
+        features = feature_config_for(kind, preset)
+        show = progress and context.is_main
+        limit = config.max_samples
+        train = load_split_samples(data_dir, "train", kind, features, workers=config.num_workers,
+                                   max_samples=limit, progress=show)
+        if not train:
+            raise SpecError(f"data: {data_dir} has no {kind} training samples in its train split")
+        val = load_split_samples(data_dir, "val", kind, features, workers=config.num_workers,
+                                 max_samples=None if limit is None else max(1, limit // 4), progress=show)
+        model_config = model_config_for(features, preset)
+        model = new_model(kind, model_config, config.seed)
+        meta: dict[str, Any] = {"feature_config": feature_config_to_dict(features), "preset": preset, "kind": kind,
+                                "dataset": identity, "data_dir": str(data_dir.resolve()),
+                                "num_train_samples": len(train), "num_val_samples": len(val)}
+        if isinstance(model, JointBaselinePredictor):
+            meta["joint_top_k"] = model.top_k
+        return fit(model, kind, train, val, collate_fn_for(kind, features), config, out_dir, resume=resume,
+                   progress=progress, extra_meta=meta, context=context)
+    finally:
+        distributed.shutdown(context)

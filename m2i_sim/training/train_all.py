@@ -1,0 +1,107 @@
+"""`m2i-sim train-all`: generate the default synthetic dataset and train all four model kinds.
+
+Layout under `out_dir`:
+  data/                      the dataset (all families; resumable: a rerun keeps finished shards)
+  train/<kind>/              each kind's run (last.pt, <kind>.pt, history.json; a rerun resumes)
+  checkpoints/<kind>.pt      the final checkpoints
+  train_all.json             seconds of every stage, sample counts and final validation metrics
+                             (a rerun keeps the earlier runs' reports under "earlier_runs")
+`ship=True` then copies the four checkpoints into the package (`m2i_sim/checkpoints/`), refusing
+when they total more than `SHIP_LIMIT_BYTES`.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+from m2i_sim.errors import SpecError
+from m2i_sim.training.config import TrainConfig
+from m2i_sim.training.samples import KINDS
+from m2i_sim.training.train import train_kind
+
+DEFAULT_EPISODES = 4000
+SHIP_LIMIT_BYTES = 25 * 1024 * 1024
+PACKAGE_CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
+
+
+def ship_checkpoints(checkpoints: dict[str, Path], target: Path = PACKAGE_CHECKPOINTS,
+                     limit_bytes: int = SHIP_LIMIT_BYTES) -> list[Path]:
+    """Copy `checkpoints` ({kind: path}) into `target`; `SpecError` when they total over `limit_bytes`."""
+    total = sum(path.stat().st_size for path in checkpoints.values())
+    if total > limit_bytes:
+        raise SpecError(f"ship: the checkpoints total {total / 2**20:.1f} MiB, over the "
+                        f"{limit_bytes / 2**20:.0f} MiB limit for files shipped in the package")
+    target.mkdir(parents=True, exist_ok=True)
+    shipped = []
+    for kind, path in checkpoints.items():
+        destination = target / f"{kind}.pt"
+        tmp = target / f".{kind}.pt.tmp"
+        shutil.copyfile(path, tmp)
+        tmp.replace(destination)
+        shipped.append(destination)
+    return shipped
+
+
+def train_all(out_dir: str | Path, *, episodes: int = DEFAULT_EPISODES, seed: int = 0, workers: int = 2,
+              epochs: int | None = None, preset: str = "cpu", max_samples: int | None = None,
+              ship: bool = False, ship_target: Path = PACKAGE_CHECKPOINTS, progress: bool = True) -> dict[str, Any]:
+    """Run every stage (see the module docstring) and return the train_all.json report."""
+    from m2i_sim.scenario.dataset import describe, generate_dataset
+    from m2i_sim.scenario.synthetic.generator import GENERATOR_VERSION, SyntheticEpisodes
+
+    out_dir = Path(out_dir)
+    overrides: dict[str, Any] = {"num_workers": workers, "max_samples": max_samples}
+    if epochs is not None:
+        overrides["epochs"] = epochs
+    config = TrainConfig.preset(preset, **overrides)
+    report: dict[str, Any] = {"episodes": episodes, "seed": seed, "preset": preset, "workers": workers,
+                              "train_config": config.to_dict(), "seconds": {}, "samples": {}, "val": {}}
+    started = time.perf_counter()
+
+    def stage(name: str, seconds: float) -> None:
+        report["seconds"][name] = round(seconds, 2)
+        print(f"train-all: {name} took {seconds:.1f} s", flush=True)
+
+    t = time.perf_counter()
+    maker = SyntheticEpisodes()
+    manifest = generate_dataset(out_dir / "data", episodes, seed, maker, workers=workers, resume=True,
+                                config=maker.config(), generator_version=GENERATOR_VERSION, progress=progress)
+    stage("generate", time.perf_counter() - t)
+    print(describe(manifest), flush=True)
+
+    checkpoints: dict[str, Path] = {}
+    for kind in KINDS:
+        t = time.perf_counter()
+        result = train_kind(kind, out_dir / "data", out_dir / "train" / kind, preset=preset, train_config=config,
+                            resume=True, progress=progress)
+        destination = out_dir / "checkpoints" / f"{kind}.pt"
+        destination.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(result.checkpoint, destination)
+        checkpoints[kind] = destination
+        stage(f"train_{kind}", time.perf_counter() - t)
+        report["val"][kind] = result.val
+        report["samples"][kind] = {"train": result.num_train_samples, "val": result.num_val_samples}
+        report["epoch_seconds"] = {**report.get("epoch_seconds", {}),
+                                   kind: [round(h["seconds"], 2) for h in result.history]}
+    if ship:
+        t = time.perf_counter()
+        report["shipped"] = [str(p) for p in ship_checkpoints(checkpoints, ship_target)]
+        stage("ship", time.perf_counter() - t)
+    report["seconds"]["total"] = round(time.perf_counter() - started, 2)
+    report["checkpoint_bytes"] = {kind: path.stat().st_size for kind, path in checkpoints.items()}
+    report_path = out_dir / "train_all.json"
+    if report_path.exists():  # a rerun (resume): keep the earlier runs' timings
+        try:
+            earlier = json.loads(report_path.read_text())
+            report["earlier_runs"] = earlier.pop("earlier_runs", []) + [earlier]
+        except (OSError, ValueError):
+            pass
+    tmp = report_path.with_name(".train_all.json.tmp")
+    tmp.write_text(json.dumps(report, indent=1) + "\n")
+    tmp.replace(report_path)
+    print(f"train-all: total {report['seconds']['total']:.1f} s; report in {out_dir / 'train_all.json'}", flush=True)
+    return report
