@@ -36,7 +36,7 @@ def _describe(args: argparse.Namespace) -> int:
 def _evaluate(args: argparse.Namespace) -> int:
     from m2i_sim.predict.evaluation import evaluate, format_tables, write_json_atomic
 
-    result = evaluate(args.data, args.split, checkpoints=args.checkpoints, limit=args.limit, progress=not args.quiet)
+    result = evaluate(args.data, None if args.split == "all" else args.split, checkpoints=args.checkpoints, limit=args.limit, progress=not args.quiet)
     print(format_tables(result))
     write_json_atomic(args.json, result)
     print(f"metrics written to {args.json}")
@@ -127,7 +127,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="directory with relation.pt, marginal.pt, conditional.pt [, joint.pt] "
                          "(default: the shipped m2i_sim/checkpoints/)")
     ev.add_argument("--json", type=Path, required=True, help="where to write the metrics (JSON, written atomically)")
-    ev.add_argument("--split", default="test", help="dataset split (default test)")
+    ev.add_argument("--split", default="test", help="dataset split, or all (default test)")
     ev.add_argument("--limit", type=int, default=None, help="evaluate at most N scenes")
     ev.add_argument("--quiet", action="store_true", help="no progress bar")
     ev.set_defaults(handler=_evaluate)

@@ -2,7 +2,7 @@
 
 Two presets, as everywhere in the project:
   `cpu` (the default): sized so that `m2i-sim train-all` (4000 scenes, four models) finishes in
-    well under an hour on a 2-core machine: 5 epochs, learning rate x0.3 every 2 epochs
+    well under an hour on a 2-core machine: 8 epochs, learning rate x0.3 every 3 epochs
     (measured rates and the estimate: benchmarks/bench_training.py).
   `paper`: the released M2I schedule: 30 epochs, x0.3 every 5 epochs (the paper's text says
     "decayed by 30%", its code multiplies by 0.3; we follow the code).
@@ -35,10 +35,10 @@ class TrainConfig:
         max(1, N // 4). For smoke tests and benchmarks.
     """
 
-    epochs: int = 5
+    epochs: int = 8
     batch_size: int = 64
     lr: float = 1e-3
-    lr_decay_every_epochs: int = 2
+    lr_decay_every_epochs: int = 3
     lr_decay_factor: float = 0.3
     seed: int = 0
     num_workers: int = 2
@@ -61,7 +61,7 @@ class TrainConfig:
 
     @classmethod
     def cpu(cls, **overrides: Any) -> TrainConfig:
-        """The default: 5 epochs, decay x0.3 every 2; see the module docstring for the budget."""
+        """The default: 8 epochs, decay x0.3 every 3; see the module docstring for the budget."""
         return cls(**overrides)
 
     @classmethod
