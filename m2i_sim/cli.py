@@ -75,7 +75,8 @@ def _train_all(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="m2i-sim", description=__doc__.splitlines()[0] if __doc__ else None)
+    parser = argparse.ArgumentParser(
+        prog="m2i-sim", description="Closed-loop, counterfactual driving simulation with learned M2I predictors.")
     commands = parser.add_subparsers(dest="command", required=True)
 
     gen = commands.add_parser("generate", help="generate a synthetic interactive dataset (oracle-driven scenes)")
