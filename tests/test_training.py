@@ -108,16 +108,25 @@ def test_training_reduces_the_training_loss(tmp_path, dataset, kind):
 
 def test_checkpoint_is_loadable_with_its_feature_config(tmp_path, marginal):
     features, samples = marginal
-    model, result = run("marginal", features, samples, tiny(epochs=2), tmp_path)
+    model, result = run("marginal", features, samples, tiny(epochs=1), tmp_path)
     loaded, meta = load_checkpoint(result.checkpoint, expected_kind="marginal")
     extra = meta["extra"]
     assert feature_config_from_dict(extra["feature_config"]) == features
-    assert extra["epoch"] == 2 and set(extra["val"]) >= {"loss", "min_ade_m", "min_fde_m"}
-    assert TrainConfig.from_dict(extra["train_config"]) == tiny(epochs=2)
+    assert extra["epoch"] == 1 and set(extra["val"]) >= {"loss", "min_ade_m", "min_fde_m"}
+    assert TrainConfig.from_dict(extra["train_config"]) == tiny(epochs=1)
     batch = collate(samples[:3], features)
     torch.testing.assert_close(loaded.predict(batch)[0], model.eval().predict(batch)[0])
+
+
+def test_checkpoint_keeps_the_best_validation_epoch(tmp_path, marginal):
+    features, samples = marginal
+    _, result = run("marginal", features, samples, tiny(epochs=3), tmp_path)
+    extra = load_checkpoint(result.checkpoint, expected_kind="marginal")[1]["extra"]
     history = json.loads((tmp_path / "history.json").read_text())
-    assert [h["epoch"] for h in history] == [1, 2] and history[1]["lr"] == pytest.approx(3e-4)
+    assert [h["epoch"] for h in history] == [1, 2, 3] and history[1]["lr"] == pytest.approx(3e-4)
+    fde = [h["val"]["min_fde_m"] for h in history]
+    best = len(fde) - int(np.argmin(fde[::-1]))  # the last of equally good epochs
+    assert extra["epoch"] == best and extra["val"]["min_fde_m"] == min(fde)
 
 
 def test_resume_equals_an_uninterrupted_run(tmp_path, marginal):

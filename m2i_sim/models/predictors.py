@@ -1,7 +1,8 @@
 """The three M2I predictors built from one encoder: relation, marginal and conditional trajectory.
 
-`RelationPredictor`: context encoder + relation head (Linear(hidden, 128) -> LayerNorm -> ReLU ->
-Linear(128, 3)), cross-entropy over `relation_label` (`RelationLabel` values, -1 ignored).
+`RelationPredictor`: context encoder + relation head (Linear(2 hidden, 128) -> LayerNorm -> ReLU ->
+Linear(128, 3)) over the first agent's context and the second agent's polyline embedding,
+cross-entropy over `relation_label` (`RelationLabel` values, -1 ignored).
 `TrajectoryPredictor`: context encoder + DenseTNT head. The marginal and the conditional predictor
 are the same class; the conditional one's config has the influencer-future raster channels (and its
 features carry the influencer's future as an extra polyline).
@@ -98,14 +99,17 @@ class RelationPredictor(_Predictor):
         super().__init__()
         self.config = config
         self.encoder = ContextEncoder(config)
-        self.head = nn.Sequential(nn.Linear(config.hidden, config.relation_hidden),
+        # The head sees the first agent's fused context and the second agent's polyline embedding
+        # (polyline 1 by the feature builder's convention), so it can compare the two directly.
+        self.head = nn.Sequential(nn.Linear(2 * config.hidden, config.relation_hidden),
                                   nn.LayerNorm(config.relation_hidden), nn.ReLU(),
                                   nn.Linear(config.relation_hidden, 3))
 
     def forward(self, batch: Batch) -> torch.Tensor:
         t = self._tensors(batch)
-        context, _, _ = self.encoder(t)  # (B, H)
-        return self.head(context)  # (B, 3)
+        context, polylines, _ = self.encoder(t)  # (B, H), (B, P, H)
+        other = polylines[:, 1] if polylines.shape[1] > 1 else torch.zeros_like(context)  # (B, H)
+        return self.head(torch.cat([context, other], dim=-1))  # (B, 3)
 
     def loss(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
         t = self._tensors(batch)

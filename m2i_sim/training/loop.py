@@ -7,7 +7,8 @@ rate is multiplied by `lr_decay_factor` every `lr_decay_every_epochs` epochs. Th
 validated, and rank 0 writes, atomically:
 
   out_dir/last.pt       model, optimiser, scheduler, epoch, history: what `resume` continues from
-  out_dir/<kind>.pt     the model as a `save_checkpoint` file (extra: feature_config, epoch, val, train_config, ...)
+  out_dir/<kind>.pt     the model of the best validation epoch so far (relation: accuracy; trajectories:
+                        minFDE) as a `save_checkpoint` file (extra: feature_config, epoch, val, train_config, ...)
   out_dir/history.json  per-epoch train / val metrics, learning rate and seconds
 
 Resuming from last.pt gives bit-for-bit the same parameters as an uninterrupted run (the shuffle
@@ -250,7 +251,7 @@ def fit(model: nn.Module, kind: str | ModelKind, train_samples: Sequence[Any], v
         history.append({"epoch": epoch + 1, "lr": lr, "seconds": seconds, "train": train_metrics, "val": val})
         if context.is_main:
             _write_outputs(model, kind, optimizer, scheduler, epoch + 1, history, train_config, meta,
-                           last_path, ckpt_path, history_path)
+                           last_path, ckpt_path, history_path, best=_is_best(kind, history))
             if progress:
                 shown = ", ".join(f"{k} {v:.3f}" for k, v in val.items())
                 tqdm.write(f"{kind} epoch {epoch + 1}/{train_config.epochs}: train loss "
@@ -266,10 +267,26 @@ def fit(model: nn.Module, kind: str | ModelKind, train_samples: Sequence[Any], v
                      num_val_samples=len(val_samples))
 
 
+def _val_score(kind: str, val: dict[str, float]) -> float | None:
+    """Higher is better: relation accuracy, or minus the trajectory minFDE (None: no validation)."""
+    if kind == ModelKind.RELATION.value:
+        return val.get("accuracy")
+    return -val["min_fde_m"] if "min_fde_m" in val else None
+
+
+def _is_best(kind: str, history: list[dict[str, Any]]) -> bool:
+    """Whether the last epoch validates at least as well as every earlier one (early stopping)."""
+    scores = [_val_score(kind, h["val"]) for h in history]
+    if scores[-1] is None:
+        return True
+    return all(earlier is None or scores[-1] >= earlier for earlier in scores[:-1])
+
+
 def _write_outputs(model: nn.Module, kind: str, optimizer: torch.optim.Optimizer,
                    scheduler: torch.optim.lr_scheduler.LRScheduler, epoch: int, history: list[dict[str, Any]],
                    train_config: TrainConfig, meta: dict[str, Any], last_path: Path, ckpt_path: Path,
-                   history_path: Path) -> None:
+                   history_path: Path, best: bool = True) -> None:
+    """Write `last.pt` and the history every epoch; `<kind>.pt` only when the epoch is the best so far."""
     state = {"state_version": STATE_VERSION, "kind": kind, "epoch": epoch,
              "model": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
              "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(), "history": history,
@@ -277,5 +294,6 @@ def _write_outputs(model: nn.Module, kind: str, optimizer: torch.optim.Optimizer
     write_atomically(last_path, lambda f: torch.save(state, f))
     extra = {**meta, "epoch": epoch, "val": dict(history[-1]["val"]) if history else {},
              "train_config": train_config.to_dict()}
-    save_checkpoint(ckpt_path, model, kind, model.config, extra)
+    if best or not ckpt_path.exists():
+        save_checkpoint(ckpt_path, model, kind, model.config, extra)
     write_atomically(history_path, lambda f: f.write(json.dumps(history, indent=1) + "\n"), mode="w")
