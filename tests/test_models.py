@@ -110,7 +110,7 @@ def test_goal_log_probs_normalised_over_valid_candidates():
 
 
 def test_nms_keeps_goals_radius_apart_and_scales_with_speed():
-    config = small_config()  # radius 2 m at 10 m/s, scale clipped to [0.5, 2]
+    config = dataclasses.replace(small_config(), nms_radius_m=2.0, nms_max_scale=2.0)  # 2 m at 10 m/s, scale in [0.5, 2]
     goals = torch.stack([torch.arange(30.0), torch.zeros(30)], dim=-1)[None].repeat(3, 1, 1)  # (3, 30, 2), 1 m apart
     scores = -torch.arange(30.0)[None].repeat(3, 1)  # best first
     mask = torch.ones(3, 30, dtype=torch.bool)

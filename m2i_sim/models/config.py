@@ -41,10 +41,13 @@ class ModelConfig:
     goal_scale_m: float = 50.0  # goal coordinates are divided by this before the goal MLP (O(1) inputs)
     relation_hidden: int = 128  # the relation head's one MLP layer (paper: 128)
     num_modes: int = 6  # N trajectory samples per agent (paper: 6)
-    nms_radius_m: float = 2.0  # NMS radius at the reference speed
+    # NMS radius at the reference speed. 8 s futures are uncertain mostly along the lane, so the six
+    # goals must spread far along it: on the synthetic validation split, minFDE@8s of the trained
+    # marginal model falls from 11.7 m (radius 2 m, max scale 2) to 5.6 m (10 m, max scale 3).
+    nms_radius_m: float = 10.0
     nms_reference_speed_mps: float = 10.0  # radius = nms_radius_m * clip(speed / this, min, max)
     nms_min_scale: float = 0.5  # a stopped car's goals may be closer together ...
-    nms_max_scale: float = 2.0  # ... a fast car's goals must be further apart
+    nms_max_scale: float = 3.0  # ... a fast car's goals must be further apart
 
     def __post_init__(self) -> None:
         positive = ("vector_channels", "raster_channels", "raster_size_px", "future_steps", "hidden",
