@@ -281,7 +281,7 @@ def _table(title: str, methods: dict[str, Any], metrics: Sequence[str]) -> list[
 def format_tables(result: dict[str, Any]) -> str:
     """The evaluation result as readable text tables (relation, Table 3 reactor, Table 1 joint)."""
     rel = result["relation"]
-    lines = [f"split {result.get('split')}: {result['num_scenes']} scenes "
+    lines = [f"split {result.get('split') or 'all'}: {result['num_scenes']} scenes "
              f"({result['num_interactive_scenes']} with an interactive true relation, "
              f"{result.get('num_skipped', 0)} skipped); checkpoints {result.get('checkpoint_dir')}",
              f"relation accuracy: {_cell(rel['accuracy'], True)} on {rel['num_scenes']} scenes "
