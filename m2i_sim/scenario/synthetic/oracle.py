@@ -148,9 +148,11 @@ class OracleDriver:
         self.j_exit_m = b_m[:, 1] + ZONE_EXIT_MARGIN_M
         self.i_merge_m, self.j_merge_m = a_m[:, 1], b_m[:, 1]  # for merges: where the lanes have joined
         self.is_merge = self.zone_kind == ZoneKind.MERGE
-        self.i_minor = tables.zone_a_minor[route_index[zi], route_index[zj], zz]
-        self.j_minor = tables.zone_a_minor[route_index[zj], route_index[zi], zz]
-        self.half_lengths_m = 0.5 * (length_m[zi] + length_m[zj])
+        i_minor = tables.zone_a_minor[route_index[zi], route_index[zj], zz]
+        j_minor = tables.zone_a_minor[route_index[zj], route_index[zi], zz]
+        m = np.nonzero(self.is_merge)[0]  # the merge triples, sliced once (`_merge_leaders` runs every step)
+        self.merge = dict(i=zi[m], j=zj[m], i_merge_m=self.i_merge_m[m], j_merge_m=self.j_merge_m[m],
+                          i_minor=i_minor[m], j_minor=j_minor[m], half_m=0.5 * (length_m[zi] + length_m[zj])[m])
         # The reverse triple (j, i, z) of each triple, for resolving mutual yields.
         index_of = {(int(i), int(j), int(z)): n for n, (i, j, z) in enumerate(zip(zi, zj, zz))}
         self.zone_reverse = np.array([index_of[(int(j), int(i), int(z))] for i, j, z in zip(zi, zj, zz)], np.int64)
@@ -303,17 +305,19 @@ class OracleDriver:
         difference of their distances to the merge point. Returns (driver, gap_m, leader speed,
         the deceleration the situation justifies).
         """
-        m = np.nonzero(self.is_merge)[0]
-        i, j = self.zone_i[m], self.zone_j[m]
-        to_merge_i = self.i_merge_m[m] - s[i]
-        to_merge_j = self.j_merge_m[m] - s_seen[i, j]
+        mg = self.merge
+        i, j = mg["i"], mg["j"]
+        if not len(i):
+            return i, np.zeros(0), np.zeros(0), np.zeros(0)
+        to_merge_i = mg["i_merge_m"] - s[i]
+        to_merge_j = mg["j_merge_m"] - s_seen[i, j]
         ahead_by = to_merge_i - to_merge_j  # > 0: the other is nearer the merge point
-        half = self.half_lengths_m[m]
+        half = mg["half_m"]
         # Arrival order at the merge point (a vehicle stopped far from it is not in the way).
         t_i = to_merge_i / np.maximum(v[i], 1.0)
         t_j = np.maximum(to_merge_j, 0.0) / np.maximum(v_seen[i, j], MIN_SPEED_FOR_ETA_MPS)
-        i_goes_first = np.where(self.i_minor[m], t_i + 0.5 * critical_gap[i] < t_j,
-                                np.where(self.j_minor[m], ~((t_j + 0.5 < t_i) & (ahead_by > half)), t_i < t_j))
+        i_goes_first = np.where(mg["i_minor"], t_i + 0.5 * critical_gap[i] < t_j,
+                                np.where(mg["j_minor"], ~((t_j + 0.5 < t_i) & (ahead_by > half)), t_i < t_j))
         keep = ((to_merge_i > 0) & (to_merge_i < LOOKAHEAD_M) & (to_merge_j > -LOOKAHEAD_M)
                 & (t_j < MERGE_HORIZON_S) & ~i_goes_first)
         gap = ahead_by - half
