@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
-import time
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
@@ -32,22 +31,12 @@ from m2i_sim.models import ModelConfig, RelationPredictor, TrajectoryPredictor  
 from m2i_sim.predict import M2IPredictor  # noqa: E402
 from m2i_sim.scenario.synthetic.generator import generate_episode  # noqa: E402
 from m2i_sim.scenario.types import Relation  # noqa: E402
+from timing import p50_p90_ms, timed  # noqa: E402  (benchmarks/timing.py)
 
 
 def percentiles_ms(samples_s: list[float]) -> str:
-    ms = sorted(1000 * s for s in samples_s)
-    p90 = ms[min(len(ms) - 1, int(round(0.9 * (len(ms) - 1))))]
-    return f"p50 {statistics.median(ms):7.2f} ms   p90 {p90:7.2f} ms"
-
-
-def timed(fn, repeats: int) -> list[float]:
-    fn()  # warm-up
-    out = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        out.append(time.perf_counter() - start)
-    return out
+    p50, p90 = p50_p90_ms(samples_s)
+    return f"p50 {p50:7.2f} ms   p90 {p90:7.2f} ms"
 
 
 def main() -> None:

@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
-import time
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
@@ -26,6 +25,7 @@ import torch  # noqa: E402
 
 from m2i_sim.features.batch import FeatureBatch  # noqa: E402
 from m2i_sim.models import ModelConfig, RelationPredictor, TrajectoryPredictor, to_tensors  # noqa: E402
+from timing import timed  # noqa: E402  (benchmarks/timing.py)
 
 FUTURE_STEPS = 80
 
@@ -48,17 +48,6 @@ def make_batch(rng: np.random.Generator, size: int, polylines: int, vectors: int
         future_valid=np.ones((size, FUTURE_STEPS), bool), goal_target=np.zeros(size, np.int64),
         relation_label=rng.integers(0, 3, size=size).astype(np.int64),
         influencer_future_m=np.zeros((size, FUTURE_STEPS, 2), np.float32), has_influencer=np.ones(size, bool))
-
-
-def timed(fn, repeats: int, warmup: int) -> list[float]:
-    for _ in range(warmup):
-        fn()
-    out = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        out.append(time.perf_counter() - start)
-    return out
 
 
 def percentile(values: list[float], q: float) -> float:
