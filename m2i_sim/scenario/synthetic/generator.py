@@ -74,11 +74,10 @@ class SceneSetup:
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class Simulation:
-    """Arc lengths, speeds and accelerations along each route, (steps, A), warm-up included."""
+    """Arc lengths and speeds along each route, (steps, A), warm-up included."""
 
     s_m: np.ndarray
     v_mps: np.ndarray
-    accel_mps2: np.ndarray
 
 
 def simulate(setup: SceneSetup, tables: RouteTables, num_steps: int = WARMUP_STEPS + NUM_STEPS,
@@ -93,7 +92,6 @@ def simulate(setup: SceneSetup, tables: RouteTables, num_steps: int = WARMUP_STE
                           setup.behaviour, DT_S)
     num = setup.num_agents
     s_hist, v_hist = np.zeros((num_steps, num)), np.zeros((num_steps, num))
-    accel_hist = np.zeros((num_steps, num))
     s_hist[0], v_hist[0] = setup.s0_m, setup.v0_mps
     for agent, s_plan in forced_s_m.items():
         s_hist[:, agent] = s_plan
@@ -106,9 +104,8 @@ def simulate(setup: SceneSetup, tables: RouteTables, num_steps: int = WARMUP_STE
         v_next = np.maximum(v + accel * DT_S, 0.0)
         s_hist[step + 1, free] = (s + 0.5 * (v + v_next) * DT_S)[free]
         v_hist[step + 1, free] = v_next[free]
-        accel_hist[step, free] = ((v_next - v) / DT_S)[free]
         state = driver.advance(state, go_locked, s_hist[step + 1], v_hist[step + 1])
-    return Simulation(s_hist, v_hist, accel_hist)
+    return Simulation(s_hist, v_hist)
 
 
 def _pick_pair(family: Family, tables: RouteTables, rng: np.random.Generator) -> tuple[int, int]:
@@ -250,7 +247,7 @@ def sample_setup(family: Family, rng: np.random.Generator) -> SceneSetup | None:
     )
 
 
-def physics_problem(tracks: Tracks, accel_mps2: np.ndarray | None = None) -> str | None:
+def physics_problem(tracks: Tracks) -> str | None:
     """Why a track set is not physically clean (overlap, acceleration, teleport), or None if it is."""
     xy = tracks.xy_m  # (A, T, 2)
     step = np.linalg.norm(np.diff(xy, axis=1), axis=-1)  # (A, T-1)
