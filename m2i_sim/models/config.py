@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
+from m2i_sim.config_dict import dataclass_kwargs, fields_without_default
 from m2i_sim.errors import SpecError
 
 RASTER_BACKBONES = ("small", "vgg16")
@@ -98,18 +99,7 @@ class ModelConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
         """Inverse of `to_dict`; an unknown or missing field is a `SpecError` naming it."""
-        if not isinstance(data, dict):
-            raise SpecError(f"ModelConfig: expected a dict, got {type(data).__name__}")
-        fields = {f.name: f for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - set(fields))
-        if unknown:
-            raise SpecError(f"ModelConfig.{unknown[0]}: unknown field")
-        required = [n for n, f in fields.items()
-                    if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING]
-        missing = [n for n in required if n not in data]
-        if missing:
-            raise SpecError(f"ModelConfig.{missing[0]}: missing field")
-        values = dict(data)
+        values = dataclass_kwargs(cls, data, required=fields_without_default(cls))
         if "raster_widths" in values:
             values["raster_widths"] = tuple(values["raster_widths"])
         return cls(**values)

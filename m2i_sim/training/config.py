@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
+from m2i_sim.config_dict import dataclass_kwargs
 from m2i_sim.errors import SpecError
 from m2i_sim.features.config import FeatureConfig
 
@@ -93,17 +94,8 @@ PRESETS = ("cpu", "paper")
 
 
 def _checked_fields(cls: type, data: Any) -> dict[str, Any]:
-    """`data` as constructor kwargs of dataclass `cls`; unknown or missing fields -> SpecError naming them."""
-    if not isinstance(data, dict):
-        raise SpecError(f"{cls.__name__}: expected a dict, got {type(data).__name__}")
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - set(fields))
-    if unknown:
-        raise SpecError(f"{cls.__name__}.{unknown[0]}: unknown field")
-    missing = [n for n, f in fields.items() if n not in data]
-    if missing:
-        raise SpecError(f"{cls.__name__}.{missing[0]}: missing field")
-    return dict(data)
+    """`data` as constructor kwargs of dataclass `cls`: every field must be present, none unknown."""
+    return dataclass_kwargs(cls, data, required=[f.name for f in dataclasses.fields(cls)])
 
 
 def feature_config_to_dict(config: FeatureConfig) -> dict[str, Any]:
