@@ -24,7 +24,8 @@ from m2i_sim.features.pair import PairSample, collate_pairs
 from m2i_sim.models import ModelKind, TrajectoryPredictor
 from m2i_sim.models.joint_baseline import JointBaselinePredictor
 from m2i_sim.predict.checkpoints import check_model_features, load_model_and_features
-from m2i_sim.predict.m2i import M2IPredictor, MarginalQuery, combine_independent, resolve_pair, run_trajectory_model
+from m2i_sim.predict.m2i import (M2IPredictor, MarginalQuery, combine_independent, resolve_pair,
+                                 run_marginal_queries)
 from m2i_sim.predict.types import JointPrediction
 from m2i_sim.scenario.types import NUM_FUTURE_STEPS, Relation, Scenario
 
@@ -95,8 +96,7 @@ class MarginalBaselinePredictor:
         pairs = [resolve_pair(scene, pair) for scene, pair in items]
         queries = [q for (scene, _), (a, b) in zip(items, pairs)
                    for q in (MarginalQuery(scene, a, b), MarginalQuery(scene, b, a))]
-        samples = [build_sample(q.scene, q.agent, self.marginal_features, other=q.other) for q in queries]
-        marginals = run_trajectory_model(self.marginal_model, self.marginal_features, samples, self.max_batch)
+        marginals = run_marginal_queries(self.marginal_model, self.marginal_features, queries, self.max_batch)
         return [combine_independent(pair, marginals[2 * i], marginals[2 * i + 1], self.num_joint_samples)
                 for i, pair in enumerate(pairs)]
 

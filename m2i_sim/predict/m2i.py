@@ -108,6 +108,13 @@ def combine_conditional(pair: Pair, relation: Relation, influencer: MarginalPred
                            log_probs=selection.log_probs, relation=relation, relation_log_probs=relation_log_probs)
 
 
+def run_marginal_queries(model: TrajectoryPredictor, config: FeatureConfig, queries: Sequence[MarginalQuery],
+                         max_batch: int) -> list[MarginalPrediction]:
+    """N marginal samples per query, scene frame (one forward per `max_batch` queries)."""
+    samples = [build_sample(q.scene, q.agent, config, other=q.other) for q in queries]
+    return run_trajectory_model(model, config, samples, max_batch)
+
+
 class M2IPredictor:
     """The three M2I models with the feature configs they were trained on.
 
@@ -180,8 +187,7 @@ class M2IPredictor:
         """N marginal samples per query, scene frame (one marginal forward per max_batch)."""
         if not queries:
             return []
-        samples = [build_sample(q.scene, q.agent, self.marginal_features, other=q.other) for q in queries]
-        return run_trajectory_model(self.marginal_model, self.marginal_features, samples, self.max_batch)
+        return run_marginal_queries(self.marginal_model, self.marginal_features, queries, self.max_batch)
 
     def conditionals(self, queries: Sequence[ConditionalQuery]) -> list[MarginalPrediction]:
         """The reactor's samples given each query's influencer future (one conditional forward per max_batch)."""
