@@ -52,8 +52,13 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from m2i_sim.errors import ScenarioError, SpecError
+from m2i_sim.metrics.trajectory_type import (
+    MAP_BUCKETS,
+    TrajectoryType,
+    classify_trajectory,
+    map_bucket,
+)
 from m2i_sim.scenario.geometry import boxes_overlap
-from m2i_sim.metrics.trajectory_type import MAP_BUCKETS, TrajectoryType, classify_trajectory, map_bucket
 
 # The WOMD benchmark's miss thresholds (lateral, longitudinal) in metres before speed scaling.
 WOMD_MISS_THRESHOLDS_M: Mapping[float, tuple[float, float]] = {3.0: (1.0, 2.0), 5.0: (1.8, 3.6), 8.0: (3.0, 6.0)}
