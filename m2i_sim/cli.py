@@ -27,6 +27,23 @@ def _generate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _convert_womd(args: argparse.Namespace) -> int:
+    from m2i_sim.scenario.dataset import describe
+    from m2i_sim.scenario.womd.convert import convert_womd
+
+    try:
+        manifest = convert_womd(args.inputs, args.out, interactive_only=args.interactive_only,
+                                shard_size=args.shard_size, split=args.split, keep_duplicates=args.keep_duplicates,
+                                workers=args.workers, progress=not args.quiet)
+    except KeyboardInterrupt:
+        print(f"m2i-sim: interrupted; nothing was written to {args.out} (a conversion does not resume)",
+              file=sys.stderr)
+        return 130
+    print(describe(manifest))
+    print(f"dataset written to {args.out}")
+    return 0
+
+
 def _describe(args: argparse.Namespace) -> int:
     from m2i_sim.scenario.dataset import describe, read_manifest
 
@@ -91,6 +108,22 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--resume", action="store_true", help="finish an interrupted run in --out")
     gen.add_argument("--quiet", action="store_true", help="no progress bar")
     gen.set_defaults(handler=_generate)
+
+    conv = commands.add_parser("convert-womd",
+                               help="convert WOMD files (Scenario protos or tf.Examples) into a dataset")
+    conv.add_argument("inputs", nargs="+", type=Path, metavar="INPUT",
+                      help="TFRecord files (plain or GZIP), directories of them, or glob patterns")
+    conv.add_argument("--out", type=Path, required=True, help="dataset directory (new or empty)")
+    conv.add_argument("--split", default="test",
+                      help="the split that holds every scene (default test, what `evaluate` reads; "
+                           "train to train on it)")
+    conv.add_argument("--interactive-only", action="store_true",
+                      help="keep only scenes whose objects_of_interest holds exactly two agents")
+    conv.add_argument("--shard-size", type=int, default=64, help="scenes per shard (default 64)")
+    conv.add_argument("--workers", type=int, default=1, help="decoding processes (default 1)")
+    conv.add_argument("--keep-duplicates", action="store_true", help="keep scenes whose scenario id was already kept")
+    conv.add_argument("--quiet", action="store_true", help="no progress bar")
+    conv.set_defaults(handler=_convert_womd)
 
     desc = commands.add_parser("describe", help="print the summary of a dataset")
     desc.add_argument("data", type=Path, help="dataset directory")
