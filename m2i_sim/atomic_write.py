@@ -7,6 +7,7 @@ tell it from real files.
 
 from __future__ import annotations
 
+import json
 import os
 from collections.abc import Callable
 from pathlib import Path
@@ -32,3 +33,12 @@ def write_atomically(path: str | Path, write: Callable[[IO[Any]], object], mode:
     finally:
         tmp.unlink(missing_ok=True)
     return path
+
+
+def write_json_atomically(path: str | Path, data: Any) -> Path:
+    """Write `data` as indented JSON (no NaN or infinity: they are not JSON), atomically."""
+    def dump(handle: IO[Any]) -> None:
+        json.dump(data, handle, indent=2, allow_nan=False)
+        handle.write("\n")
+
+    return write_atomically(path, dump, mode="w")

@@ -13,7 +13,10 @@ from m2i_sim.errors import M2ISimError
 
 def _generate(args: argparse.Namespace) -> int:
     from m2i_sim.scenario.dataset import describe, generate_dataset
-    from m2i_sim.scenario.synthetic.generator import GENERATOR_VERSION, SyntheticEpisodes
+    from m2i_sim.scenario.synthetic.generator import (
+        GENERATOR_VERSION,
+        SyntheticEpisodes,
+    )
     from m2i_sim.scenario.synthetic.layouts import Family
 
     families = tuple(Family.parse(name) for name in args.families) if args.families else tuple(Family)
@@ -58,6 +61,79 @@ def _evaluate(args: argparse.Namespace) -> int:
     print(format_tables(result))
     write_json_atomic(args.json, result)
     print(f"metrics written to {args.json}")
+    return 0
+
+
+def _rollout(args: argparse.Namespace) -> int:
+    from m2i_sim.atomic_write import write_json_atomically
+    from m2i_sim.policies.learned import LearnedPolicyConfig
+    from m2i_sim.sim.report import ROLLOUT_COLUMNS, table
+    from m2i_sim.sim.rollout import rollout
+    from m2i_sim.sim.scene import PolicyKind
+    from m2i_sim.sim.scene_policies import make_policies
+    from m2i_sim.sim.scoring import scene_drivable_area, score_rollout
+    from m2i_sim.sim.spec import load_spec
+    from m2i_sim.sim.types import RolloutConfig, Tracking
+
+    scene = load_spec(args.spec)
+    kind = PolicyKind.parse(args.policy)
+    predictor = None
+    if kind in (PolicyKind.M2I, PolicyKind.MARGINAL):
+        import torch
+
+        from m2i_sim.predict.m2i import M2IPredictor
+
+        torch.set_num_threads(1)  # batch-1 replanning: threads cost more than they bring
+
+        predictor = M2IPredictor.from_checkpoints(args.checkpoints)
+    config = RolloutConfig(tracking=Tracking.PERFECT if args.perfect_tracking else Tracking.CONTROLLER)
+    learned = LearnedPolicyConfig(replan_hz=args.replan_hz, seed=args.seed)
+    result = rollout(scene, make_policies(scene, kind, predictor=predictor, learned=learned), config)
+    reference = result if kind is PolicyKind.ORACLE else rollout(scene, make_policies(scene, PolicyKind.ORACLE), config)
+    score = score_rollout(scene, result, reference, scene_drivable_area(scene)).as_dict()
+    print(f"{scene.name}: {scene.names[scene.influencer]} (influencer, scripted) -> "
+          f"{scene.names[scene.reactor]} (reactor, {kind.value}); {result.num_steps - result.current_index - 1} steps "
+          f"in {result.wall_time_s:.2f} s ({score['real_time_factor']:.0f}x real time)")
+    print(table([{"policy": kind.value, **score}], ROLLOUT_COLUMNS))
+    for event in result.events:
+        print(f"  t = {result.t_s[event.step]:5.1f} s  {event.kind.value}: {event.text}")
+    if args.json:
+        write_json_atomically(args.json, {"spec": str(args.spec), "scene": scene.name, "policy": kind.value,
+                                          "metrics": score, "events": [vars(e) | {"kind": e.kind.value}
+                                                                       for e in result.events]})
+        print(f"metrics written to {args.json}")
+    if args.rrd:
+        from m2i_sim.viz.recording import write_recording
+
+        runs = {kind.value: result} if reference is result else {kind.value: result, "oracle": reference}
+        write_recording(args.rrd, scene.context.road, runs)
+        print(f"recording written to {args.rrd} (open it with: m2i-sim view {args.rrd})")
+    return 0
+
+
+def _suite(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from m2i_sim.atomic_write import write_json_atomically
+    from m2i_sim.sim.report import suite_table
+    from m2i_sim.sim.scene import PolicyKind
+    from m2i_sim.sim.suite import SuiteConfig, default_scenarios_dir, run_suite
+
+    directory = Path(args.scenarios) if args.scenarios else default_scenarios_dir()
+    policies = tuple(PolicyKind.parse(p) for p in args.policies)
+    config = SuiteConfig(seed=args.seed, variants_per_spec=args.variants, policies=policies, workers=args.workers,
+                         checkpoints=args.checkpoints)
+    with tqdm(total=0, desc="specs", unit="spec", disable=args.quiet) as bar:
+        def progress(done: int, total: int) -> None:
+            bar.total = total
+            bar.update(done - bar.n)
+
+        result = run_suite(directory, config, progress)
+    print(f"{len(result['specs'])} specs x {args.variants} influencer plans, seed {args.seed}: "
+          f"{result['num_rollouts']} rollouts")
+    print(suite_table(result["policies"]))
+    write_json_atomically(args.json, result)
+    print(f"results written to {args.json}")
     return 0
 
 
@@ -166,7 +242,33 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--limit", type=int, default=None, help="evaluate at most N scenes")
     ev.add_argument("--quiet", action="store_true", help="no progress bar")
     ev.set_defaults(handler=_evaluate)
+    _add_sim_commands(commands)
     return parser
+
+
+def _add_sim_commands(commands) -> None:
+    roll = commands.add_parser("rollout", help="run one what-if scene in closed loop and score it")
+    roll.add_argument("spec", type=Path, help="a scene spec (TOML), e.g. scenarios/unprotected_left.toml")
+    roll.add_argument("--policy", default="m2i", help="reactor policy: m2i, marginal, oracle, idm or cv (default m2i)")
+    roll.add_argument("--json", type=Path, help="write the metrics and events here")
+    roll.add_argument("--rrd", type=Path, help="write a rerun recording here (with the oracle reactor alongside)")
+    roll.add_argument("--checkpoints", type=Path, help="model directory (default: the shipped checkpoints)")
+    roll.add_argument("--replan-hz", type=float, default=2.0, help="learned policies' replanning rate, 1-10 Hz")
+    roll.add_argument("--seed", type=int, default=0, help="seed of sampled modes")
+    roll.add_argument("--perfect-tracking", action="store_true", help="place agents on their plans (debugging)")
+    roll.set_defaults(handler=_rollout)
+
+    suite = commands.add_parser("suite", help="closed-loop suite: every spec under seeded influencer perturbations")
+    suite.add_argument("--seed", type=int, default=0, help="seed of the perturbations (default 0)")
+    suite.add_argument("--json", type=Path, required=True, help="write per-policy summary and per-rollout rows here")
+    suite.add_argument("--scenarios", type=Path, help="directory of specs (default: scenarios/)")
+    suite.add_argument("--variants", type=int, default=8, help="influencer plans per spec, the spec's own first (8)")
+    suite.add_argument("--policies", nargs="+", default=["m2i", "marginal", "cv", "idm", "oracle"],
+                       help="reactor policies to compare (the oracle is always run as the reference)")
+    suite.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="parallel processes")
+    suite.add_argument("--checkpoints", type=Path, help="model directory (default: the shipped checkpoints)")
+    suite.add_argument("--quiet", action="store_true", help="no progress bar")
+    suite.set_defaults(handler=_suite)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -19,7 +19,6 @@ Metrics are those of `m2i_sim.metrics.motion`; overlap is tested against every o
 from __future__ import annotations
 
 import itertools
-import json
 import math
 import time
 from collections.abc import Iterable, Sequence
@@ -29,14 +28,26 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from m2i_sim.atomic_write import write_atomically
+from m2i_sim.atomic_write import write_json_atomically
 from m2i_sim.errors import SpecError
 from m2i_sim.features.training import ground_truth_future
-from m2i_sim.metrics.motion import MotionMetricsAccumulator, MotionMetricsConfig, MotionScene
-from m2i_sim.predict.baselines import ConstantVelocityPredictor, JointBaselinePairPredictor
+from m2i_sim.metrics.motion import (
+    MotionMetricsAccumulator,
+    MotionMetricsConfig,
+    MotionScene,
+)
+from m2i_sim.predict.baselines import (
+    ConstantVelocityPredictor,
+    JointBaselinePairPredictor,
+)
 from m2i_sim.predict.checkpoints import JOINT_FILE
-from m2i_sim.predict.m2i import (ConditionalQuery, M2IPredictor, MarginalQuery, combine_conditional,
-                                 combine_independent)
+from m2i_sim.predict.m2i import (
+    ConditionalQuery,
+    M2IPredictor,
+    MarginalQuery,
+    combine_conditional,
+    combine_independent,
+)
 from m2i_sim.predict.types import JointPrediction, MarginalPrediction
 from m2i_sim.scenario.types import NUM_FUTURE_STEPS, Relation, RelationLabel, Scenario
 
@@ -102,7 +113,7 @@ class _Evaluator:
         self.predictor = predictor
         self.joint_baseline = joint_baseline
         self.cv = ConstantVelocityPredictor()
-        new = lambda: MotionMetricsAccumulator(metrics_config)  # noqa: E731
+        new = lambda: MotionMetricsAccumulator(metrics_config)
         self.reactor = {name: new() for name in REACTOR_METHODS}
         self.joint = {name: new() for name in JOINT_METHODS if name != "joint" or joint_baseline is not None}
         self.confusion = np.zeros((3, 3), np.int64)
@@ -296,10 +307,4 @@ def format_tables(result: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def write_json_atomic(path: str | Path, data: Any) -> Path:
-    """Write `data` as JSON to a temporary file next to `path`, then rename it into place."""
-    def dump(handle) -> None:
-        json.dump(data, handle, indent=2, allow_nan=False)
-        handle.write("\n")
-
-    return write_atomically(path, dump, mode="w")
+write_json_atomic = write_json_atomically  # the evaluate command's writer

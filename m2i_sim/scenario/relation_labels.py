@@ -315,7 +315,19 @@ def relation_graph(tracks: Tracks, current_index: int, agents: Sequence[int] | N
     labelled, margin_s = _pair_relations(tracks, current_index, pairs, float(dt_s))
     keep = labelled[:, 0] >= 0
     edges = {(int(i), int(r)): float(c) for (i, r), c in zip(labelled[keep].tolist(), margin_s[keep].tolist())}
+    return graph_from_edges(chosen.tolist(), edges)
+
+
+def graph_from_edges(agents: Sequence[int], edges: dict[tuple[int, int], float]) -> RelationGraph:
+    """A DAG from (influencer, reactor) -> confidence edges over `agents` (a labeler's, or a relation
+    predictor's at run time): cycles broken by dropping each cycle's least confident edge, then the
+    agents in topological order (ties by agent index)."""
+    chosen = np.unique(np.asarray(list(agents), np.int64))
     nodes = chosen.tolist()
+    for influencer, reactor in edges:
+        if influencer not in nodes or reactor not in nodes or influencer == reactor:
+            raise ScenarioError(f"edges: ({influencer}, {reactor}) is not an edge between two distinct agents of {nodes}")
+    edges = dict(edges)
     dropped = _break_cycles(nodes, edges)
     kept = sorted(edges)
     return RelationGraph(

@@ -81,11 +81,13 @@ class Simulation:
 
 
 def simulate(setup: SceneSetup, tables: RouteTables, num_steps: int = WARMUP_STEPS + NUM_STEPS,
-             forced_s_m: dict[int, np.ndarray] | None = None) -> Simulation:
+             forced_s_m: dict[int, np.ndarray] | None = None, history: Simulation | None = None) -> Simulation:
     """Drive a setup with the oracle for `num_steps` steps.
 
     `forced_s_m` maps agents to prescribed arc lengths (num_steps,): those agents follow them
-    exactly (a scripted plan) and everyone else reacts to what they do.
+    exactly (a scripted plan) and everyone else reacts to what they do. `history`, when given,
+    fixes everyone's first steps ((H, A) arc lengths and speeds; the setup's s0 / v0 are then
+    unused) and the oracle drives from its last step on.
     """
     forced_s_m = forced_s_m or {}
     driver = OracleDriver(tables, setup.route_index, setup.length_m, setup.width_m, setup.driver,
@@ -93,12 +95,16 @@ def simulate(setup: SceneSetup, tables: RouteTables, num_steps: int = WARMUP_STE
     num = setup.num_agents
     s_hist, v_hist = np.zeros((num_steps, num)), np.zeros((num_steps, num))
     s_hist[0], v_hist[0] = setup.s0_m, setup.v0_mps
+    first = 0
+    if history is not None:
+        first = history.s_m.shape[0] - 1
+        s_hist[:first + 1], v_hist[:first + 1] = history.s_m, history.v_mps
     for agent, s_plan in forced_s_m.items():
         s_hist[:, agent] = s_plan
         v_hist[:, agent] = np.gradient(s_plan, DT_S)
     free = np.array([a not in forced_s_m for a in range(num)])
     state = driver.initial_state()
-    for step in range(num_steps - 1):
+    for step in range(first, num_steps - 1):
         accel, go_locked = driver.accelerations(step, s_hist, v_hist, state)
         v, s = v_hist[step], s_hist[step]
         v_next = np.maximum(v + accel * DT_S, 0.0)

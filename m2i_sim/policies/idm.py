@@ -1,0 +1,84 @@
+"""The `idm` policy: highway-env's own IDM vehicle, following the agent's route.
+
+highway-env's `IDMVehicle` decides its acceleration (IDM on the vehicle ahead in its lane) and its
+steering (lane-centre pursuit) by itself inside `road.act()`, so this policy does not hand the
+simulator a plan to track: it makes the vehicle (`make_vehicle`), and `act` only reports what the
+vehicle intends (its route ahead at its current speed) for tables and recordings. It does not see
+crossing traffic: that blindness is what the baseline is there to show.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from highway_env.road.road import Road
+from highway_env.vehicle.behavior import IDMVehicle
+
+from m2i_sim.errors import SpecError
+from m2i_sim.policies.plan import Plan
+from m2i_sim.policies.route_tracking import RouteLanes, RouteProgress
+from m2i_sim.policies.types import Observation, PolicyOutput, SceneContext
+from m2i_sim.scenario.synthetic.routes import Route
+
+LANE_SWITCH_AHEAD_M = 1.0  # target the route's next lane this far before the current one ends
+INTENT_HORIZON_S = 3.0
+
+
+class RouteIDMVehicle(IDMVehicle):
+    """highway-env's IDM vehicle on a fixed route, with cheap lane bookkeeping.
+
+    Stock highway-env finds a vehicle's lane by searching every lane of the network each step
+    (~1-2 ms on our roads); this one reads it off its route. Lane changes (MOBIL) are off: the
+    route says which lanes it drives.
+    """
+
+    def __init__(self, road: Road, position: np.ndarray, heading: float, speed: float, route: Route,
+                 lanes: RouteLanes, target_speed_mps: float) -> None:
+        self.progress = RouteProgress(route, float(route.project(np.asarray(position, float))[0]))
+        self.route_lanes = lanes
+        lane = lanes.lane_at(self.progress.s_m)
+        super().__init__(road, position, heading, speed, target_lane_index=lane, target_speed=target_speed_mps,
+                         route=None, enable_lane_change=False, timer=0.0)
+
+    def follow_road(self) -> None:
+        self.target_lane_index = self.route_lanes.lane_at(self.progress.s_m + LANE_SWITCH_AHEAD_M)
+
+    def on_state_update(self) -> None:
+        if not hasattr(self, "progress"):  # during the base constructor
+            return
+        self.progress.update(float(self.position[0]), float(self.position[1]))
+        self.lane_index = self.route_lanes.lane_at(self.progress.s_m)
+        self.lane = self.road.network.get_lane(self.lane_index)
+
+
+class IdmPolicy:
+    """highway-env IDM along the agent's route (`target_speed_mps`: the IDM's desired speed;
+    None: the agent's speed at the start)."""
+
+    name = "idm"
+    follows_exactly = False
+    replan_every_steps = 5
+
+    def __init__(self, target_speed_mps: float | None = None) -> None:
+        self.target_speed_mps = target_speed_mps
+        self.agent = -1
+        self.route: Route | None = None
+
+    def reset(self, context: SceneContext, agent: int) -> None:
+        route = context.routes[agent]
+        if route is None:
+            raise SpecError(f"policy: idm needs a route for agent {agent}; this scene has none for it")
+        self.agent, self.route, self.dt_s = agent, route, context.dt_s
+
+    def make_vehicle(self, road: Road, position: np.ndarray, heading: float, speed: float) -> RouteIDMVehicle:
+        assert self.route is not None, "reset() first"
+        target = self.target_speed_mps if self.target_speed_mps is not None else max(speed, 1.0)
+        return RouteIDMVehicle(road, position, heading, speed, self.route, RouteLanes(self.route, road.network), target)
+
+    def act(self, observation: Observation) -> PolicyOutput:
+        assert self.route is not None, "reset() first"
+        x, y, _, speed = observation.state(self.agent)
+        s0 = float(self.route.project(np.array([x, y]))[0])
+        t = np.arange(0.0, INTENT_HORIZON_S + 1e-9, self.dt_s)
+        px, py, heading = self.route.pose_at(s0 + speed * t)
+        return PolicyOutput(Plan(observation.t_s + t, px, py, heading, np.full(t.shape, speed)),
+                            {"note": "intent only: highway-env IDM drives this vehicle"})

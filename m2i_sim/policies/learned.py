@@ -1,0 +1,205 @@
+"""The learned policies: the M2I reactor (conditional predictor) and the marginal predictor.
+
+At each replan the policy turns the live history into the same 11-step `Scenario` window the
+training data uses (`features.window_from_states`), asks the model for N future samples, takes the
+most likely one (or samples one, seeded) and returns it as a `Plan`.
+
+The `m2i` reactor conditions on its influencer's current plan: the 80 future positions the plan
+says the influencer will take from now. Optionally the relation predictor runs first and decides
+whether to condition at all (if it calls the pair NONE, or names this agent the influencer, the
+reactor falls back to its marginal prediction).
+
+Model calls are split in two (`query`, then `finish` with the prediction) so that a simulator can
+gather the queries of many agents, or of many what-if variants, into one batched forward pass:
+`act_batched` does that; `act` is the one-agent case.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+from collections.abc import Sequence
+
+import numpy as np
+
+from m2i_sim.errors import SpecError
+from m2i_sim.features import window_from_states
+from m2i_sim.policies.plan import Plan
+from m2i_sim.policies.route_tracking import RouteProgress
+from m2i_sim.policies.types import Observation, PolicyOutput, SceneContext
+from m2i_sim.predict.m2i import ConditionalQuery, M2IPredictor, MarginalQuery
+from m2i_sim.predict.types import MarginalPrediction
+from m2i_sim.scenario.types import NUM_FUTURE_STEPS, Relation, RelationLabel, Scenario
+
+MIN_REPLAN_HZ, MAX_REPLAN_HZ = 1.0, 10.0
+
+
+class ModeChoice(enum.Enum):
+    MOST_LIKELY = "most_likely"  # the highest-scoring sample
+    SAMPLE = "sample"  # one sample drawn by the samples' probabilities, from the policy's seeded generator
+
+
+@dataclasses.dataclass(frozen=True)
+class LearnedPolicyConfig:
+    """How a learned policy replans.
+
+    replan_hz: replanning rate, 1 to 10 Hz (2 Hz: every 5 steps at 10 Hz).
+    mode: which of the model's samples becomes the plan.
+    seed: the generator for `ModeChoice.SAMPLE`.
+    gate_by_relation: m2i only: run the relation predictor first and condition only when it names
+      this agent's influencer as the influencer (else predict marginally).
+    follow_route: where the agent has a known route, keep the model's progress over time (how far
+      it drives by when: the interactive decision) and take the path from the route, so that
+      prediction noise across the lane does not accumulate in the closed loop. False: the raw
+      predicted positions.
+    """
+
+    replan_hz: float = 2.0
+    mode: ModeChoice = ModeChoice.MOST_LIKELY
+    seed: int = 0
+    gate_by_relation: bool = False
+    follow_route: bool = True
+
+    def __post_init__(self) -> None:
+        if not MIN_REPLAN_HZ <= float(self.replan_hz) <= MAX_REPLAN_HZ:
+            raise SpecError(f"replan_hz: expected {MIN_REPLAN_HZ} to {MAX_REPLAN_HZ} Hz, got {self.replan_hz}")
+        if not isinstance(self.mode, ModeChoice):
+            raise SpecError(f"mode: expected a ModeChoice, got {self.mode!r}")
+
+    def every_steps(self, dt_s: float) -> int:
+        return max(1, round(1.0 / (self.replan_hz * dt_s)))
+
+
+class LearnedPolicy:
+    """What the m2i and marginal policies share: the window, the mode choice, the plan."""
+
+    name = "learned"
+    follows_exactly = False
+
+    def __init__(self, predictor: M2IPredictor, config: LearnedPolicyConfig | None = None) -> None:
+        if not isinstance(predictor, M2IPredictor):
+            raise SpecError(f"predictor: expected an M2IPredictor, got {type(predictor).__name__}")
+        self.predictor = predictor
+        self.config = config or LearnedPolicyConfig()
+        self.replan_every_steps = 5
+        self.agent = -1
+        self.context: SceneContext | None = None
+        self.rng = np.random.default_rng(self.config.seed)
+
+    def __deepcopy__(self, memo: dict) -> LearnedPolicy:
+        # highway-env deep-copies roads (conflict prediction); a policy and its torch models are
+        # shared, read-only state, never copied.
+        return self
+
+    def reset(self, context: SceneContext, agent: int) -> None:
+        self.context, self.agent = context, agent
+        self.replan_every_steps = self.config.every_steps(context.dt_s)
+        self.rng = np.random.default_rng(np.random.SeedSequence([self.config.seed, agent]))
+        self.route = context.routes[agent] if self.config.follow_route else None
+        self.progress: RouteProgress | None = None
+
+    def window(self, obs: Observation, other: int) -> Scenario:
+        """The 11-step window ending now, with (this agent, other) as the interacting pair."""
+        c = self.context
+        assert c is not None, "reset() first"
+        return window_from_states(obs.x_m, obs.y_m, obs.heading_rad, obs.vx_mps, obs.vy_mps, obs.valid,
+                                  c.length_m, c.width_m, c.road, agent_type=c.agent_type,
+                                  interacting=(self.agent, other), dt_s=c.dt_s)
+
+    def _other(self, obs: Observation) -> int:
+        """The agent whose role the features mark as "the other interacting agent"."""
+        if obs.influencer is not None:
+            return obs.influencer
+        x, y = obs.x_m[:, -1], obs.y_m[:, -1]
+        d = np.hypot(x - x[self.agent], y - y[self.agent])
+        d[self.agent] = np.inf
+        d[~obs.valid[:, -1]] = np.inf
+        return int(np.argmin(d))
+
+    def _choose(self, prediction: MarginalPrediction) -> int:
+        if self.config.mode is ModeChoice.SAMPLE:
+            p = np.exp(prediction.log_probs - prediction.log_probs.max())
+            return int(self.rng.choice(len(p), p=p / p.sum()))
+        return prediction.best
+
+    def finish(self, obs: Observation, prediction: MarginalPrediction, debug: dict) -> PolicyOutput:
+        """The plan from the model's samples (scene frame, the 80 steps after now)."""
+        k = self._choose(prediction)
+        dt = self.context.dt_s if self.context else 0.1
+        x, y, heading, _ = obs.state(self.agent)
+        future = prediction.trajectories[k]  # (T_f, 2)
+        t = obs.t_s + dt * np.arange(future.shape[0] + 1)
+        path = np.concatenate([[[x, y]], future])  # (T_f + 1, 2)
+        if self.route is None:
+            plan = Plan.from_positions(t, path, heading0_rad=heading)
+        else:
+            if self.progress is None:  # the first projection searches the whole route, later ones near the last
+                self.progress = RouteProgress(self.route, float(self.route.project(np.array([x, y]))[0]))
+            s_now, _ = self.progress.update(x, y)
+            travelled = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+            s = np.minimum(s_now + travelled, self.route.length_m)  # (T_f + 1,) the model's progress
+            px, py, ph = self.route.pose_at(s)
+            plan = Plan(t, px, py, ph, np.gradient(s, dt))
+        debug = dict(debug, chosen=k, modes_xy_m=prediction.trajectories, mode_log_probs=prediction.log_probs)
+        return PolicyOutput(plan, debug)
+
+
+class MarginalPolicy(LearnedPolicy):
+    """Drives an agent by its marginal prediction (it ignores everyone's plans)."""
+
+    name = "marginal"
+
+    def query(self, obs: Observation) -> tuple[MarginalQuery, dict]:
+        other = self._other(obs)
+        return MarginalQuery(self.window(obs, other), self.agent, other), {"conditioned_on": None}
+
+    def act(self, observation: Observation) -> PolicyOutput:
+        return act_batched([(self, observation)])[0]
+
+
+class M2IReactorPolicy(LearnedPolicy):
+    """The M2I reactor: the conditional predictor given the influencer's plan."""
+
+    name = "m2i"
+
+    def query(self, obs: Observation) -> tuple[ConditionalQuery | MarginalQuery, dict]:
+        influencer = obs.influencer
+        if influencer is None or influencer not in obs.plans:
+            other = self._other(obs)
+            return MarginalQuery(self.window(obs, other), self.agent, other), {"conditioned_on": None}
+        scene = self.window(obs, influencer)
+        debug: dict = {"conditioned_on": influencer}
+        if self.config.gate_by_relation:
+            log_probs = self.predictor.relation_log_probs([(scene, (self.agent, influencer))])[0]  # (3,)
+            relation = Relation.from_label(RelationLabel(int(np.argmax(log_probs))), self.agent, influencer)
+            debug["relation"] = str(relation)
+            debug["relation_log_probs"] = log_probs
+            if relation.is_none or relation.reactor != self.agent:
+                debug["conditioned_on"] = None
+                return MarginalQuery(scene, self.agent, influencer), debug
+        dt = self.context.dt_s if self.context else 0.1
+        times = obs.t_s + dt * np.arange(1, NUM_FUTURE_STEPS + 1)
+        future_xy, covered = obs.plans[influencer].positions_at(times)
+        return ConditionalQuery(scene, self.agent, influencer, future_xy, covered), debug
+
+    def act(self, observation: Observation) -> PolicyOutput:
+        return act_batched([(self, observation)])[0]
+
+
+def act_batched(items: Sequence[tuple[LearnedPolicy, Observation]]) -> list[PolicyOutput]:
+    """Replan many learned policies with one forward per model kind (they must share a predictor)."""
+    if not items:
+        return []
+    predictor = items[0][0].predictor
+    if any(policy.predictor is not predictor for policy, _ in items):
+        raise SpecError("act_batched: the policies must share one M2IPredictor")
+    queries = [policy.query(obs) for policy, obs in items]  # type: ignore[attr-defined]
+    conditional = [i for i, (q, _) in enumerate(queries) if isinstance(q, ConditionalQuery)]
+    marginal = [i for i, (q, _) in enumerate(queries) if isinstance(q, MarginalQuery)]
+    predictions: list[MarginalPrediction | None] = [None] * len(items)
+    for i, p in zip(conditional, predictor.conditionals([queries[i][0] for i in conditional])):
+        predictions[i] = p
+    for i, p in zip(marginal, predictor.marginals([queries[i][0] for i in marginal])):
+        predictions[i] = p
+    return [policy.finish(obs, predictions[i], queries[i][1])  # type: ignore[arg-type]
+            for i, (policy, obs) in enumerate(items)]

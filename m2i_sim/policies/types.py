@@ -1,0 +1,109 @@
+"""The policy interface: what a policy is told about a scene, what it observes, what it returns.
+
+A policy drives one agent. `reset(context, agent)` hands it the static scene (map, sizes, routes);
+then, every `replan_every_steps` simulation steps, `act(observation)` returns a `PolicyOutput`
+whose `plan` the simulator's tracking controller follows until the next replan.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from m2i_sim.policies.plan import Plan
+from m2i_sim.scenario.synthetic.generator import SceneSetup
+from m2i_sim.scenario.synthetic.routes import Route, RouteTables
+from m2i_sim.scenario.types import RoadMap
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class SyntheticRoutes:
+    """What the oracle driver needs of a synthetic scene: the family's route tables and the agents'
+    setup (routes, sizes, driver parameters)."""
+
+    tables: RouteTables
+    setup: SceneSetup
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class SceneContext:
+    """The static part of a scene, shared by all its policies; (A,) arrays.
+
+    Attributes:
+      road:        the map, scene frame.
+      length_m, width_m: box sizes.
+      agent_type:  `AgentType` codes.
+      routes:      each agent's route (None where unknown, e.g. a logged WOMD agent).
+      dt_s:        simulation step.
+      current_index: history steps before the closed loop starts (the scene's "now" is this step).
+      synthetic:   route tables and setup when the scene comes from the synthetic families (the
+                   oracle needs them), else None.
+    """
+
+    road: RoadMap
+    length_m: np.ndarray
+    width_m: np.ndarray
+    agent_type: np.ndarray
+    routes: tuple[Route | None, ...]
+    dt_s: float
+    current_index: int
+    synthetic: SyntheticRoutes | None = None
+
+    @property
+    def num_agents(self) -> int:
+        return int(self.length_m.shape[0])
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Observation:
+    """What every agent's state has been so far, seen at one step.
+
+    Attributes:
+      step:  the current step index (history included: the closed loop starts at `current_index`).
+      t_s:   scene time of `step` (0 at `current_index`).
+      x_m, y_m, heading_rad, vx_mps, vy_mps: (A, step + 1) states, oldest first.
+      valid: (A, step + 1) bool.
+      plans: the current plans of other agents that a reactor may condition on (the scripted
+             influencer's, and those of reactors already replanned at this step), by agent.
+      influencer: the agent this one reacts to (from the scene's relation DAG), or None.
+    """
+
+    step: int
+    t_s: float
+    x_m: np.ndarray
+    y_m: np.ndarray
+    heading_rad: np.ndarray
+    vx_mps: np.ndarray
+    vy_mps: np.ndarray
+    valid: np.ndarray
+    plans: Mapping[int, Plan]
+    influencer: int | None = None
+
+    def state(self, agent: int) -> tuple[float, float, float, float]:
+        """(x_m, y_m, heading_rad, speed_mps) of an agent now."""
+        vx, vy = float(self.vx_mps[agent, -1]), float(self.vy_mps[agent, -1])
+        return (float(self.x_m[agent, -1]), float(self.y_m[agent, -1]), float(self.heading_rad[agent, -1]),
+                float(np.hypot(vx, vy)))
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class PolicyOutput:
+    """A policy's answer: the plan to follow, and what it wants to show (modes, scores, relation)."""
+
+    plan: Plan
+    debug: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+
+
+@runtime_checkable
+class Policy(Protocol):
+    """Drives one agent. `name` identifies the kind of policy in tables and recordings."""
+
+    name: str
+    replan_every_steps: int
+
+    def reset(self, context: SceneContext, agent: int) -> None: ...
+
+    def act(self, observation: Observation) -> PolicyOutput: ...

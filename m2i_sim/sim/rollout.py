@@ -1,0 +1,304 @@
+"""Closed-loop rollouts on highway-env: `rollout(scene, policies, config) -> Rollout`.
+
+Each 0.1 s step: the policies due to replan act (in the influence DAG's topological order, so that
+a reactor conditions on plans made earlier in the same step), every vehicle gets its plan, then
+`road.act(); road.step(dt)` moves them (the tracking controller inside `PlanVehicle.act`,
+highway-env's own logic for IDM vehicles), and the new states are recorded.
+
+The loop is written as a generator that yields whenever learned policies need a model forward
+and resumes with their outputs. `rollout` serves one scene; `rollout_batched` drives many scenes
+(what-if variants) in lockstep and answers all their pending model queries with one batched
+forward pass per round. Given a `LoopView`, the generator also pauses once per simulated step
+(yielding an empty list, which no learned round ever is) so that a caller can set an externally
+driven agent's action and read the state step by step (`sim.env`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Generator, Mapping, Sequence
+
+import numpy as np
+from highway_env.road.road import Road
+
+from m2i_sim.errors import SpecError
+from m2i_sim.policies.external import ExternalPolicy
+from m2i_sim.policies.learned import LearnedPolicy, act_batched
+from m2i_sim.policies.plan import Plan
+from m2i_sim.policies.route_tracking import RouteLanes, RouteProgress
+from m2i_sim.policies.scripted import ScriptedPolicy
+from m2i_sim.policies.types import Observation, Policy, PolicyOutput
+from m2i_sim.scenario.geometry import boxes_overlap
+from m2i_sim.scenario.relation_labels import RelationGraph, graph_from_edges
+from m2i_sim.sim.relations import predicted_graph
+from m2i_sim.sim.scene import SimScene
+from m2i_sim.sim.types import (
+    Event,
+    EventKind,
+    RelationSource,
+    Replan,
+    Rollout,
+    RolloutConfig,
+    Tracking,
+)
+from m2i_sim.sim.vehicles import PlanVehicle
+
+Requests = list[tuple[LearnedPolicy, Observation]]
+
+
+@dataclasses.dataclass(eq=False)
+class LoopView:
+    """A live look at a running closed loop, filled in by `_closed_loop(..., view=...)`.
+
+    At each pause (the generator yields `[]`), `step` is the step whose state was recorded last
+    and whose replans are done; the next `send` simulates it to `step + 1`. After the loop ends
+    `step` is the last recorded step. The arrays are the loop's own (A, T) buffers (read them,
+    never write): `x_m`, `y_m`, `heading_rad` (wrapped), `vx_mps`, `vy_mps`, `valid`, filled up to
+    `step`; `t_s` (T,); `plans`: every agent's current plan; `replans`: every policy output so far.
+    """
+
+    step: int = -1
+    t_s: np.ndarray | None = None
+    x_m: np.ndarray | None = None
+    y_m: np.ndarray | None = None
+    heading_rad: np.ndarray | None = None
+    vx_mps: np.ndarray | None = None
+    vy_mps: np.ndarray | None = None
+    valid: np.ndarray | None = None
+    plans: dict[int, Plan] = dataclasses.field(default_factory=dict)
+    replans: list[Replan] = dataclasses.field(default_factory=list)
+
+
+def _declared_graph(scene: SimScene) -> RelationGraph:
+    edges = {(rel.influencer, rel.reactor): float(len(scene.relations) - k) for k, rel in enumerate(scene.relations)}
+    return graph_from_edges(range(scene.num_agents), edges)
+
+
+def _parents(graph: RelationGraph, num_agents: int) -> list[int | None]:
+    """Each agent's influencer: its most confident incoming edge (None for roots)."""
+    best: list[tuple[float, int] | None] = [None] * num_agents
+    for (influencer, reactor), confidence in zip(graph.edges.tolist(), graph.confidence.tolist()):
+        if best[reactor] is None or confidence > best[reactor][0]:
+            best[reactor] = (confidence, influencer)
+    return [None if b is None else b[1] for b in best]
+
+
+def _levels(graph: RelationGraph, parents: list[int | None]) -> list[int]:
+    """Depth of each agent in the DAG along its chosen influencer (roots 0)."""
+    depth = [0] * len(parents)
+    for agent in graph.order.tolist():
+        p = parents[agent]
+        depth[agent] = 0 if p is None else depth[p] + 1
+    return depth
+
+
+def _check_policies(scene: SimScene, policies: Mapping[int, Policy]) -> dict[int, Policy]:
+    full: dict[int, Policy] = {scene.influencer: ScriptedPolicy(scene.influencer_plan)}
+    for agent, policy in policies.items():
+        if not 0 <= int(agent) < scene.num_agents:
+            raise SpecError(f"policies: agent {agent} is not in the scene ({scene.num_agents} agents)")
+        if not isinstance(policy, Policy):
+            raise SpecError(f"policies[{agent}]: {type(policy).__name__} does not implement the Policy interface")
+        full[int(agent)] = policy
+    missing = [a for a in range(scene.num_agents) if a not in full]
+    if missing:
+        raise SpecError(f"policies: no policy for agents {missing} ({', '.join(scene.names[a] for a in missing)})")
+    return full
+
+
+def _closed_loop(scene: SimScene, policies: Mapping[int, Policy], config: RolloutConfig,
+                 view: LoopView | None = None) -> Generator[Requests, list[PolicyOutput], Rollout]:
+    """The closed loop (see the module docstring). With `view`, it also yields `[]` once per step,
+    after the step's replans and before its physics (answer with `[]`), and keeps `view` current."""
+    started = time.perf_counter()
+    policies = _check_policies(scene, policies)
+    num, ci, dt = scene.num_agents, scene.current_index, scene.dt_s
+    horizon = config.horizon_steps or scene.horizon_steps
+    total = ci + 1 + horizon
+    h = scene.history
+    x, y, heading = (np.zeros((num, total)) for _ in range(3))
+    vx, vy = np.zeros((num, total)), np.zeros((num, total))
+    valid = np.zeros((num, total), bool)
+    for arr, src in ((x, h.x_m), (y, h.y_m), (heading, h.heading_rad), (vx, h.vx_mps), (vy, h.vy_mps)):
+        arr[:, :ci + 1] = src
+    valid[:, :ci + 1] = h.valid
+    t_s = (np.arange(total) - ci) * dt
+    tracking_error = np.full((num, total), np.nan)
+
+    road = Road(network=scene.network, vehicles=[], np_random=np.random.RandomState(0), record_history=False)
+    context = scene.context
+    vehicles = []
+    for agent in range(num):
+        policy = policies[agent]
+        policy.reset(context, agent)
+        position = np.array([x[agent, ci], y[agent, ci]])
+        speed = float(np.hypot(vx[agent, ci], vy[agent, ci]))
+        make_vehicle = getattr(policy, "make_vehicle", None)
+        if make_vehicle is not None:
+            vehicle = make_vehicle(road, position, float(heading[agent, ci]), speed)
+            vehicle.check_collisions = vehicle.collidable = False
+        else:
+            route = context.routes[agent]
+            progress = lanes = None
+            if route is not None:
+                progress = RouteProgress(route, float(route.project(position)[0]))
+                lanes = RouteLanes(route, scene.network)
+            external = policy if isinstance(policy, ExternalPolicy) else None
+            exact = external is None and (bool(getattr(policy, "follows_exactly", False))
+                                          or config.tracking is Tracking.PERFECT)
+            vehicle = PlanVehicle(road, position, float(heading[agent, ci]), speed,
+                                  length_m=float(context.length_m[agent]), width_m=float(context.width_m[agent]),
+                                  controller=config.controller, exact=exact, clock_s=0.0, progress=progress,
+                                  lanes=lanes, dt_s=dt, external=external)
+        vehicles.append(vehicle)
+        road.vehicles.append(vehicle)
+
+    graph = _declared_graph(scene)
+    parents = _parents(graph, num)
+    levels = _levels(graph, parents)
+    learned = [a for a in range(num) if isinstance(policies[a], LearnedPolicy)]
+    plans: dict[int, Plan] = {}
+    replans: list[Replan] = []
+    events: list[Event] = []
+    # Log-replayed agents are valid where their log is.
+    log_valid = {a: policies[a].plan.t_s for a in range(num) if getattr(policies[a], "name", "") == "log"}
+    if view is not None:
+        view.t_s, view.x_m, view.y_m, view.heading_rad, view.vx_mps, view.vy_mps, view.valid = (
+            t_s, x, y, heading, vx, vy, valid)
+        view.plans, view.replans = plans, replans
+
+    for step in range(ci, total - 1):
+        now_s = float(t_s[step])
+        due = [a for a in range(num) if (step - ci) % max(int(policies[a].replan_every_steps), 1) == 0]
+        if due and config.relations is RelationSource.PREDICTED and any(a in learned for a in due):
+            obs_now = _observation(step, now_s, x, y, heading, vx, vy, valid, plans, None)
+            predictor = policies[next(a for a in due if a in learned)].predictor  # type: ignore[attr-defined]
+            graph = predicted_graph(predictor, obs_now, context, config.relation_radius_m)
+            new_parents = _parents(graph, num)
+            new_parents[scene.influencer] = None
+            for a in learned:
+                if new_parents[a] != parents[a]:
+                    events.append(Event(step, EventKind.INFLUENCER_CHANGE, (a,),
+                                        f"{scene.names[a]}: influencer {_name(scene, parents[a])} -> "
+                                        f"{_name(scene, new_parents[a])}"))
+            parents = new_parents
+            levels = _levels(graph, parents)
+        for level in sorted({levels[a] for a in due}):
+            at_level = [a for a in due if levels[a] == level]
+            observations = {a: _observation(step, now_s, x, y, heading, vx, vy, valid, plans, parents[a])
+                            for a in at_level}
+            batch = [a for a in at_level if a in learned]
+            outputs: dict[int, PolicyOutput] = {}
+            if batch:
+                answers = yield [(policies[a], observations[a]) for a in batch]  # type: ignore[misc]
+                outputs.update(zip(batch, answers))
+            for a in at_level:
+                if a not in outputs:
+                    outputs[a] = policies[a].act(observations[a])
+            for a, out in outputs.items():
+                plans[a] = out.plan
+                replans.append(Replan(step, a, out.plan, parents[a], out.debug))
+        for agent, vehicle in enumerate(vehicles):
+            if isinstance(vehicle, PlanVehicle):
+                vehicle.set_plan(plans[agent])
+                vehicle.clock_s = now_s
+        if view is not None:
+            view.step = step
+            yield []
+        road.act()
+        road.step(dt)
+        k = step + 1
+        for agent, vehicle in enumerate(vehicles):
+            x[agent, k], y[agent, k] = vehicle.position
+            heading[agent, k] = vehicle.heading
+            speed = float(vehicle.speed)
+            vx[agent, k], vy[agent, k] = speed * np.cos(vehicle.heading), speed * np.sin(vehicle.heading)
+            valid[agent, k] = True
+            if agent in log_valid:
+                times = log_valid[agent]
+                valid[agent, k] = times[0] - 1e-6 <= t_s[k] <= times[-1] + 1e-6
+            if isinstance(vehicle, PlanVehicle) and not vehicle.exact and vehicle.external is None:
+                ref, covered = plans[agent].positions_at(np.array([t_s[k]]))
+                if covered[0]:
+                    tracking_error[agent, k] = float(np.hypot(*(ref[0] - vehicle.position)))
+    if view is not None:
+        view.step = total - 1
+    heading = np.unwrap(heading, axis=1)
+    events.extend(_collision_events(scene, x, y, heading, valid, ci))
+    events.sort(key=lambda e: e.step)
+    return Rollout(
+        scene_name=scene.name, names=scene.names, policies=tuple(str(policies[a].name) for a in range(num)),
+        t_s=t_s, x_m=x, y_m=y, heading_rad=heading, vx_mps=vx, vy_mps=vy, valid=valid,
+        length_m=context.length_m.astype(np.float64), width_m=context.width_m.astype(np.float64),
+        current_index=ci, influencer=scene.influencer, reactor=scene.reactor,
+        influencer_plan=scene.influencer_plan, tracking_error_m=tracking_error, replans=tuple(replans),
+        events=tuple(events), wall_time_s=time.perf_counter() - started)
+
+
+def _name(scene: SimScene, agent: int | None) -> str:
+    return "none" if agent is None else scene.names[agent]
+
+
+def _observation(step: int, now_s: float, x, y, heading, vx, vy, valid, plans: Mapping[int, Plan],
+                 influencer: int | None) -> Observation:
+    cut = slice(0, step + 1)
+    return Observation(step, now_s, x[:, cut], y[:, cut], heading[:, cut], vx[:, cut], vy[:, cut], valid[:, cut],
+                       dict(plans), influencer)
+
+
+def _collision_events(scene: SimScene, x, y, heading, valid, ci: int) -> list[Event]:
+    """A COLLISION event at the first step of each run of overlapping footprints (after "now")."""
+    num = scene.num_agents
+    ii, jj = np.triu_indices(num, 1)
+    if not len(ii):
+        return []
+    xy = np.stack([x, y], axis=-1)[:, ci:]
+    both = valid[ii, ci:] & valid[jj, ci:]
+    length, width = scene.context.length_m, scene.context.width_m
+    hit = boxes_overlap(xy[ii], heading[ii, ci:], length[ii, None], width[ii, None],
+                        xy[jj], heading[jj, ci:], length[jj, None], width[jj, None]) & both  # (P, T')
+    events = []
+    for p, t in zip(*np.nonzero(hit & ~np.pad(hit, ((0, 0), (1, 0)))[:, :-1])):
+        a, b = int(ii[p]), int(jj[p])
+        events.append(Event(ci + int(t), EventKind.COLLISION, (a, b), f"{scene.names[a]} and {scene.names[b]} collide"))
+    return events
+
+
+def rollout(scene: SimScene, policies: Mapping[int, Policy], config: RolloutConfig | None = None) -> Rollout:
+    """Run one scene in closed loop (see the module docstring)."""
+    loop = _closed_loop(scene, policies, config or RolloutConfig())
+    try:
+        requests = next(loop)
+        while True:
+            requests = loop.send(act_batched(requests))
+    except StopIteration as done:
+        return done.value
+
+
+def rollout_batched(items: Sequence[tuple[SimScene, Mapping[int, Policy], RolloutConfig | None]]) -> list[Rollout]:
+    """Run many scenes in lockstep; all their learned policies' queries pending in a round go through
+    the model together (the policies must share one predictor)."""
+    loops = [_closed_loop(scene, policies, config or RolloutConfig()) for scene, policies, config in items]
+    results: list[Rollout | None] = [None] * len(loops)
+    pending: dict[int, Requests] = {}
+    for i, loop in enumerate(loops):
+        try:
+            pending[i] = next(loop)
+        except StopIteration as done:
+            results[i] = done.value
+    while pending:
+        order = sorted(pending)
+        flat = [req for i in order for req in pending[i]]
+        answers = act_batched(flat)
+        nxt: dict[int, Requests] = {}
+        start = 0
+        for i in order:
+            n = len(pending[i])
+            try:
+                nxt[i] = loops[i].send(answers[start:start + n])
+            except StopIteration as done:
+                results[i] = done.value
+            start += n
+        pending = nxt
+    return [r for r in results if r is not None]

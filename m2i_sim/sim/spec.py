@@ -1,0 +1,302 @@
+"""What-if scene specs (TOML) -> `SimScene`.
+
+A spec names the road family, the agents (route, where on it, how fast, optional driver
+parameters and size), which agent is the influencer and which the reactor, the policies of the
+others, the influencer's plan and the horizon:
+
+    name = "unprotected-left"
+    family = "intersection"
+    horizon_s = 8.0
+    seed = 3                      # draws the driver parameters a spec does not give
+
+    [[agents]]
+    name = "oncoming"
+    route = "arm2-straight"
+    s_m = 85.0                    # arc length along the route "now", metres
+    speed_mps = 11.0
+    role = "influencer"
+
+    [[agents]]
+    name = "left-turner"
+    route = "arm0-left"
+    s_m = 83.0
+    speed_mps = 8.0
+    role = "reactor"
+    policy = "m2i"                # the default reactor policy (commands may override it)
+
+    [plan]                        # the influencer's plan
+    kind = "oracle"               # what the oracle driver does in this scene ...
+    # kind = "profile"            # ... or a speed profile along its route:
+    # times_s = [0.0, 2.0, 3.0]; speeds_mps = [11.0, 11.0, 0.0]
+
+Other agents take `role = "other"` (the default) and `policy = "oracle" | "idm" | "cv"`.
+`[[relations]]` entries (`influencer = "name"`, `reactor = "name"`) add influence edges beyond the
+pair (chains of reactors). The history (the 1 s before "now") is each agent's constant-speed
+approach along its route. Any error names the file, the field and why.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from m2i_sim.errors import SpecError
+from m2i_sim.policies.plan import Plan
+from m2i_sim.policies.types import SceneContext, SyntheticRoutes
+from m2i_sim.scenario.synthetic.generator import SceneSetup, Simulation, simulate
+from m2i_sim.scenario.synthetic.layouts import Family, layout_for
+from m2i_sim.scenario.synthetic.oracle import BehaviourSpec, DriverParams
+from m2i_sim.scenario.synthetic.routes import RouteTables, route_tables
+from m2i_sim.scenario.types import CURRENT_INDEX, DT_S, AgentType, Relation, Tracks
+from m2i_sim.sim.scene import PolicyKind, SimScene
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+PLAN_EXTRA_S = 8.0  # plans reach this far past the horizon, so a reactor near the end still sees 8 s ahead
+DEFAULT_LENGTH_M, DEFAULT_WIDTH_M = 4.7, 1.9
+ROLES = ("influencer", "reactor", "other")
+DRIVER_FIELDS = tuple(f.name for f in dataclasses.fields(DriverParams))
+FAMILY_SPEEDS_MPS = {Family.INTERSECTION: (8.0, 13.0), Family.ROUNDABOUT: (7.0, 11.0),
+                     Family.MERGE: (17.0, 25.0), Family.CUT_IN: (20.0, 30.0)}
+
+
+class _Table:
+    """Typed reads from one TOML table; every error names the file and the field."""
+
+    def __init__(self, data: Mapping[str, Any], where: str, allowed: tuple[str, ...]) -> None:
+        self.data, self.where = data, where
+        unknown = sorted(set(data) - set(allowed))
+        if unknown:
+            raise SpecError(f"{where}.{unknown[0]}: unknown field (known: {', '.join(allowed)})")
+
+    def get(self, key: str, kind: type | tuple[type, ...], default: Any = ..., *, positive: bool = False) -> Any:
+        if key not in self.data:
+            if default is ...:
+                raise SpecError(f"{self.where}.{key}: missing")
+            return default
+        value = self.data[key]
+        kinds = kind if isinstance(kind, tuple) else (kind,)
+        if float in kinds and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        if isinstance(value, bool) and bool not in kinds or not isinstance(value, kinds):
+            names = " or ".join(k.__name__ for k in kinds)
+            raise SpecError(f"{self.where}.{key}: expected {names}, got {type(value).__name__} {value!r}")
+        if isinstance(value, float) and not np.isfinite(value):
+            raise SpecError(f"{self.where}.{key}: expected a finite number, got {value}")
+        if positive and value <= 0:
+            raise SpecError(f"{self.where}.{key}: expected a positive value, got {value}")
+        return value
+
+    def numbers(self, key: str) -> np.ndarray:
+        value = self.get(key, list)
+        if not value or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in value):
+            raise SpecError(f"{self.where}.{key}: expected a non-empty list of numbers")
+        arr = np.asarray(value, np.float64)
+        if not np.isfinite(arr).all():
+            raise SpecError(f"{self.where}.{key}: expected finite numbers")
+        return arr
+
+
+@dataclasses.dataclass(frozen=True)
+class AgentSpec:
+    name: str
+    route: int
+    s_m: float
+    speed_mps: float
+    role: str
+    policy: PolicyKind
+    length_m: float
+    width_m: float
+    driver: Mapping[str, float]
+
+
+def _agent(raw: Any, k: int, where: str, tables: RouteTables) -> AgentSpec:
+    at = f"{where}: agents[{k}]"
+    if not isinstance(raw, Mapping):
+        raise SpecError(f"{at}: expected a table")
+    t = _Table(raw, at, ("name", "route", "s_m", "speed_mps", "role", "policy", "length_m", "width_m") + DRIVER_FIELDS)
+    route_name = t.get("route", str)
+    try:
+        route = tables.route_index(route_name)
+    except KeyError:
+        known = ", ".join(r.spec.name for r in tables.routes)
+        raise SpecError(f"{at}.route: unknown route {route_name!r} (known: {known})") from None
+    s_m = t.get("s_m", float)
+    if not 0.0 <= s_m < tables.routes[route].length_m:
+        raise SpecError(f"{at}.s_m: {s_m} is not on the route (0 to {tables.routes[route].length_m:.0f} m)")
+    speed = t.get("speed_mps", float)
+    if speed < 0:
+        raise SpecError(f"{at}.speed_mps: expected >= 0, got {speed}")
+    role = t.get("role", str, "other")
+    if role not in ROLES:
+        raise SpecError(f"{at}.role: expected one of {', '.join(ROLES)}, got {role!r}")
+    default_policy = "m2i" if role == "reactor" else "oracle"
+    policy = PolicyKind.parse(t.get("policy", str, default_policy), f"{at}.policy")
+    if policy is PolicyKind.LOG:
+        raise SpecError(f"{at}.policy: a synthetic spec has no log to replay")
+    driver = {name: t.get(name, (int, float) if name == "reaction_steps" else float, None, positive=True)
+              for name in DRIVER_FIELDS}
+    return AgentSpec(t.get("name", str, f"agent{k}"), route, s_m, speed, role, policy,
+                     t.get("length_m", float, DEFAULT_LENGTH_M, positive=True),
+                     t.get("width_m", float, DEFAULT_WIDTH_M, positive=True),
+                     {n: v for n, v in driver.items() if v is not None})
+
+
+def _driver_params(agents: list[AgentSpec], family: Family, seed: int) -> DriverParams:
+    drawn = DriverParams.sample(np.random.default_rng(np.random.SeedSequence([0x5BEC, seed])), len(agents),
+                                FAMILY_SPEEDS_MPS[family])
+    fields = {}
+    for name in DRIVER_FIELDS:
+        values = getattr(drawn, name).copy()
+        for a, agent in enumerate(agents):
+            if name in agent.driver:
+                values[a] = agent.driver[name]
+        fields[name] = values
+    fields["reaction_steps"] = fields["reaction_steps"].astype(np.int64)
+    return DriverParams(**fields)
+
+
+def _history(agents: list[AgentSpec], tables: RouteTables) -> Simulation:
+    """(11, A) constant-speed approach along each route, ending at the spec's state."""
+    t = (np.arange(CURRENT_INDEX + 1) - CURRENT_INDEX) * DT_S  # (11,) -1.0 .. 0
+    s0 = np.array([a.s_m for a in agents])
+    v0 = np.array([a.speed_mps for a in agents])
+    s = np.maximum(s0[None, :] + v0[None, :] * t[:, None], 0.0)
+    return Simulation(s, np.repeat(v0[None, :], len(t), axis=0))
+
+
+def _tracks(s_m: np.ndarray, v_mps: np.ndarray, route_index: np.ndarray, tables: RouteTables,
+            length_m: np.ndarray, width_m: np.ndarray) -> Tracks:
+    """World-frame tracks from (T, A) arc lengths and speeds."""
+    s, v = s_m.T, v_mps.T  # (A, T)
+    x, y, heading = np.zeros_like(s), np.zeros_like(s), np.zeros_like(s)
+    for a, r in enumerate(route_index):
+        x[a], y[a], heading[a] = tables.routes[r].pose_at(s[a])
+    num = len(route_index)
+    return Tracks(x_m=x, y_m=y, heading_rad=heading, vx_mps=v * np.cos(heading), vy_mps=v * np.sin(heading),
+                  valid=np.ones(s.shape, bool), length_m=length_m, width_m=width_m,
+                  agent_type=np.full(num, int(AgentType.VEHICLE), np.int8), track_id=np.arange(num, dtype=np.int64))
+
+
+def route_plan(tables: RouteTables, route: int, t_s: np.ndarray, s_m: np.ndarray, v_mps: np.ndarray) -> Plan:
+    """A plan along a route from timed arc lengths and speeds."""
+    x, y, heading = tables.routes[route].pose_at(s_m)
+    return Plan(t_s, x, y, heading, v_mps)
+
+
+def _profile_plan(t: _Table, agent: AgentSpec, tables: RouteTables, horizon_s: float) -> Plan:
+    times, speeds = t.numbers("times_s"), t.numbers("speeds_mps")
+    if times.shape != speeds.shape:
+        raise SpecError(f"{t.where}.speeds_mps: expected {len(times)} values (one per time), got {len(speeds)}")
+    if times[0] != 0.0 or (np.diff(times) <= 0).any():
+        raise SpecError(f"{t.where}.times_s: expected strictly increasing times starting at 0.0")
+    if (speeds < 0).any():
+        raise SpecError(f"{t.where}.speeds_mps: expected speeds >= 0")
+    grid = np.arange(0.0, horizon_s + PLAN_EXTRA_S + 1e-9, DT_S)
+    v = np.interp(grid, times, speeds)  # held after the last knot
+    s = agent.s_m + np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * DT_S)])
+    length = tables.routes[agent.route].length_m
+    s = np.minimum(s, length)
+    v = np.where(s >= length, 0.0, v)
+    return route_plan(tables, agent.route, grid, s, v)
+
+
+def oracle_simulation(scene_setup: SceneSetup, tables: RouteTables, history: Simulation, steps_after_now: int,
+                      forced_s_m: dict[int, np.ndarray] | None = None) -> Simulation:
+    """The oracle driving everyone from the history (all rows up to now), with `forced_s_m` agents
+    following prescribed arc lengths ((history + steps_after_now,) each)."""
+    return simulate(scene_setup, tables, history.s_m.shape[0] + steps_after_now, forced_s_m, history)
+
+
+def load_spec(path: str | Path) -> SimScene:
+    """Read and validate a spec file."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise SpecError(f"{path}: no such spec file") from None
+    except (UnicodeDecodeError, tomllib.TOMLDecodeError) as err:
+        raise SpecError(f"{path}: not valid TOML ({err})") from None
+    return scene_from_spec(data, str(path))
+
+
+def scene_from_spec(data: Mapping[str, Any], where: str = "spec") -> SimScene:
+    """A `SimScene` from a parsed spec (see the module docstring for the fields)."""
+    top = _Table(data, where, ("name", "description", "family", "horizon_s", "seed", "agents", "plan", "relations"))
+    family = Family.parse(top.get("family", str)) if "family" in data else None
+    if family is None:
+        raise SpecError(f"{where}.family: missing")
+    horizon_s = top.get("horizon_s", float, 8.0, positive=True)
+    horizon_steps = round(horizon_s / DT_S)
+    seed = top.get("seed", int, 0)
+    tables = route_tables(family)
+    raw_agents = top.get("agents", list)
+    if len(raw_agents) < 2:
+        raise SpecError(f"{where}.agents: expected at least two agents (the influencer and the reactor)")
+    agents = [_agent(raw, k, where, tables) for k, raw in enumerate(raw_agents)]
+    names = [a.name for a in agents]
+    if len(set(names)) != len(names):
+        raise SpecError(f"{where}.agents: agent names must be unique, got {names}")
+    for role in ("influencer", "reactor"):
+        count = sum(a.role == role for a in agents)
+        if count != 1:
+            raise SpecError(f"{where}.agents: expected exactly one agent with role = {role!r}, got {count}")
+    influencer = next(k for k, a in enumerate(agents) if a.role == "influencer")
+    reactor = next(k for k, a in enumerate(agents) if a.role == "reactor")
+
+    relations = [Relation(influencer, reactor)]
+    for k, raw in enumerate(top.get("relations", list, [])):
+        at = f"{where}: relations[{k}]"
+        if not isinstance(raw, Mapping):
+            raise SpecError(f"{at}: expected a table")
+        t = _Table(raw, at, ("influencer", "reactor"))
+        ends = []
+        for key in ("influencer", "reactor"):
+            name = t.get(key, str)
+            if name not in names:
+                raise SpecError(f"{at}.{key}: no agent named {name!r} (agents: {', '.join(names)})")
+            ends.append(names.index(name))
+        if ends[0] == ends[1]:
+            raise SpecError(f"{at}: an agent cannot influence itself")
+        relations.append(Relation(*ends))
+
+    route_index = np.array([a.route for a in agents], np.int64)
+    length = np.array([a.length_m for a in agents])
+    width = np.array([a.width_m for a in agents])
+    history = _history(agents, tables)
+    setup = SceneSetup(family=family, route_index=route_index, s0_m=history.s_m[0], v0_mps=history.v_mps[0],
+                       length_m=length, width_m=width, driver=_driver_params(agents, family, seed),
+                       behaviour=BehaviourSpec(), pair=(influencer, reactor))
+
+    raw_plan = top.get("plan", dict, {"kind": "oracle"})
+    plan_table = _Table(raw_plan, f"{where}: plan", ("kind", "times_s", "speeds_mps"))
+    kind = plan_table.get("kind", str)
+    if kind == "profile":
+        plan = _profile_plan(plan_table, agents[influencer], tables, horizon_s)
+    elif kind == "oracle":
+        extra = horizon_steps + round(PLAN_EXTRA_S / DT_S)
+        sim = oracle_simulation(setup, tables, history, extra)
+        t = (np.arange(CURRENT_INDEX, sim.s_m.shape[0]) - CURRENT_INDEX) * DT_S
+        plan = route_plan(tables, agents[influencer].route, t, sim.s_m[CURRENT_INDEX:, influencer],
+                          sim.v_mps[CURRENT_INDEX:, influencer])
+    else:
+        raise SpecError(f"{where}: plan.kind: expected 'oracle' or 'profile', got {kind!r}")
+
+    layout = layout_for(family)
+    routes = tuple(tables.routes[r] for r in route_index)
+    context = SceneContext(road=layout.road_map, length_m=length.astype(np.float32), width_m=width.astype(np.float32),
+                           agent_type=np.full(len(agents), int(AgentType.VEHICLE), np.int8), routes=routes,
+                           dt_s=DT_S, current_index=CURRENT_INDEX, synthetic=SyntheticRoutes(tables, setup))
+    return SimScene(name=top.get("name", str, Path(where).stem), context=context, network=layout.network,
+                    history=_tracks(history.s_m, history.v_mps, route_index, tables, length, width),
+                    influencer=influencer, reactor=reactor, influencer_plan=plan, relations=tuple(relations),
+                    policies=tuple(a.policy for a in agents), names=tuple(names), horizon_steps=horizon_steps,
+                    source=where)

@@ -1,0 +1,211 @@
+"""The closed-loop suite: every spec, under seeded perturbations of its influencer plan, for a set
+of reactor policies, each scored for compliance and against the oracle reactor under the same plan.
+
+For each spec the suite draws `variants_per_spec` influencer plans with the seed (the spec's own
+plan, then delays / advances, speed scales, stops and hard brakes), rolls each out with the oracle
+reactor (the reference: the true counterfactual response) and with every other policy, and writes
+per policy:
+  collision_rate   share of rollouts in which the reactor collides with anyone;
+  order_agreement  share in which who passes the pair's conflict area first matches the oracle's;
+  fidelity_ade     mean distance (m) between the reactor's and the oracle reactor's trajectories.
+The learned policies' rollouts of one spec run in lockstep, so each replan is one batched forward.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import multiprocessing
+import os
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from m2i_sim.errors import SpecError
+from m2i_sim.policies.perturbations import (
+    Compose,
+    HardBrake,
+    InfeasiblePlanError,
+    Perturbation,
+    SpeedScale,
+    StopAndWait,
+    TimeShift,
+)
+from m2i_sim.sim.rollout import rollout, rollout_batched
+from m2i_sim.sim.scene import PolicyKind, SimScene
+from m2i_sim.sim.scene_policies import make_policies
+from m2i_sim.sim.scoring import scene_drivable_area, score_rollout
+from m2i_sim.sim.spec import load_spec
+from m2i_sim.sim.types import Rollout, RolloutConfig
+
+SUITE_POLICIES = (PolicyKind.M2I, PolicyKind.MARGINAL, PolicyKind.CV, PolicyKind.IDM, PolicyKind.ORACLE)
+LEARNED = (PolicyKind.M2I, PolicyKind.MARGINAL)
+
+
+@dataclasses.dataclass(frozen=True)
+class SuiteConfig:
+    seed: int = 0
+    variants_per_spec: int = 8
+    policies: tuple[PolicyKind, ...] = SUITE_POLICIES
+    workers: int = 1
+    checkpoints: Path | None = None
+    rollout: RolloutConfig = dataclasses.field(default_factory=RolloutConfig)
+
+    def __post_init__(self) -> None:
+        if self.variants_per_spec < 1:
+            raise SpecError(f"variants_per_spec: expected at least 1, got {self.variants_per_spec}")
+        if self.workers < 1:
+            raise SpecError(f"workers: expected at least 1, got {self.workers}")
+
+
+def default_scenarios_dir() -> Path:
+    """`scenarios/` in the working directory, else the one next to the package (a source checkout)."""
+    here = Path("scenarios")
+    if here.is_dir():
+        return here
+    return Path(__file__).resolve().parents[2] / "scenarios"
+
+
+def spec_files(directory: Path) -> list[Path]:
+    files = sorted(Path(directory).glob("*.toml"))
+    if not files:
+        raise SpecError(f"{directory}: no scenario specs (*.toml) found")
+    return files
+
+
+def draw_perturbation(rng: np.random.Generator) -> Perturbation:
+    """One random plan perturbation: a delay / advance, a speed scale, a stop or a hard brake."""
+    kind = int(rng.integers(4))
+    if kind == 0:
+        return TimeShift(delay_s=round(float(rng.uniform(-1.5, 2.5)), 2))
+    if kind == 1:
+        return SpeedScale(factor=round(float(rng.uniform(0.6, 1.4)), 2))
+    if kind == 2:
+        return StopAndWait(at_m=round(float(rng.uniform(15.0, 40.0)), 1), wait_s=round(float(rng.uniform(0.5, 3.0)), 1))
+    return HardBrake(at_s=round(float(rng.uniform(0.5, 3.0)), 1), decel_mps2=round(float(rng.uniform(4.0, 7.0)), 1),
+                     to_speed_mps=round(float(rng.uniform(0.0, 5.0)), 1), hold_s=round(float(rng.uniform(0.5, 2.0)), 1))
+
+
+def variants(scene: SimScene, count: int, seed: int, spec_index: int) -> list[tuple[Perturbation, SimScene]]:
+    """The spec's own plan, then `count - 1` feasible random perturbations of it (seeded per spec)."""
+    rng = np.random.default_rng(np.random.SeedSequence([0x5017E, seed, spec_index]))
+    out: list[tuple[Perturbation, SimScene]] = [(Compose(()), scene)]
+    attempts = 0
+    while len(out) < count:
+        attempts += 1
+        if attempts > 50 * count:
+            raise SpecError(f"{scene.name}: could not draw {count} feasible perturbations of the influencer plan")
+        perturbation = draw_perturbation(rng)
+        try:
+            plan = perturbation.apply(scene.influencer_plan)
+        except InfeasiblePlanError:
+            continue
+        if plan.end_s < scene.horizon_steps * scene.dt_s:
+            continue
+        out.append((perturbation, scene.with_plan(plan)))
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
+class _SpecTask:
+    path: str
+    index: int
+    config: SuiteConfig
+
+
+def _load_predictor(checkpoints: Path | None):
+    from m2i_sim.predict.m2i import M2IPredictor
+
+    return M2IPredictor.from_checkpoints(checkpoints)
+
+
+def run_spec(task: _SpecTask, predictor: Any = None) -> list[dict[str, Any]]:
+    """Every variant x policy rollout of one spec, scored; one row per rollout."""
+    config = task.config
+    scene = load_spec(task.path)
+    if predictor is None and any(p in LEARNED for p in config.policies):
+        predictor = _load_predictor(config.checkpoints)
+    drawn = variants(scene, config.variants_per_spec, config.seed, task.index)
+    area = scene_drivable_area(scene)
+    references: list[Rollout] = [rollout(v, make_policies(v, PolicyKind.ORACLE), config.rollout) for _, v in drawn]
+    rows: list[dict[str, Any]] = []
+    for kind in config.policies:
+        if kind is PolicyKind.ORACLE:
+            results = references
+        elif kind in LEARNED:
+            items = [(v, make_policies(v, kind, predictor=predictor), config.rollout) for _, v in drawn]
+            results = rollout_batched(items)
+        else:
+            results = [rollout(v, make_policies(v, kind), config.rollout) for _, v in drawn]
+        for k, ((perturbation, variant), result, reference) in enumerate(zip(drawn, results, references)):
+            score = score_rollout(variant, result, reference, area)
+            rows.append({"spec": scene.name, "variant": k, "perturbation": perturbation.name, "policy": kind.value,
+                         **score.as_dict()})
+    return rows
+
+
+def _worker_init() -> None:
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def run_suite(directory: Path, config: SuiteConfig,
+              progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+    """Run every spec of `directory`; returns the JSON-ready results (summary per policy and rows)."""
+    files = spec_files(directory)
+    for f in files:  # fail early, naming the file, before any work starts
+        load_spec(f)
+    tasks = [_SpecTask(str(f), i, config) for i, f in enumerate(files)]
+    rows: list[dict[str, Any]] = []
+    done = 0
+    if config.workers == 1:
+        predictor = _load_predictor(config.checkpoints) if any(p in LEARNED for p in config.policies) else None
+        for task in tasks:
+            rows.extend(run_spec(task, predictor))
+            done += 1
+            if progress:
+                progress(done, len(tasks))
+    else:
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(min(config.workers, len(tasks), os.cpu_count() or 1), mp_context=ctx,
+                                 initializer=_worker_init) as pool:
+            for result in pool.map(run_spec, tasks):
+                rows.extend(result)
+                done += 1
+                if progress:
+                    progress(done, len(tasks))
+    return {"seed": config.seed, "variants_per_spec": config.variants_per_spec,
+            "specs": [load_spec(f).name for f in files], "num_rollouts": len(rows),
+            "policies": summarise(rows, config.policies), "rollouts": rows}
+
+
+def summarise(rows: Sequence[dict[str, Any]], policies: Sequence[PolicyKind]) -> dict[str, dict[str, float | int]]:
+    """Per policy: collision_rate, order_agreement, fidelity_ade (and more), over its rollouts."""
+    def mean(mine: Sequence[dict[str, Any]], key: str) -> float | None:
+        values = [r[key] for r in mine if r.get(key) is not None]
+        return float(np.mean(values)) if values else None
+
+    out: dict[str, dict[str, float | int]] = {}
+    for kind in policies:
+        mine = [r for r in rows if r["policy"] == kind.value]
+        if not mine:
+            continue
+
+        out[kind.value] = {
+            "num_rollouts": len(mine),
+            "collision_rate": mean(mine, "reactor_collided"),
+            "order_agreement": mean(mine, "order_agrees"),
+            "fidelity_ade": mean(mine, "fidelity_ade_m"),
+            "fidelity_fde": mean(mine, "fidelity_fde_m"),
+            "pet_abs_difference_s": mean(mine, "pet_abs_difference_s"),
+            "min_gap_m": mean(mine, "min_gap_m"),
+            "offroad_rate": mean(mine, "reactor_offroad"),
+            "feasible_rate": mean(mine, "reactor_feasible"),
+            "tracking_error_m": mean(mine, "tracking_error_m"),
+            "real_time_factor": mean(mine, "real_time_factor"),
+        }
+    return out
+

@@ -1,0 +1,192 @@
+"""Closed-loop rollouts: the oracle reproduces the generator's counterfactual, learned policies are
+deterministic and batch exactly, the influence DAG orders replanning, collisions are scored."""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+
+import numpy as np
+import pytest
+from highway_env.vehicle.behavior import IDMVehicle
+
+from m2i_sim.policies.learned import LearnedPolicyConfig, M2IReactorPolicy, ModeChoice
+from m2i_sim.policies.perturbations import StopAndWait
+from m2i_sim.policies.plan import Plan
+from m2i_sim.policies.route_tracking import RouteProgress
+from m2i_sim.predict.m2i import M2IPredictor
+from m2i_sim.scenario.types import CURRENT_INDEX
+from m2i_sim.sim.rollout import rollout, rollout_batched
+from m2i_sim.sim.scene import PolicyKind
+from m2i_sim.sim.scene_policies import make_policies
+from m2i_sim.sim.scoring import score_rollout
+from m2i_sim.sim.spec import load_spec, oracle_simulation, scene_from_spec
+from m2i_sim.sim.types import EventKind, RolloutConfig, Tracking
+
+SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
+
+
+@pytest.fixture(scope="module")
+def predictor() -> M2IPredictor:
+    return M2IPredictor.from_checkpoints()
+
+
+@pytest.fixture(scope="module")
+def left_turn():
+    return load_spec(SCENARIOS / "unprotected_left.toml")
+
+
+def _project(route, x, y):
+    """Arc lengths of points along a route (segment projection, near the previous point)."""
+    progress = RouteProgress(route, float(route.project(np.array([x[0], y[0]]))[0]))
+    return np.array([progress.update(float(a), float(b))[0] for a, b in zip(x, y)])
+
+
+def _forced_truth(scene):
+    """The generator's route-space oracle with the influencer forced onto its plan."""
+    synthetic = scene.context.synthetic
+    tables, setup = synthetic.tables, synthetic.setup
+    route = tables.routes[setup.route_index[scene.influencer]]
+    horizon = scene.horizon_steps
+    history_s = np.stack([_project(tables.routes[r], scene.history.x_m[a], scene.history.y_m[a])
+                          for a, r in enumerate(setup.route_index)], axis=1)  # (11, A)
+    from m2i_sim.scenario.synthetic.generator import Simulation
+    history = Simulation(history_s, np.hypot(scene.history.vx_mps, scene.history.vy_mps).T)
+    t = np.arange(horizon + 1) * scene.dt_s
+    plan_xy, _ = scene.influencer_plan.positions_at(t)
+    forced = np.concatenate([history_s[:-1, scene.influencer], _project(route, plan_xy[:, 0], plan_xy[:, 1])])
+    sim = oracle_simulation(setup, tables, history, horizon, {scene.influencer: forced})
+    xy = np.stack([np.stack(tables.routes[r].pose_at(sim.s_m[:, a])[:2], -1)
+                   for a, r in enumerate(setup.route_index)])
+    return xy  # (A, T, 2)
+
+
+@pytest.mark.parametrize("name, stop_m", [("unprotected_left", 30.0), ("four_way_crossing", 30.0),
+                                          ("onramp_merge", 70.0)])
+def test_perfect_tracking_oracle_is_the_generators_counterfactual(name, stop_m):
+    scene = load_spec(SCENARIOS / f"{name}.toml")
+    scene = scene.with_plan(StopAndWait(at_m=stop_m, wait_s=2.0).apply(scene.influencer_plan))
+    result = rollout(scene, make_policies(scene, PolicyKind.ORACLE), RolloutConfig(tracking=Tracking.PERFECT))
+    truth = _forced_truth(scene)
+    gap = np.linalg.norm(result.xy_m[scene.reactor] - truth[scene.reactor], axis=-1)
+    assert gap.max() < 0.3, gap.max()
+
+
+def test_controller_tracks_the_oracle_closely(left_turn):
+    result = rollout(left_turn, make_policies(left_turn, PolicyKind.ORACLE))
+    errors = result.tracking_error_m[left_turn.reactor, CURRENT_INDEX + 1:]
+    assert np.isfinite(errors).all()
+    assert np.mean(errors) < 0.5 and np.max(errors) < 1.5
+
+
+def test_the_influencer_follows_its_plan_exactly(left_turn):
+    result = rollout(left_turn, make_policies(left_turn, PolicyKind.CV))
+    t = result.t_s[CURRENT_INDEX:]
+    planned, _ = left_turn.influencer_plan.positions_at(t)
+    assert np.allclose(result.xy_m[left_turn.influencer, CURRENT_INDEX:], planned, atol=1e-9)
+
+
+def test_the_oracle_reactor_responds_to_the_plan(left_turn):
+    free = rollout(left_turn, make_policies(left_turn, PolicyKind.ORACLE))
+    stopping = left_turn.with_plan(StopAndWait(at_m=20.0, wait_s=6.0).apply(left_turn.influencer_plan))
+    waited = rollout(stopping, make_policies(stopping, PolicyKind.ORACLE))
+    reactor = left_turn.reactor
+    # With the oncoming car stopped, the left turner gets further in the same time.
+    assert _travelled(waited, reactor) > _travelled(free, reactor) + 3.0
+
+
+def _travelled(result, agent):
+    xy = result.xy_m[agent, CURRENT_INDEX:]
+    return float(np.linalg.norm(np.diff(xy, axis=0), axis=1).sum())
+
+
+def test_m2i_rollouts_are_deterministic_and_batch_exactly(left_turn, predictor):
+    config = RolloutConfig(horizon_steps=30)
+    a = rollout(left_turn, make_policies(left_turn, PolicyKind.M2I, predictor=predictor), config)
+    b = rollout(left_turn, make_policies(left_turn, PolicyKind.M2I, predictor=predictor), config)
+    assert np.array_equal(a.x_m, b.x_m) and np.array_equal(a.y_m, b.y_m)
+    other = left_turn.with_plan(StopAndWait(at_m=20.0, wait_s=3.0).apply(left_turn.influencer_plan))
+    single = rollout(other, make_policies(other, PolicyKind.M2I, predictor=predictor), config)
+    batched = rollout_batched([(left_turn, make_policies(left_turn, PolicyKind.M2I, predictor=predictor), config),
+                               (other, make_policies(other, PolicyKind.M2I, predictor=predictor), config)])
+    assert np.allclose(batched[0].xy_m, a.xy_m, atol=1e-4)
+    assert np.allclose(batched[1].xy_m, single.xy_m, atol=1e-4)
+    replans = [r for r in a.replans if r.agent == left_turn.reactor]
+    assert [r.step for r in replans] == list(range(CURRENT_INDEX, CURRENT_INDEX + 30, 5))  # 2 Hz
+    assert all(r.influencer == left_turn.influencer and r.debug["conditioned_on"] == left_turn.influencer
+               for r in replans)
+
+
+def test_sampled_modes_depend_on_the_seed_only(left_turn, predictor):
+    config = RolloutConfig(horizon_steps=20)
+
+    def run(seed):
+        learned = LearnedPolicyConfig(mode=ModeChoice.SAMPLE, seed=seed)
+        result = rollout(left_turn, make_policies(left_turn, PolicyKind.M2I, predictor=predictor, learned=learned),
+                         config)
+        return [r.debug["chosen"] for r in result.replans if r.agent == left_turn.reactor], result
+
+    chosen_a, a = run(3)
+    chosen_b, b = run(3)
+    assert chosen_a == chosen_b and np.array_equal(a.x_m, b.x_m)
+    assert any(run(seed)[0] != chosen_a for seed in range(4, 9))  # other seeds draw other modes
+
+
+def test_policies_holding_models_are_never_deep_copied(predictor):
+    policy = M2IReactorPolicy(predictor)
+    assert copy.deepcopy(policy) is policy
+    assert copy.deepcopy({"held": policy})["held"] is policy
+
+
+def test_idm_is_highway_envs_idm(left_turn):
+    policies = make_policies(left_turn, PolicyKind.IDM)
+    result = rollout(left_turn, policies)
+    assert result.policies[left_turn.reactor] == "idm"
+    assert np.isnan(result.tracking_error_m[left_turn.reactor]).all()  # highway-env drives it, no plan to track
+    assert _travelled(result, left_turn.reactor) > 10.0
+    from highway_env.road.road import Road
+    road = Road(network=left_turn.network)
+    policy = policies[left_turn.reactor]
+    vehicle = policy.make_vehicle(road, np.array([left_turn.history.x_m[1, -1], left_turn.history.y_m[1, -1]]),
+                                  float(left_turn.history.heading_rad[1, -1]), 8.0)
+    assert isinstance(vehicle, IDMVehicle)
+
+
+def _chain_spec() -> dict:
+    return {
+        "name": "chain", "family": "cut_in", "horizon_s": 3.0, "seed": 1,
+        "agents": [
+            {"name": "lead", "route": "lane1", "s_m": 140.0, "speed_mps": 22.0, "role": "influencer"},
+            {"name": "middle", "route": "lane1", "s_m": 115.0, "speed_mps": 22.0, "role": "reactor", "policy": "m2i"},
+            {"name": "last", "route": "lane1", "s_m": 90.0, "speed_mps": 22.0, "policy": "m2i"},
+        ],
+        "relations": [{"influencer": "middle", "reactor": "last"}],
+        "plan": {"kind": "profile", "times_s": [0.0, 1.0, 3.0], "speeds_mps": [22.0, 22.0, 12.0]},
+    }
+
+
+def test_reactors_condition_in_topological_order(predictor):
+    scene = scene_from_spec(_chain_spec())
+    result = rollout(scene, make_policies(scene, predictor=predictor))
+    first_step = [r for r in result.replans if r.step == CURRENT_INDEX]
+    order = [r.agent for r in first_step]
+    assert order.index(1) < order.index(2)  # the middle car plans before the one reacting to it
+    last = [r for r in result.replans if r.agent == 2]
+    assert all(r.influencer == 1 for r in last)
+    assert all(r.debug["conditioned_on"] == 1 for r in last)
+
+
+def test_a_collision_is_an_event_and_scored(left_turn):
+    # The influencer drives straight at the reactor's start: a head-on collision.
+    x0, y0 = left_turn.history.x_m[left_turn.reactor, -1], left_turn.history.y_m[left_turn.reactor, -1]
+    xi, yi = left_turn.history.x_m[left_turn.influencer, -1], left_turn.history.y_m[left_turn.influencer, -1]
+    t = np.arange(0.0, 16.0, 0.1)
+    frac = np.minimum(t / 4.0, 1.0)
+    xy = np.stack([xi + (x0 - xi) * frac, yi + (y0 - yi) * frac], -1)
+    scene = left_turn.with_plan(Plan.from_positions(t, xy))
+    policies = make_policies(scene, PolicyKind.CV)
+    policies[left_turn.reactor].replan_every_steps = 1
+    result = rollout(scene, policies)
+    assert any(e.kind is EventKind.COLLISION and left_turn.reactor in e.agents for e in result.events)
+    score = score_rollout(scene, result)
+    assert score.reactor_collided and score.compliance.min_gap_m == 0.0
