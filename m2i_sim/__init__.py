@@ -1,6 +1,8 @@
 """m2i_sim: closed-loop, counterfactual driving simulation with learned M2I interactive predictors.
 
-Top-level entry points are imported lazily so that `import m2i_sim` stays cheap.
+Top-level entry points are imported lazily so that `import m2i_sim` stays cheap. Importing the
+package registers the gymnasium environment `"m2i_sim/Counterfactual-v0"` (`sim.env`; the entry
+point is a string, so nothing heavy is imported until `gymnasium.make`).
 """
 
 from __future__ import annotations
@@ -8,11 +10,17 @@ from __future__ import annotations
 from collections.abc import Iterator
 from pathlib import Path
 
+import gymnasium
+
 from m2i_sim.errors import (CheckpointError, DatasetError, FormatError, M2ISimError, ScenarioError,
                             SpecError)
 from m2i_sim.scenario.types import AgentType, Relation, RelationLabel, RoadMap, RoadType, Scenario, Tracks
 
 __version__ = "0.1.0"
+ENV_ID = "m2i_sim/Counterfactual-v0"
+
+if ENV_ID not in gymnasium.registry:  # re-imports (importlib.reload) must not re-register
+    gymnasium.register(id=ENV_ID, entry_point="m2i_sim.sim.env:CounterfactualEnv")
 
 
 def load_dataset(path: str | Path, split: str | None = None) -> Iterator[Scenario]:
@@ -30,7 +38,7 @@ def load_womd(path: str | Path) -> Iterator[Scenario]:
 
 
 __all__ = [
-    "AgentType", "CheckpointError", "DatasetError", "FormatError", "M2ISimError", "Relation",
+    "ENV_ID", "AgentType", "CheckpointError", "DatasetError", "FormatError", "M2ISimError", "Relation",
     "RelationLabel", "RoadMap", "RoadType", "Scenario", "ScenarioError", "SpecError", "Tracks",
     "load_dataset", "load_womd",
 ]

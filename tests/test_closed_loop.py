@@ -113,8 +113,20 @@ def test_m2i_rollouts_are_deterministic_and_batch_exactly(left_turn, predictor):
     assert np.allclose(batched[1].xy_m, single.xy_m, atol=1e-4)
     replans = [r for r in a.replans if r.agent == left_turn.reactor]
     assert [r.step for r in replans] == list(range(CURRENT_INDEX, CURRENT_INDEX + 30, 5))  # 2 Hz
-    assert all(r.influencer == left_turn.influencer and r.debug["conditioned_on"] == left_turn.influencer
-               for r in replans)
+    assert all(r.influencer == left_turn.influencer and "relation" in r.debug for r in replans)
+    # The relation predictor gates the conditioning: it conditions exactly when it names the pair's
+    # influencer as the influencer.
+    for r in replans:
+        gated = r.debug["relation"] == f"Relation(influencer={left_turn.influencer}, reactor={left_turn.reactor})"
+        assert (r.debug["conditioned_on"] == left_turn.influencer) == gated
+
+
+def test_without_gating_the_reactor_always_conditions(left_turn, predictor):
+    learned = LearnedPolicyConfig(gate_by_relation=False, replan_hz=10.0)
+    result = rollout(left_turn, make_policies(left_turn, PolicyKind.M2I, predictor=predictor, learned=learned),
+                     RolloutConfig(horizon_steps=5))
+    replans = [r for r in result.replans if r.agent == left_turn.reactor]
+    assert len(replans) == 5 and all(r.debug["conditioned_on"] == left_turn.influencer for r in replans)
 
 
 def test_sampled_modes_depend_on_the_seed_only(left_turn, predictor):

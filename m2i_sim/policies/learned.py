@@ -29,14 +29,19 @@ from m2i_sim.policies.route_tracking import RouteProgress
 from m2i_sim.policies.types import Observation, PolicyOutput, SceneContext
 from m2i_sim.predict.m2i import ConditionalQuery, M2IPredictor, MarginalQuery
 from m2i_sim.predict.types import MarginalPrediction
+from m2i_sim.scenario.geometry import boxes_overlap
 from m2i_sim.scenario.types import NUM_FUTURE_STEPS, Relation, RelationLabel, Scenario
 
 MIN_REPLAN_HZ, MAX_REPLAN_HZ = 1.0, 10.0
+CLEARANCE_M = 0.5  # CLEAR_OF_PLANS: margin around the agent's box, metres
 
 
 class ModeChoice(enum.Enum):
     MOST_LIKELY = "most_likely"  # the highest-scoring sample
     SAMPLE = "sample"  # one sample drawn by the samples' probabilities, from the policy's seeded generator
+    # the highest-scoring sample whose footprint stays clear of the other agents' known plans (the
+    # influencer's); if none does, the one whose first conflict comes latest
+    CLEAR_OF_PLANS = "clear_of_plans"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,9 +60,9 @@ class LearnedPolicyConfig:
     """
 
     replan_hz: float = 2.0
-    mode: ModeChoice = ModeChoice.MOST_LIKELY
+    mode: ModeChoice = ModeChoice.CLEAR_OF_PLANS
     seed: int = 0
-    gate_by_relation: bool = False
+    gate_by_relation: bool = True
     follow_route: bool = True
 
     def __post_init__(self) -> None:
@@ -75,6 +80,7 @@ class LearnedPolicy:
 
     name = "learned"
     follows_exactly = False
+    sees_plans = True  # whether the policy may use other agents' plans (the marginal one may not)
 
     def __init__(self, predictor: M2IPredictor, config: LearnedPolicyConfig | None = None) -> None:
         if not isinstance(predictor, M2IPredictor):
@@ -116,38 +122,81 @@ class LearnedPolicy:
         d[~obs.valid[:, -1]] = np.inf
         return int(np.argmin(d))
 
-    def _choose(self, prediction: MarginalPrediction) -> int:
+    def _order(self, prediction: MarginalPrediction) -> list[int]:
+        """Modes in the order they are considered: by score, or one drawn first (SAMPLE)."""
+        ranked = [int(k) for k in np.argsort(-prediction.log_probs, kind="stable")]
         if self.config.mode is ModeChoice.SAMPLE:
             p = np.exp(prediction.log_probs - prediction.log_probs.max())
-            return int(self.rng.choice(len(p), p=p / p.sum()))
-        return prediction.best
+            drawn = int(self.rng.choice(len(p), p=p / p.sum()))
+            return [drawn] + [k for k in ranked if k != drawn]
+        return ranked
 
-    def finish(self, obs: Observation, prediction: MarginalPrediction, debug: dict) -> PolicyOutput:
-        """The plan from the model's samples (scene frame, the 80 steps after now)."""
-        k = self._choose(prediction)
+    def _plan(self, obs: Observation, future: np.ndarray) -> Plan:
+        """A predicted future (T_f, 2) as a plan from the agent's current state."""
         dt = self.context.dt_s if self.context else 0.1
         x, y, heading, _ = obs.state(self.agent)
-        future = prediction.trajectories[k]  # (T_f, 2)
         t = obs.t_s + dt * np.arange(future.shape[0] + 1)
         path = np.concatenate([[[x, y]], future])  # (T_f + 1, 2)
         if self.route is None:
-            plan = Plan.from_positions(t, path, heading0_rad=heading)
-        else:
-            if self.progress is None:  # the first projection searches the whole route, later ones near the last
+            return Plan.from_positions(t, path, heading0_rad=heading)
+        if self.progress is None:  # the first projection searches the whole route, later ones near the last
+            self.progress = RouteProgress(self.route, float(self.route.project(np.array([x, y]))[0]))
+        s_now = self.progress.s_m
+        step_m = np.linalg.norm(np.diff(path, axis=0), axis=1)  # (T_f,) the model's progress per step
+        # Sample noise of the predicted positions is not driving: smooth the speeds over 0.5 s.
+        speed = np.convolve(np.pad(step_m / dt, (2, 2), mode="edge"), np.ones(5) / 5, mode="valid")
+        s = np.minimum(s_now + np.concatenate([[0.0], np.cumsum(speed * dt)]), self.route.length_m)  # (T_f + 1,)
+        px, py, ph = self.route.pose_at(s)
+        return Plan(t, px, py, ph, np.concatenate([speed[:1], speed]))
+
+    def _first_conflict_s(self, obs: Observation, plan: Plan) -> float:
+        """When the plan's footprint (inflated by a margin) first overlaps a known plan of another
+        agent at the same time; infinity when it stays clear of all of them."""
+        c = self.context
+        assert c is not None
+        times = plan.t_s[1:]
+        xy = plan.xy_m[1:]
+        first = np.inf
+        for other, other_plan in obs.plans.items():
+            if other == self.agent:
+                continue
+            other_xy, covered = other_plan.positions_at(times)
+            heading_o = np.interp(times, other_plan.t_s, other_plan.heading_rad)
+            hit = boxes_overlap(xy, plan.heading_rad[1:], c.length_m[self.agent] + 2 * CLEARANCE_M,
+                                c.width_m[self.agent] + CLEARANCE_M, other_xy, heading_o,
+                                c.length_m[other], c.width_m[other]) & covered
+            if hit.any():
+                first = min(first, float(times[int(np.argmax(hit))] - obs.t_s))
+        return first
+
+    def finish(self, obs: Observation, prediction: MarginalPrediction, debug: dict) -> PolicyOutput:
+        """The plan from the model's samples (scene frame, the 80 steps after now)."""
+        x, y, _, _ = obs.state(self.agent)
+        if self.route is not None:
+            if self.progress is None:
                 self.progress = RouteProgress(self.route, float(self.route.project(np.array([x, y]))[0]))
-            s_now, _ = self.progress.update(x, y)
-            travelled = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
-            s = np.minimum(s_now + travelled, self.route.length_m)  # (T_f + 1,) the model's progress
-            px, py, ph = self.route.pose_at(s)
-            plan = Plan(t, px, py, ph, np.gradient(s, dt))
-        debug = dict(debug, chosen=k, modes_xy_m=prediction.trajectories, mode_log_probs=prediction.log_probs)
+            self.progress.update(x, y)
+        order = self._order(prediction)
+        chosen, plan = order[0], self._plan(obs, prediction.trajectories[order[0]])
+        if self.config.mode is ModeChoice.CLEAR_OF_PLANS and self.sees_plans:
+            latest = -1.0
+            for k in order:
+                candidate = self._plan(obs, prediction.trajectories[k])
+                conflict_s = self._first_conflict_s(obs, candidate)
+                if conflict_s > latest:
+                    chosen, plan, latest = k, candidate, conflict_s
+                if np.isinf(conflict_s):
+                    break
+        debug = dict(debug, chosen=chosen, modes_xy_m=prediction.trajectories, mode_log_probs=prediction.log_probs)
         return PolicyOutput(plan, debug)
 
 
 class MarginalPolicy(LearnedPolicy):
-    """Drives an agent by its marginal prediction (it ignores everyone's plans)."""
+    """Drives an agent by its marginal prediction. It ignores everyone's plans, so `CLEAR_OF_PLANS`
+    acts as `MOST_LIKELY` for it."""
 
     name = "marginal"
+    sees_plans = False
 
     def query(self, obs: Observation) -> tuple[MarginalQuery, dict]:
         other = self._other(obs)

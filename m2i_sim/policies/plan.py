@@ -118,13 +118,18 @@ class Plan:
         speed = float(np.interp(t, self.t_s, self.speed_mps)) if t <= self.end_s + 1e-9 else 0.0
         return x, y, heading, speed
 
-    def acceleration_at(self, t_s: float) -> float:
-        """Longitudinal acceleration (m/s^2) of the speed profile at a time (0 outside the plan)."""
+    def acceleration_at(self, t_s: float, window_s: float = 0.5) -> float:
+        """Mean longitudinal acceleration (m/s^2) of the speed profile over [t, t + window_s]
+        (0 outside the plan); the window keeps sample noise of learned plans out of it."""
         t = float(t_s)
         if t < self.t_s[0] or t >= self.t_s[-1]:
             return 0.0
-        k = int(np.searchsorted(self.t_s, t, side="right")) - 1
-        return float((self.speed_mps[k + 1] - self.speed_mps[k]) / (self.t_s[k + 1] - self.t_s[k]))
+        end = min(t + window_s, self.end_s)
+        if end - t < 1e-6:
+            return 0.0
+        v0 = float(np.interp(t, self.t_s, self.speed_mps))
+        v1 = float(np.interp(end, self.t_s, self.speed_mps))
+        return (v1 - v0) / (end - t)
 
     def resampled(self, t_s: np.ndarray) -> Plan:
         """The plan at other times (positions, headings and speeds interpolated)."""

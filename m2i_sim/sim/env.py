@@ -1,5 +1,6 @@
 """`CounterfactualEnv`: a scene behind gymnasium's reset/step API, registered as
-`"m2i_sim/Counterfactual-v0"` (`import m2i_sim`, then `gymnasium.make(ENV_ID, spec=...)`).
+`"m2i_sim/Counterfactual-v0"` (`m2i_sim.ENV_ID`: `import m2i_sim`, then `gymnasium.make(m2i_sim.ENV_ID,
+spec=...)`).
 
 The caller drives one agent (the scene's influencer by default, or any agent by name); every other
 agent is driven by its policy (the reactor by `reactor_policy`: M2I, marginal, oracle, IDM or
@@ -52,7 +53,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Generator
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import gymnasium
 import numpy as np
@@ -63,6 +64,7 @@ from m2i_sim.metrics.compliance import min_gap_m, overlaps, time_to_collision_s
 from m2i_sim.policies.external import ExternalPolicy
 from m2i_sim.policies.learned import LearnedPolicyConfig, ModeChoice, act_batched
 from m2i_sim.policies.route_tracking import RouteProgress
+from m2i_sim.predict.m2i import M2IPredictor
 from m2i_sim.scenario.geometry import box_corners
 from m2i_sim.scenario.types import RoadType
 from m2i_sim.sim.rollout import LoopView, _closed_loop
@@ -71,7 +73,6 @@ from m2i_sim.sim.scene_policies import make_policies
 from m2i_sim.sim.spec import load_spec
 from m2i_sim.sim.types import Rollout, RolloutConfig
 
-ENV_ID = "m2i_sim/Counterfactual-v0"
 ACTION_LOW = np.array([-8.0, -0.6], np.float32)  # (acceleration m/s^2, front-wheel steering rad)
 ACTION_HIGH = np.array([4.0, 0.6], np.float32)
 OBS_FIELDS = ("x_m", "y_m", "vx_mps", "vy_mps", "cos_heading", "sin_heading", "valid")
@@ -129,7 +130,7 @@ class CounterfactualEnv(gymnasium.Env):
       learned: the learned policies' `LearnedPolicyConfig` (replanning rate, mode choice).
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 10}
 
     def __init__(self, spec: str | Path | SimScene, controlled: str = "influencer",
                  reactor_policy: PolicyKind | str = PolicyKind.M2I, checkpoints: str | Path | None = None,
@@ -156,10 +157,8 @@ class CounterfactualEnv(gymnasium.Env):
             kinds[scene.reactor] = self.reactor_policy
         kinds[self.controlled] = PolicyKind.CV
         self._policy_scene = dataclasses.replace(scene, policies=tuple(kinds))
-        self.predictor = None
+        self.predictor: M2IPredictor | None = None
         if any(kinds[k] in LEARNED_KINDS for k in range(a) if k != scene.influencer):
-            from m2i_sim.predict.m2i import M2IPredictor  # torch: only for envs with learned agents
-
             self.predictor = M2IPredictor.from_checkpoints(checkpoints)
 
         self.agent_names = scene.names

@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from m2i_sim.errors import SpecError
+from m2i_sim.policies.learned import LearnedPolicyConfig
 from m2i_sim.policies.perturbations import (
     Compose,
     HardBrake,
@@ -38,7 +39,7 @@ from m2i_sim.sim.scene import PolicyKind, SimScene
 from m2i_sim.sim.scene_policies import make_policies
 from m2i_sim.sim.scoring import scene_drivable_area, score_rollout
 from m2i_sim.sim.spec import load_spec
-from m2i_sim.sim.types import Rollout, RolloutConfig
+from m2i_sim.sim.types import EventKind, Rollout, RolloutConfig
 
 SUITE_POLICIES = (PolicyKind.M2I, PolicyKind.MARGINAL, PolicyKind.CV, PolicyKind.IDM, PolicyKind.ORACLE)
 LEARNED = (PolicyKind.M2I, PolicyKind.MARGINAL)
@@ -51,6 +52,7 @@ class SuiteConfig:
     policies: tuple[PolicyKind, ...] = SUITE_POLICIES
     workers: int = 1
     checkpoints: Path | None = None
+    learned: LearnedPolicyConfig = dataclasses.field(default_factory=LearnedPolicyConfig)
     rollout: RolloutConfig = dataclasses.field(default_factory=RolloutConfig)
 
     def __post_init__(self) -> None:
@@ -88,24 +90,39 @@ def draw_perturbation(rng: np.random.Generator) -> Perturbation:
                      to_speed_mps=round(float(rng.uniform(0.0, 5.0)), 1), hold_s=round(float(rng.uniform(0.5, 2.0)), 1))
 
 
-def variants(scene: SimScene, count: int, seed: int, spec_index: int) -> list[tuple[Perturbation, SimScene]]:
-    """The spec's own plan, then `count - 1` feasible random perturbations of it (seeded per spec)."""
+def variants(scene: SimScene, count: int, seed: int, spec_index: int,
+             rollout_config: RolloutConfig) -> tuple[list[tuple[Perturbation, SimScene, Rollout]], int]:
+    """The spec's own plan, then `count - 1` random perturbations of it (seeded per spec), each with
+    its oracle-reactor rollout (the reference). A perturbation is redrawn when it is not kinematically
+    feasible, or when even the oracle reactor cannot avoid a collision under it (the influencer's
+    plan alone decides that outcome: nothing to compare a reactor on). Returns the variants and how
+    many draws were discarded as unavoidable collisions."""
     rng = np.random.default_rng(np.random.SeedSequence([0x5017E, seed, spec_index]))
-    out: list[tuple[Perturbation, SimScene]] = [(Compose(()), scene)]
+    out: list[tuple[Perturbation, SimScene, Rollout]] = []
+    unavoidable = 0
+    candidate: tuple[Perturbation, SimScene] | None = (Compose(()), scene)
     attempts = 0
     while len(out) < count:
         attempts += 1
         if attempts > 50 * count:
-            raise SpecError(f"{scene.name}: could not draw {count} feasible perturbations of the influencer plan")
-        perturbation = draw_perturbation(rng)
-        try:
-            plan = perturbation.apply(scene.influencer_plan)
-        except InfeasiblePlanError:
+            raise SpecError(f"{scene.name}: could not draw {count} usable perturbations of the influencer plan")
+        if candidate is None:
+            perturbation = draw_perturbation(rng)
+            try:
+                plan = perturbation.apply(scene.influencer_plan)
+            except InfeasiblePlanError:
+                continue
+            if plan.end_s < scene.horizon_steps * scene.dt_s:
+                continue
+            candidate = (perturbation, scene.with_plan(plan))
+        perturbation, variant = candidate
+        candidate = None
+        reference = rollout(variant, make_policies(variant, PolicyKind.ORACLE), rollout_config)
+        if any(e.kind is EventKind.COLLISION and variant.reactor in e.agents for e in reference.events):
+            unavoidable += 1
             continue
-        if plan.end_s < scene.horizon_steps * scene.dt_s:
-            continue
-        out.append((perturbation, scene.with_plan(plan)))
-    return out
+        out.append((perturbation, variant, reference))
+    return out, unavoidable
 
 
 @dataclasses.dataclass(frozen=True)
@@ -121,29 +138,31 @@ def _load_predictor(checkpoints: Path | None):
     return M2IPredictor.from_checkpoints(checkpoints)
 
 
-def run_spec(task: _SpecTask, predictor: Any = None) -> list[dict[str, Any]]:
-    """Every variant x policy rollout of one spec, scored; one row per rollout."""
+def run_spec(task: _SpecTask, predictor: Any = None) -> tuple[list[dict[str, Any]], int]:
+    """Every variant x policy rollout of one spec, scored (one row per rollout), and the number of
+    perturbations redrawn because the oracle reactor collided under them."""
     config = task.config
     scene = load_spec(task.path)
     if predictor is None and any(p in LEARNED for p in config.policies):
         predictor = _load_predictor(config.checkpoints)
-    drawn = variants(scene, config.variants_per_spec, config.seed, task.index)
+    drawn, unavoidable = variants(scene, config.variants_per_spec, config.seed, task.index, config.rollout)
     area = scene_drivable_area(scene)
-    references: list[Rollout] = [rollout(v, make_policies(v, PolicyKind.ORACLE), config.rollout) for _, v in drawn]
+    references = [reference for _, _, reference in drawn]
     rows: list[dict[str, Any]] = []
     for kind in config.policies:
         if kind is PolicyKind.ORACLE:
             results = references
         elif kind in LEARNED:
-            items = [(v, make_policies(v, kind, predictor=predictor), config.rollout) for _, v in drawn]
+            items = [(v, make_policies(v, kind, predictor=predictor, learned=config.learned), config.rollout)
+                     for _, v, _ in drawn]
             results = rollout_batched(items)
         else:
-            results = [rollout(v, make_policies(v, kind), config.rollout) for _, v in drawn]
-        for k, ((perturbation, variant), result, reference) in enumerate(zip(drawn, results, references)):
+            results = [rollout(v, make_policies(v, kind), config.rollout) for _, v, _ in drawn]
+        for k, ((perturbation, variant, reference), result) in enumerate(zip(drawn, results)):
             score = score_rollout(variant, result, reference, area)
             rows.append({"spec": scene.name, "variant": k, "perturbation": perturbation.name, "policy": kind.value,
                          **score.as_dict()})
-    return rows
+    return rows, unavoidable
 
 
 def _worker_init() -> None:
@@ -160,11 +179,13 @@ def run_suite(directory: Path, config: SuiteConfig,
         load_spec(f)
     tasks = [_SpecTask(str(f), i, config) for i, f in enumerate(files)]
     rows: list[dict[str, Any]] = []
-    done = 0
+    done = unavoidable = 0
     if config.workers == 1:
         predictor = _load_predictor(config.checkpoints) if any(p in LEARNED for p in config.policies) else None
         for task in tasks:
-            rows.extend(run_spec(task, predictor))
+            spec_rows, spec_unavoidable = run_spec(task, predictor)
+            rows.extend(spec_rows)
+            unavoidable += spec_unavoidable
             done += 1
             if progress:
                 progress(done, len(tasks))
@@ -172,13 +193,15 @@ def run_suite(directory: Path, config: SuiteConfig,
         ctx = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(min(config.workers, len(tasks), os.cpu_count() or 1), mp_context=ctx,
                                  initializer=_worker_init) as pool:
-            for result in pool.map(run_spec, tasks):
-                rows.extend(result)
+            for spec_rows, spec_unavoidable in pool.map(run_spec, tasks):
+                rows.extend(spec_rows)
+                unavoidable += spec_unavoidable
                 done += 1
                 if progress:
                     progress(done, len(tasks))
     return {"seed": config.seed, "variants_per_spec": config.variants_per_spec,
             "specs": [load_spec(f).name for f in files], "num_rollouts": len(rows),
+            "redrawn_unavoidable_collisions": unavoidable,
             "policies": summarise(rows, config.policies), "rollouts": rows}
 
 
