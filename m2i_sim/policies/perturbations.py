@@ -1,21 +1,23 @@
 """Counterfactual perturbations of a plan: named, composable, serialisable `Plan -> Plan` maps.
 
-Each one keeps the plan's path and changes when the agent is where on it (its arc length over
-time, s(t)): a delay or advance, a speed scale, a stop-and-wait at an arc length, a hard brake at
-a time. Transitions are smooth, and the result is checked: a plan whose acceleration leaves the
+Most keep the plan's path and change when the agent is where on it (its arc length over time,
+s(t)): a delay or advance, a speed scale, a stop-and-wait at an arc length, a hard brake at a
+time. Others move the path: a lateral offset, another route of the road; and one re-drives the
+influencer with a bolder or more timid gap acceptance (the oracle). Transitions are smooth, and the result is checked: a plan whose acceleration leaves the
 kinematic limit raises `InfeasiblePlanError` naming the perturbation, instead of being produced.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, ClassVar
 
 import numpy as np
 
 from m2i_sim.errors import SpecError
 from m2i_sim.policies.plan import Plan
+from m2i_sim.scenario.synthetic.routes import ROUTE_STEP_M, Route
 
 ACCEL_LIMIT_MPS2 = 10.4  # the kinematic limit Waymax uses (and the generator's)
 STEP_S = 0.1
@@ -23,6 +25,19 @@ STEP_S = 0.1
 
 class InfeasiblePlanError(SpecError):
     """A perturbation asked for more than a vehicle can do."""
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class PerturbationContext:
+    """What the road-aware perturbations need of the scene.
+
+    routes: the routes the influencer may take, by name (for `AlternateRoute`);
+    replan: re-drives the influencer with changed driver parameters and returns its new plan
+      (the oracle, for `GapAcceptance`), or None where the scene has no oracle.
+    """
+
+    routes: Mapping[str, Route] = dataclasses.field(default_factory=dict)
+    replan: Callable[[Mapping[str, float]], Plan] | None = None
 
 
 def _path(plan: Plan) -> tuple[np.ndarray, np.ndarray]:
@@ -79,7 +94,7 @@ class Perturbation:
 
     kind: ClassVar[str] = "identity"
 
-    def apply(self, plan: Plan) -> Plan:
+    def apply(self, plan: Plan, context: PerturbationContext | None = None) -> Plan:
         return plan
 
     @property
@@ -100,7 +115,7 @@ class TimeShift(Perturbation):
     delay_s: float = 0.0
     transition_s: float = 0.0  # 0: max(3 s, 2.5 |delay|)
 
-    def apply(self, plan: Plan) -> Plan:
+    def apply(self, plan: Plan, context: PerturbationContext | None = None) -> Plan:
         t = _grid(plan)
         span = self.transition_s or max(3.0, 2.5 * abs(self.delay_s))
         if span <= 1.5 * abs(self.delay_s):
@@ -117,7 +132,7 @@ class SpeedScale(Perturbation):
     factor: float = 1.0
     ramp_s: float = 2.0
 
-    def apply(self, plan: Plan) -> Plan:
+    def apply(self, plan: Plan, context: PerturbationContext | None = None) -> Plan:
         if self.factor <= 0:
             raise SpecError(f"{self.name}: the factor must be positive")
         t = _grid(plan)
@@ -156,7 +171,7 @@ class StopAndWait(Perturbation):
     decel_mps2: float = 4.0
     accel_mps2: float = 2.5
 
-    def apply(self, plan: Plan) -> Plan:
+    def apply(self, plan: Plan, context: PerturbationContext | None = None) -> Plan:
         state = {"stopped_at": None}
 
         def cap(t: float, s: float, v: float) -> float:
@@ -164,7 +179,8 @@ class StopAndWait(Perturbation):
                 if s >= self.at_m - 0.05 and v < 0.05:
                     state["stopped_at"] = t
                 else:
-                    return float(np.sqrt(2.0 * self.decel_mps2 * max(self.at_m - s, 0.0)))
+                    # Brake on a profile one step ahead, at 90% of the limit, so the stop is not overshot.
+                    return float(np.sqrt(2.0 * 0.9 * self.decel_mps2 * max(self.at_m - s - v * STEP_S, 0.0)))
             return 0.0 if t < state["stopped_at"] + self.wait_s else np.inf
 
         stopping_m = plan.speed_mps[0] ** 2 / (2 * self.decel_mps2)
@@ -187,7 +203,7 @@ class HardBrake(Perturbation):
     hold_s: float = 1.0
     accel_mps2: float = 2.5
 
-    def apply(self, plan: Plan) -> Plan:
+    def apply(self, plan: Plan, context: PerturbationContext | None = None) -> Plan:
         if self.decel_mps2 > ACCEL_LIMIT_MPS2:
             raise InfeasiblePlanError(f"{self.name}: braking at {self.decel_mps2} m/s^2 is above the "
                                       f"{ACCEL_LIMIT_MPS2} m/s^2 limit")
@@ -207,15 +223,88 @@ class HardBrake(Perturbation):
 
 
 @dataclasses.dataclass(frozen=True)
+class LateralOffset(Perturbation):
+    """Drive `offset_m` to the left of the plan's path (negative: right), blended in over `ramp_s`."""
+
+    kind: ClassVar[str] = "offset"
+    offset_m: float = 0.5
+    ramp_s: float = 2.0
+
+    def apply(self, plan: Plan, context: PerturbationContext | None = None) -> Plan:
+        blend = self.offset_m * _smoothstep((plan.t_s - plan.start_s) / max(self.ramp_s, STEP_S))  # (T,)
+        left = np.stack([-np.sin(plan.heading_rad), np.cos(plan.heading_rad)], axis=-1)
+        xy = plan.xy_m + blend[:, None] * left
+        moved = Plan.from_positions(plan.t_s, xy, heading0_rad=float(plan.heading_rad[0]))
+        lateral_accel = np.abs(np.gradient(np.gradient(blend, plan.t_s), plan.t_s))
+        if lateral_accel.max() > ACCEL_LIMIT_MPS2:
+            raise InfeasiblePlanError(f"{self.name}: the offset needs {lateral_accel.max():.1f} m/s^2 sideways")
+        return Plan(moved.t_s, moved.x_m, moved.y_m, moved.heading_rad, plan.speed_mps)
+
+
+@dataclasses.dataclass(frozen=True)
+class AlternateRoute(Perturbation):
+    """Drive the same speed profile (arc length over time) along another route of the road, e.g.
+    another exit from the same approach. Needs the scene's routes (a `PerturbationContext`)."""
+
+    kind: ClassVar[str] = "route"
+    route: str = ""
+
+    @property
+    def name(self) -> str:
+        return f"route({self.route})"
+
+    def apply(self, plan: Plan, context: PerturbationContext | None = None) -> Plan:
+        routes = context.routes if context is not None else {}
+        if self.route not in routes:
+            known = ", ".join(routes) or "none: this scene has no routes"
+            raise SpecError(f"{self.name}: unknown route {self.route!r} (known: {known})")
+        route = routes[self.route]
+        s0, lateral = (float(v) for v in route.project(plan.xy_m[0]))
+        if lateral > 2.0:
+            raise SpecError(f"{self.name}: the route does not pass where the plan starts ({lateral:.1f} m away)")
+        path_s, _ = _path(plan)
+        s = s0 + path_s
+        if s[-1] > route.length_m:
+            keep = s <= route.length_m
+            s, t, speed = s[keep], plan.t_s[keep], plan.speed_mps[keep]
+        else:
+            t, speed = plan.t_s, plan.speed_mps
+        x, y, heading = route.pose_at(s)
+        curvature = np.abs(np.interp(s, np.arange(len(route.curvature_1pm)) * ROUTE_STEP_M, route.curvature_1pm))
+        lateral_accel = speed**2 * curvature
+        if lateral_accel.max() > ACCEL_LIMIT_MPS2:
+            k = int(np.argmax(lateral_accel))
+            raise InfeasiblePlanError(f"{self.name}: {speed[k]:.1f} m/s through its curve needs "
+                                      f"{lateral_accel[k]:.1f} m/s^2 sideways")
+        return Plan(t, x, y, heading, speed)
+
+
+@dataclasses.dataclass(frozen=True)
+class GapAcceptance(Perturbation):
+    """A bolder (factor < 1) or more timid (> 1) influencer: its critical gap scaled, the plan
+    re-driven by the oracle. Needs a scene with an oracle (a `PerturbationContext.replan`)."""
+
+    kind: ClassVar[str] = "gap"
+    factor: float = 0.5
+
+    def apply(self, plan: Plan, context: PerturbationContext | None = None) -> Plan:
+        if self.factor <= 0:
+            raise SpecError(f"{self.name}: the factor must be positive")
+        if context is None or context.replan is None:
+            raise SpecError(f"{self.name}: needs a scene whose influencer the oracle can re-drive")
+        return context.replan({"critical_gap_factor": self.factor})
+
+
+@dataclasses.dataclass(frozen=True)
 class Compose(Perturbation):
     """Several perturbations applied in order."""
 
     kind: ClassVar[str] = "compose"
     parts: tuple[Perturbation, ...] = ()
 
-    def apply(self, plan: Plan) -> Plan:
+    def apply(self, plan: Plan, context: PerturbationContext | None = None) -> Plan:
         for part in self.parts:
-            plan = part.apply(plan)
+            plan = part.apply(plan, context)
         return plan
 
     @property
@@ -227,7 +316,8 @@ class Compose(Perturbation):
 
 
 PERTURBATIONS: dict[str, type[Perturbation]] = {
-    cls.kind: cls for cls in (Perturbation, TimeShift, SpeedScale, StopAndWait, HardBrake)}
+    cls.kind: cls for cls in (Perturbation, TimeShift, SpeedScale, StopAndWait, HardBrake, LateralOffset,
+                              AlternateRoute, GapAcceptance)}
 
 
 def perturbation_from_dict(data: dict[str, Any], where: str = "perturbation") -> Perturbation:
@@ -245,9 +335,14 @@ def perturbation_from_dict(data: dict[str, Any], where: str = "perturbation") ->
     extra = sorted(set(data) - names - {"kind"})
     if extra:
         raise SpecError(f"{where}.{extra[0]}: not a field of {kind} (fields: {', '.join(sorted(names))})")
-    values = {}
+    values: dict[str, Any] = {}
     for key in names & set(data):
         value = data[key]
+        if cls is AlternateRoute:
+            if not isinstance(value, str):
+                raise SpecError(f"{where}.{key}: expected a route name, got {value!r}")
+            values[key] = value
+            continue
         if isinstance(value, bool) or not isinstance(value, int | float) or not np.isfinite(value):
             raise SpecError(f"{where}.{key}: expected a finite number, got {value!r}")
         values[key] = float(value)

@@ -14,18 +14,20 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from m2i_sim.policies.plan import Plan
-from m2i_sim.scenario.synthetic.generator import SceneSetup
+from m2i_sim.scenario.synthetic.generator import SceneSetup, Simulation
 from m2i_sim.scenario.synthetic.routes import Route, RouteTables
 from m2i_sim.scenario.types import RoadMap
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class SyntheticRoutes:
-    """What the oracle driver needs of a synthetic scene: the family's route tables and the agents'
-    setup (routes, sizes, driver parameters)."""
+    """What the oracle driver needs of a synthetic scene: the family's route tables, the agents'
+    setup (routes, sizes, driver parameters) and their history in route coordinates ((H, A) arc
+    lengths and speeds up to "now")."""
 
     tables: RouteTables
     setup: SceneSetup
+    history: Simulation
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

@@ -46,6 +46,7 @@ from typing import Any
 import numpy as np
 
 from m2i_sim.errors import SpecError
+from m2i_sim.policies.perturbations import PerturbationContext
 from m2i_sim.policies.plan import Plan
 from m2i_sim.policies.types import SceneContext, SyntheticRoutes
 from m2i_sim.scenario.synthetic.generator import SceneSetup, Simulation, simulate
@@ -75,12 +76,16 @@ class _Table:
         self.data, self.where = data, where
         unknown = sorted(set(data) - set(allowed))
         if unknown:
-            raise SpecError(f"{where}.{unknown[0]}: unknown field (known: {', '.join(allowed)})")
+            raise SpecError(f"{self.field(unknown[0])}: unknown field (known: {', '.join(allowed)})")
+
+    def field(self, key: str) -> str:
+        """How errors name a field: `file: key` at the top level, `file: table.key` inside a table."""
+        return f"{self.where} {key}" if self.where.endswith(":") else f"{self.where}.{key}"
 
     def get(self, key: str, kind: type | tuple[type, ...], default: Any = ..., *, positive: bool = False) -> Any:
         if key not in self.data:
             if default is ...:
-                raise SpecError(f"{self.where}.{key}: missing")
+                raise SpecError(f"{self.field(key)}: missing")
             return default
         value = self.data[key]
         kinds = kind if isinstance(kind, tuple) else (kind,)
@@ -88,20 +93,20 @@ class _Table:
             value = float(value)
         if isinstance(value, bool) and bool not in kinds or not isinstance(value, kinds):
             names = " or ".join(k.__name__ for k in kinds)
-            raise SpecError(f"{self.where}.{key}: expected {names}, got {type(value).__name__} {value!r}")
+            raise SpecError(f"{self.field(key)}: expected {names}, got {type(value).__name__} {value!r}")
         if isinstance(value, float) and not np.isfinite(value):
-            raise SpecError(f"{self.where}.{key}: expected a finite number, got {value}")
+            raise SpecError(f"{self.field(key)}: expected a finite number, got {value}")
         if positive and value <= 0:
-            raise SpecError(f"{self.where}.{key}: expected a positive value, got {value}")
+            raise SpecError(f"{self.field(key)}: expected a positive value, got {value}")
         return value
 
     def numbers(self, key: str) -> np.ndarray:
         value = self.get(key, list)
         if not value or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in value):
-            raise SpecError(f"{self.where}.{key}: expected a non-empty list of numbers")
+            raise SpecError(f"{self.field(key)}: expected a non-empty list of numbers")
         arr = np.asarray(value, np.float64)
         if not np.isfinite(arr).all():
-            raise SpecError(f"{self.where}.{key}: expected finite numbers")
+            raise SpecError(f"{self.field(key)}: expected finite numbers")
         return arr
 
 
@@ -216,6 +221,42 @@ def oracle_simulation(scene_setup: SceneSetup, tables: RouteTables, history: Sim
     return simulate(scene_setup, tables, history.s_m.shape[0] + steps_after_now, forced_s_m, history)
 
 
+def oracle_plan(setup: SceneSetup, tables: RouteTables, history: Simulation, agent: int, horizon_steps: int,
+                driver_scale: Mapping[str, float] | None = None) -> Plan:
+    """What the oracle driver makes `agent` do from the history on (everyone driven by the oracle),
+    over the horizon plus `PLAN_EXTRA_S`; `driver_scale` multiplies its driver parameters
+    (e.g. {"critical_gap_s": 0.5} for a bolder driver)."""
+    if driver_scale:
+        fields = {}
+        for name in DRIVER_FIELDS:
+            values = getattr(setup.driver, name).copy()
+            if name in driver_scale:
+                values[agent] = values[agent] * driver_scale[name]
+            fields[name] = values
+        setup = dataclasses.replace(setup, driver=DriverParams(**fields))
+    extra = horizon_steps + round(PLAN_EXTRA_S / DT_S)
+    sim = oracle_simulation(setup, tables, history, extra)
+    t = (np.arange(CURRENT_INDEX, sim.s_m.shape[0]) - CURRENT_INDEX) * DT_S
+    route = int(setup.route_index[agent])
+    return route_plan(tables, route, t, sim.s_m[CURRENT_INDEX:, agent], sim.v_mps[CURRENT_INDEX:, agent])
+
+
+def perturbation_context(scene: SimScene) -> PerturbationContext:
+    """The road-aware perturbations' view of a scene: its routes by name, and the oracle re-driving
+    the influencer (for synthetic scenes)."""
+    synthetic = scene.context.synthetic
+    if synthetic is None:
+        return PerturbationContext()
+    routes = {route.spec.name: route for route in synthetic.tables.routes}
+
+    def replan(change: Mapping[str, float]) -> Plan:
+        scale = {"critical_gap_s": float(change.get("critical_gap_factor", 1.0))}
+        return oracle_plan(synthetic.setup, synthetic.tables, synthetic.history, scene.influencer,
+                           scene.horizon_steps, scale)
+
+    return PerturbationContext(routes=routes, replan=replan)
+
+
 def load_spec(path: str | Path) -> SimScene:
     """Read and validate a spec file."""
     path = Path(path)
@@ -230,25 +271,28 @@ def load_spec(path: str | Path) -> SimScene:
 
 def scene_from_spec(data: Mapping[str, Any], where: str = "spec") -> SimScene:
     """A `SimScene` from a parsed spec (see the module docstring for the fields)."""
-    top = _Table(data, where, ("name", "description", "family", "horizon_s", "seed", "agents", "plan", "relations"))
-    family = Family.parse(top.get("family", str)) if "family" in data else None
-    if family is None:
-        raise SpecError(f"{where}.family: missing")
+    top = _Table(data, f"{where}:", ("name", "description", "family", "horizon_s", "seed", "agents", "plan",
+                                     "relations"))
+    family_name = top.get("family", str)
+    try:
+        family = Family.parse(family_name)
+    except SpecError as err:
+        raise SpecError(f"{where}: {err}") from None
     horizon_s = top.get("horizon_s", float, 8.0, positive=True)
     horizon_steps = round(horizon_s / DT_S)
     seed = top.get("seed", int, 0)
     tables = route_tables(family)
     raw_agents = top.get("agents", list)
     if len(raw_agents) < 2:
-        raise SpecError(f"{where}.agents: expected at least two agents (the influencer and the reactor)")
+        raise SpecError(f"{where}: agents: expected at least two agents (the influencer and the reactor)")
     agents = [_agent(raw, k, where, tables) for k, raw in enumerate(raw_agents)]
     names = [a.name for a in agents]
     if len(set(names)) != len(names):
-        raise SpecError(f"{where}.agents: agent names must be unique, got {names}")
+        raise SpecError(f"{where}: agents: agent names must be unique, got {names}")
     for role in ("influencer", "reactor"):
         count = sum(a.role == role for a in agents)
         if count != 1:
-            raise SpecError(f"{where}.agents: expected exactly one agent with role = {role!r}, got {count}")
+            raise SpecError(f"{where}: agents: expected exactly one agent with role = {role!r}, got {count}")
     influencer = next(k for k, a in enumerate(agents) if a.role == "influencer")
     reactor = next(k for k, a in enumerate(agents) if a.role == "reactor")
 
@@ -282,11 +326,7 @@ def scene_from_spec(data: Mapping[str, Any], where: str = "spec") -> SimScene:
     if kind == "profile":
         plan = _profile_plan(plan_table, agents[influencer], tables, horizon_s)
     elif kind == "oracle":
-        extra = horizon_steps + round(PLAN_EXTRA_S / DT_S)
-        sim = oracle_simulation(setup, tables, history, extra)
-        t = (np.arange(CURRENT_INDEX, sim.s_m.shape[0]) - CURRENT_INDEX) * DT_S
-        plan = route_plan(tables, agents[influencer].route, t, sim.s_m[CURRENT_INDEX:, influencer],
-                          sim.v_mps[CURRENT_INDEX:, influencer])
+        plan = oracle_plan(setup, tables, history, influencer, horizon_steps)
     else:
         raise SpecError(f"{where}: plan.kind: expected 'oracle' or 'profile', got {kind!r}")
 
@@ -294,7 +334,7 @@ def scene_from_spec(data: Mapping[str, Any], where: str = "spec") -> SimScene:
     routes = tuple(tables.routes[r] for r in route_index)
     context = SceneContext(road=layout.road_map, length_m=length.astype(np.float32), width_m=width.astype(np.float32),
                            agent_type=np.full(len(agents), int(AgentType.VEHICLE), np.int8), routes=routes,
-                           dt_s=DT_S, current_index=CURRENT_INDEX, synthetic=SyntheticRoutes(tables, setup))
+                           dt_s=DT_S, current_index=CURRENT_INDEX, synthetic=SyntheticRoutes(tables, setup, history))
     return SimScene(name=top.get("name", str, Path(where).stem), context=context, network=layout.network,
                     history=_tracks(history.s_m, history.v_mps, route_index, tables, length, width),
                     influencer=influencer, reactor=reactor, influencer_plan=plan, relations=tuple(relations),
