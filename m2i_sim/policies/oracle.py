@@ -47,8 +47,13 @@ class OracleTraffic:
             self._progress = [RouteProgress(route, float(route.project(np.array([obs.x_m[a, 0], obs.y_m[a, 0]]))[0]))
                               for a, route in enumerate(self.routes)]
         for step in range(len(self._s_hist), obs.step + 1):
-            s = np.array([self._progress[a].update(float(obs.x_m[a, step]), float(obs.y_m[a, step]))[0]
-                          for a in range(num)])
+            known = obs.arc_length_m[:, step] if obs.arc_length_m is not None else np.full(num, np.nan)
+            s = np.empty(num)
+            for a in range(num):
+                if np.isfinite(known[a]):  # the simulator tracks it already
+                    s[a] = self._progress[a].s_m = float(known[a])
+                else:
+                    s[a] = self._progress[a].update(float(obs.x_m[a, step]), float(obs.y_m[a, step]))[0]
             v = np.hypot(obs.vx_mps[:, step], obs.vy_mps[:, step])
             self._s_hist.append(s)
             self._v_hist.append(v)

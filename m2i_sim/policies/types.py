@@ -71,6 +71,8 @@ class Observation:
       plans: the current plans of other agents that a reactor may condition on (the scripted
              influencer's, and those of reactors already replanned at this step), by agent.
       influencer: the agent this one reacts to (from the scene's relation DAG), or None.
+      arc_length_m: (A, step + 1) each agent's arc length along its route (NaN without one), as the
+             simulator tracks it, or None.
     """
 
     step: int
@@ -83,6 +85,7 @@ class Observation:
     valid: np.ndarray
     plans: Mapping[int, Plan]
     influencer: int | None = None
+    arc_length_m: np.ndarray | None = None
 
     def state(self, agent: int) -> tuple[float, float, float, float]:
         """(x_m, y_m, heading_rad, speed_mps) of an agent now."""

@@ -16,6 +16,8 @@ import numpy as np
 
 from m2i_sim.policies.plan import Plan
 
+WINDOW_S = 1.5  # the plan is searched from just before now to this far ahead (plus the look-ahead at low speed)
+
 
 @dataclasses.dataclass(frozen=True)
 class ControllerConfig:
@@ -58,9 +60,11 @@ def _nearest_on_path(xy: np.ndarray, p: np.ndarray) -> tuple[int, float, float]:
 def track(plan: Plan, t_s: float, x_m: float, y_m: float, heading_rad: float, speed_mps: float,
           length_m: float, config: ControllerConfig) -> Control:
     """The inputs that follow `plan` from the vehicle state at scene time `t_s`."""
-    # Only the part of the plan from shortly before now matters.
+    # Only the part of the plan from shortly before now to past the look-ahead matters.
     start = max(int(np.searchsorted(plan.t_s, t_s)) - 2, 0)
-    xy = plan.xy_m[start:]
+    reach_s = t_s + WINDOW_S + config.lookahead_min_m / max(speed_mps, 1.0)
+    stop = max(int(np.searchsorted(plan.t_s, reach_s)) + 1, start + 2)
+    xy = np.stack([plan.x_m[start:stop], plan.y_m[start:stop]], axis=-1)
     s_cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
     p = np.array([x_m, y_m])
     if len(xy) < 2 or s_cum[-1] < 1e-3:  # a standing plan: stop where it stands
@@ -91,9 +95,9 @@ def track(plan: Plan, t_s: float, x_m: float, y_m: float, heading_rad: float, sp
     steering = math.atan(2.0 * math.tan(math.asin(sin_beta)))
 
     # Speed: feed-forward + feedback on where and how fast the plan says to be one step on.
-    ref_x, ref_y, _, ref_speed = plan.state_at(t_s)
-    ref_k, ref_u, _ = _nearest_on_path(xy, np.array([ref_x, ref_y]))
-    s_ref = s_cum[ref_k] + ref_u * (s_cum[ref_k + 1] - s_cum[ref_k])
+    # The plan's points are timed: where it should be now is its arc length at time t.
+    s_ref = float(np.interp(t_s, plan.t_s[start:stop], s_cum))
+    ref_speed = float(np.interp(t_s, plan.t_s, plan.speed_mps)) if t_s <= plan.end_s else 0.0
     along_error = s_ref - s_here
     accel = (plan.acceleration_at(t_s) + config.speed_gain_1ps * (ref_speed - speed_mps)
              + config.position_gain_1ps2 * along_error)

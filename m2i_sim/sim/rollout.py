@@ -158,6 +158,13 @@ def _closed_loop(scene: SimScene, policies: Mapping[int, Policy], config: Rollou
     parents = _parents(graph, num)
     levels = _levels(graph, parents)
     learned = [a for a in range(num) if isinstance(policies[a], LearnedPolicy)]
+    # Arc lengths along the routes (NaN without one), tracked once here and shared with the policies.
+    arc_length = np.full((num, total), np.nan)
+    for agent, route in enumerate(context.routes):
+        if route is not None:
+            progress = RouteProgress(route, float(route.project(np.array([x[agent, 0], y[agent, 0]]))[0]))
+            arc_length[agent, :ci + 1] = [progress.update(float(x[agent, k]), float(y[agent, k]))[0]
+                                          for k in range(ci + 1)]
     plans: dict[int, Plan] = {}
     replans: list[Replan] = []
     events: list[Event] = []
@@ -172,7 +179,7 @@ def _closed_loop(scene: SimScene, policies: Mapping[int, Policy], config: Rollou
         now_s = float(t_s[step])
         due = [a for a in range(num) if (step - ci) % max(int(policies[a].replan_every_steps), 1) == 0]
         if due and config.relations is RelationSource.PREDICTED and any(a in learned for a in due):
-            obs_now = _observation(step, now_s, x, y, heading, vx, vy, valid, plans, None)
+            obs_now = _observation(step, now_s, x, y, heading, vx, vy, valid, arc_length, plans, None)
             predictor = policies[next(a for a in due if a in learned)].predictor  # type: ignore[attr-defined]
             graph = predicted_graph(predictor, obs_now, context, config.relation_radius_m)
             new_parents = _parents(graph, num)
@@ -186,7 +193,7 @@ def _closed_loop(scene: SimScene, policies: Mapping[int, Policy], config: Rollou
             levels = _levels(graph, parents)
         for level in sorted({levels[a] for a in due}):
             at_level = [a for a in due if levels[a] == level]
-            observations = {a: _observation(step, now_s, x, y, heading, vx, vy, valid, plans, parents[a])
+            observations = {a: _observation(step, now_s, x, y, heading, vx, vy, valid, arc_length, plans, parents[a])
                             for a in at_level}
             batch = [a for a in at_level if a in learned]
             outputs: dict[int, PolicyOutput] = {}
@@ -215,6 +222,9 @@ def _closed_loop(scene: SimScene, policies: Mapping[int, Policy], config: Rollou
             speed = float(vehicle.speed)
             vx[agent, k], vy[agent, k] = speed * np.cos(vehicle.heading), speed * np.sin(vehicle.heading)
             valid[agent, k] = True
+            progress = getattr(vehicle, "progress", None)
+            if progress is not None:
+                arc_length[agent, k] = progress.s_m
             if agent in log_valid:
                 times = log_valid[agent]
                 valid[agent, k] = times[0] - 1e-6 <= t_s[k] <= times[-1] + 1e-6
@@ -240,11 +250,11 @@ def _name(scene: SimScene, agent: int | None) -> str:
     return "none" if agent is None else scene.names[agent]
 
 
-def _observation(step: int, now_s: float, x, y, heading, vx, vy, valid, plans: Mapping[int, Plan],
+def _observation(step: int, now_s: float, x, y, heading, vx, vy, valid, arc_length, plans: Mapping[int, Plan],
                  influencer: int | None) -> Observation:
     cut = slice(0, step + 1)
     return Observation(step, now_s, x[:, cut], y[:, cut], heading[:, cut], vx[:, cut], vy[:, cut], valid[:, cut],
-                       dict(plans), influencer)
+                       dict(plans), influencer, arc_length[:, cut])
 
 
 def _collision_events(scene: SimScene, x, y, heading, valid, ci: int) -> list[Event]:
