@@ -10,18 +10,20 @@ import numpy as np
 import pytest
 from highway_env.vehicle.behavior import IDMVehicle
 
+from m2i_sim.errors import ScenarioError
 from m2i_sim.policies.learned import LearnedPolicyConfig, M2IReactorPolicy, ModeChoice
 from m2i_sim.policies.perturbations import StopAndWait
 from m2i_sim.policies.plan import Plan
 from m2i_sim.policies.route_tracking import RouteProgress
 from m2i_sim.predict.m2i import M2IPredictor
+from m2i_sim.scenario.relation_labels import graph_from_edges
 from m2i_sim.scenario.types import CURRENT_INDEX
 from m2i_sim.sim.rollout import rollout, rollout_batched
 from m2i_sim.sim.scene import PolicyKind
 from m2i_sim.sim.scene_policies import make_policies
 from m2i_sim.sim.scoring import score_rollout
 from m2i_sim.sim.spec import load_spec, oracle_simulation, scene_from_spec
-from m2i_sim.sim.types import EventKind, RolloutConfig, Tracking
+from m2i_sim.sim.types import EventKind, RelationSource, RolloutConfig, Tracking
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
 
@@ -202,3 +204,21 @@ def test_a_collision_is_an_event_and_scored(left_turn):
     assert any(e.kind is EventKind.COLLISION and left_turn.reactor in e.agents for e in result.events)
     score = score_rollout(scene, result)
     assert score.reactor_collided and score.compliance.min_gap_m == 0.0
+
+
+def test_predicted_relations_make_a_dag_each_replan(predictor):
+    scene = scene_from_spec(_chain_spec())
+    result = rollout(scene, make_policies(scene, predictor=predictor),
+                     RolloutConfig(relations=RelationSource.PREDICTED, horizon_steps=10))
+    learned = [r for r in result.replans if r.agent in (1, 2)]
+    assert learned and all(r.influencer in (None, 0, 1, 2) and r.influencer != r.agent for r in learned)
+    # Without a predicted influencer the reactor predicts marginally.
+    assert all((r.debug["conditioned_on"] is None) or (r.debug["conditioned_on"] == r.influencer) for r in learned)
+
+
+def test_graph_from_edges_breaks_the_weakest_edge_of_a_cycle():
+    graph = graph_from_edges([0, 1, 2], {(0, 1): 0.9, (1, 2): 0.8, (2, 0): 0.55})
+    assert graph.dropped.tolist() == [[2, 0]]
+    assert graph.order.tolist() == [0, 1, 2]
+    with pytest.raises(ScenarioError, match="edges"):
+        graph_from_edges([0, 1], {(0, 3): 1.0})
