@@ -39,8 +39,8 @@ CLEARANCE_M = 0.5  # CLEAR_OF_PLANS: margin around the agent's box, metres
 class ModeChoice(enum.Enum):
     MOST_LIKELY = "most_likely"  # the highest-scoring sample
     SAMPLE = "sample"  # one sample drawn by the samples' probabilities, from the policy's seeded generator
-    # the highest-scoring sample whose footprint stays clear of the other agents' known plans (the
-    # influencer's); if none does, the one whose first conflict comes latest
+    # the highest-scoring sample whose footprint stays clear of the influencer's plan (the one plan the
+    # reactor is given); if none does, the one whose first conflict comes latest
     CLEAR_OF_PLANS = "clear_of_plans"
 
 
@@ -150,23 +150,24 @@ class LearnedPolicy:
         return Plan(t, px, py, ph, np.concatenate([speed[:1], speed]))
 
     def _first_conflict_s(self, obs: Observation, plan: Plan) -> float:
-        """When the plan's footprint (inflated by a margin) first overlaps a known plan of another
-        agent at the same time; infinity when it stays clear of all of them."""
+        """When the plan's footprint (inflated by a margin) first overlaps the influencer's plan at the
+        same time; infinity when it stays clear (or there is no influencer plan to check)."""
         c = self.context
         assert c is not None
         times = plan.t_s[1:]
         xy = plan.xy_m[1:]
         first = np.inf
-        for other, other_plan in obs.plans.items():
-            if other == self.agent:
-                continue
-            other_xy, covered = other_plan.positions_at(times)
-            heading_o = np.interp(times, other_plan.t_s, other_plan.heading_rad)
-            hit = boxes_overlap(xy, plan.heading_rad[1:], c.length_m[self.agent] + 2 * CLEARANCE_M,
-                                c.width_m[self.agent] + CLEARANCE_M, other_xy, heading_o,
-                                c.length_m[other], c.width_m[other]) & covered
-            if hit.any():
-                first = min(first, float(times[int(np.argmax(hit))] - obs.t_s))
+        influencer = obs.influencer
+        if influencer is None or influencer not in obs.plans or influencer == self.agent:
+            return first
+        other_plan = obs.plans[influencer]
+        other_xy, covered = other_plan.positions_at(times)
+        heading_o = np.interp(times, other_plan.t_s, other_plan.heading_rad)
+        hit = boxes_overlap(xy, plan.heading_rad[1:], c.length_m[self.agent] + 2 * CLEARANCE_M,
+                            c.width_m[self.agent] + CLEARANCE_M, other_xy, heading_o,
+                            c.length_m[influencer], c.width_m[influencer]) & covered
+        if hit.any():
+            first = float(times[int(np.argmax(hit))] - obs.t_s)
         return first
 
     def finish(self, obs: Observation, prediction: MarginalPrediction, debug: dict) -> PolicyOutput:

@@ -70,6 +70,16 @@ class LoopView:
     replans: list[Replan] = dataclasses.field(default_factory=list)
 
 
+class MeasuredRoad(Road):
+    """A highway-env road whose collisions are measured afterwards (from the recorded states), not
+    simulated: stepping skips highway-env's pairwise collision handling (A^2 Python calls a step,
+    30 ms with the 250 agents of a real scene), which our vehicles switch off anyway."""
+
+    def step(self, dt: float) -> None:
+        for vehicle in self.vehicles:
+            vehicle.step(dt)
+
+
 def _declared_graph(scene: SimScene) -> RelationGraph:
     edges = {(rel.influencer, rel.reactor): float(len(scene.relations) - k) for k, rel in enumerate(scene.relations)}
     return graph_from_edges(range(scene.num_agents), edges)
@@ -126,7 +136,8 @@ def _closed_loop(scene: SimScene, policies: Mapping[int, Policy], config: Rollou
     t_s = (np.arange(total) - ci) * dt
     tracking_error = np.full((num, total), np.nan)
 
-    road = Road(network=scene.network, vehicles=[], np_random=np.random.RandomState(0), record_history=False)
+    road = MeasuredRoad(network=scene.network, vehicles=[], np_random=np.random.RandomState(0),
+                        record_history=False)
     context = scene.context
     vehicles = []
     for agent in range(num):
@@ -168,8 +179,14 @@ def _closed_loop(scene: SimScene, policies: Mapping[int, Policy], config: Rollou
     plans: dict[int, Plan] = {}
     replans: list[Replan] = []
     events: list[Event] = []
-    # Log-replayed agents are valid where their log is.
-    log_valid = {a: policies[a].plan.t_s for a in range(num) if getattr(policies[a], "name", "") == "log"}
+    # Log-replayed agents are valid exactly at their logged valid steps (their plan's times): they
+    # appear, disappear and skip gaps as in the log (the plan interpolates across a gap unseen).
+    log_valid: dict[int, np.ndarray] = {}
+    for a in range(num):
+        if getattr(policies[a], "name", "") == "log":
+            logged = np.rint(policies[a].plan.t_s / dt).astype(np.int64) + ci
+            log_valid[a] = np.zeros(total, bool)
+            log_valid[a][logged[(logged >= 0) & (logged < total)]] = True
     if view is not None:
         view.t_s, view.x_m, view.y_m, view.heading_rad, view.vx_mps, view.vy_mps, view.valid = (
             t_s, x, y, heading, vx, vy, valid)
@@ -226,8 +243,7 @@ def _closed_loop(scene: SimScene, policies: Mapping[int, Policy], config: Rollou
             if progress is not None:
                 arc_length[agent, k] = progress.s_m
             if agent in log_valid:
-                times = log_valid[agent]
-                valid[agent, k] = times[0] - 1e-6 <= t_s[k] <= times[-1] + 1e-6
+                valid[agent, k] = log_valid[agent][k]
             if isinstance(vehicle, PlanVehicle) and not vehicle.exact and vehicle.external is None:
                 ref, covered = plans[agent].positions_at(np.array([t_s[k]]))
                 if covered[0]:

@@ -33,6 +33,8 @@ Other agents take `role = "other"` (the default) and `policy = "oracle" | "idm" 
 `[[relations]]` entries (`influencer = "name"`, `reactor = "name"`) add influence edges beyond the
 pair (chains of reactors). The history (the 1 s before "now") is each agent's constant-speed
 approach along its route. Any error names the file, the field and why.
+
+A spec with a `[womd]` table instead runs a real scene from a WOMD file (see `_womd_scene`).
 """
 
 from __future__ import annotations
@@ -55,6 +57,12 @@ from m2i_sim.scenario.synthetic.oracle import BehaviourSpec, DriverParams
 from m2i_sim.scenario.synthetic.routes import RouteTables, route_tables
 from m2i_sim.scenario.types import CURRENT_INDEX, DT_S, AgentType, Relation, Tracks
 from m2i_sim.sim.scene import PolicyKind, SimScene
+from m2i_sim.sim.womd_scene import (
+    DEFAULT_HORIZON_S,
+    scene_from_womd,
+    womd_scenario,
+    womd_scenario_ids,
+)
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -269,8 +277,59 @@ def load_spec(path: str | Path) -> SimScene:
     return scene_from_spec(data, str(path))
 
 
+WOMD_TOP_FIELDS = ("name", "description", "womd", "horizon_s")
+WOMD_FIELDS = ("file", "scenario_id", "influencer", "reactor", "horizon_s")
+
+
+def _womd_scene(data: Mapping[str, Any], where: str) -> SimScene:
+    """A real scene from a spec with a `[womd]` table (no `family`, `agents`, `plan`, ...):
+
+        name = "ped-crossing"             # optional (default: the spec file's name)
+        [womd]
+        file = "../data/womd/womd_scenario_input.tfrecord"   # relative to the spec file, or absolute
+        scenario_id = "ee519cf571686d19"
+        influencer = 2694                 # optional track ids (default: the interacting pair,
+        reactor = 625                     #   ordered by its relation; see sim.womd_scene)
+        horizon_s = 8.0                   # optional, here or at the top level; at most the log's 8 s
+
+    The influencer follows its logged future, every other agent replays its log, the reactor's
+    policy is m2i (commands may override it). See `sim.womd_scene.scene_from_womd`.
+    """
+    for key in ("family", "agents", "plan", "relations", "seed"):
+        if key in data:
+            raise SpecError(f"{where}: {key}: not allowed with [womd] (a real scene takes its road, agents and "
+                            f"the influencer's plan from the file)")
+    top = _Table(data, f"{where}:", WOMD_TOP_FIELDS)
+    table = _Table(top.get("womd", dict), f"{where}: womd", WOMD_FIELDS)
+    if "horizon_s" in data and "horizon_s" in table.data:
+        raise SpecError(f"{where}: womd.horizon_s: given twice (here and at the top level)")
+    at = table if "horizon_s" in table.data else top
+    horizon_s = at.get("horizon_s", float, DEFAULT_HORIZON_S, positive=True)
+    file = Path(table.get("file", str)).expanduser()
+    if not file.is_absolute():
+        file = Path(where).parent / file
+    if not file.exists():
+        raise SpecError(f"{table.field('file')}: no such file or directory: {file}")
+    if "scenario_id" not in table.data:
+        found = ", ".join(womd_scenario_ids(file)) or "no scenario"
+        raise SpecError(f"{table.field('scenario_id')}: missing (the file holds: {found})")
+    scenario_id = table.get("scenario_id", str)
+    pair = {key: table.get(key, int, None) for key in ("influencer", "reactor")}
+    name = top.get("name", str, Path(where).stem)
+    try:
+        scenario = womd_scenario(file, scenario_id)
+        return scene_from_womd(scenario, influencer=pair["influencer"], reactor=pair["reactor"],
+                               horizon_s=horizon_s, name=name, source=f"{where} ({scenario.source}#{scenario_id})")
+    except SpecError as err:  # "<field>: why" from the loader -> "<file>: womd.<field>: why"
+        message = str(err)
+        raise SpecError((at if message.startswith("horizon_s") else table).field(message)) from None
+
+
 def scene_from_spec(data: Mapping[str, Any], where: str = "spec") -> SimScene:
-    """A `SimScene` from a parsed spec (see the module docstring for the fields)."""
+    """A `SimScene` from a parsed spec (see the module docstring for the fields; a spec with a
+    `[womd]` table is a real scene, see `_womd_scene`)."""
+    if "womd" in data:
+        return _womd_scene(data, where)
     top = _Table(data, f"{where}:", ("name", "description", "family", "horizon_s", "seed", "agents", "plan",
                                      "relations"))
     family_name = top.get("family", str)

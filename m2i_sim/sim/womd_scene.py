@@ -1,0 +1,404 @@
+"""Real scenes: a WOMD `Scenario` -> a closed-loop `SimScene` on a highway-env road built from its map.
+
+The road (`build_road`, `road_network`): one `PolyLaneFixedWidth` per lane-centre polyline, of width
+`LANE_WIDTH_M` (the WOMD map gives lane boundaries, not widths, and the reader keeps neither, so
+every lane is 4 m wide). A lane with id L runs from node "L:start" to node "L:end"; the map's
+`lane_successors` (L -> M) glue "L:end" and "M:start" into one node, named after the smallest
+(lane id, start/end) of the nodes glued together. Polylines highway-env cannot build (fewer than two
+distinct points, or shorter than `MIN_LANE_LENGTH_M`: its splines sample every metre) are skipped;
+a skipped lane still joins its predecessors to its successors (a zero-length connector), so
+connectivity survives it.
+
+The scene (`scene_from_womd`):
+- history: every agent's 11 logged steps up to "now" (`current_index`), `log`: the full tracks;
+- the interacting pair: the influencer follows its logged future (or a perturbed copy, via
+  `SimScene.with_plan`), the reactor is driven by `reactor_policy` (m2i by default). Who is the
+  influencer: the scene's relation if known, else the project's labeler (`label_pair`, the M2I
+  closest-approach heuristic) on the logged future, else (NONE) the first of `interacting`;
+- the influencer's plan: its logged states at the valid steps from "now" on. Across a gap in its
+  log the plan interpolates linearly between the last state before and the first after; after its
+  last valid step it stands where the log last saw it (that is how a `Plan` ends);
+- every other agent replays its log (`PolicyKind.LOG`); the rollout marks it valid exactly at its
+  logged valid steps, so agents appear, disappear and skip gaps as in the log. Agents with fewer
+  than two valid steps in the whole log cannot be replayed and are left out of the scene;
+- routes: None for everyone (the m2i reactor follows its raw predicted positions); names
+  "<type>-<track id>" (e.g. "vehicle-625").
+
+The drivable area for off-road (`womd_drivable_area`): the lanes widened to `LANE_WIDTH_M`, cut back
+at the road edges and widened up to them; see its docstring.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+import shapely
+from highway_env.road.lane import PolyLaneFixedWidth
+from highway_env.road.road import RoadNetwork
+
+from m2i_sim.errors import SpecError
+from m2i_sim.metrics.compliance import drivable_area
+from m2i_sim.policies.plan import Plan
+from m2i_sim.policies.types import SceneContext
+from m2i_sim.scenario.relation_labels import label_pair
+from m2i_sim.scenario.types import (
+    AgentType,
+    Relation,
+    RoadMap,
+    RoadType,
+    Scenario,
+    Tracks,
+)
+from m2i_sim.scenario.womd import iter_womd
+from m2i_sim.sim.scene import REACTOR_POLICIES, PolicyKind, SimScene
+
+LANE_WIDTH_M = 4.0
+MIN_LANE_LENGTH_M = 1.0  # highway-env's LinearSpline2D samples every 1 m and needs two samples
+DUPLICATE_POINT_M = 1e-3  # consecutive vertices closer than this are one vertex
+EDGE_STRIP_M = LANE_WIDTH_M / 2  # how far either side of a road edge the edge decides (see womd_drivable_area)
+EDGE_ORIENT_RADIUS_M = 8.0  # lane points this close to an edge vote on which side of it the road is
+DEFAULT_HORIZON_S = 8.0
+
+LaneIndex = tuple[str, str, int]
+
+
+# ----------------------------------------------------------------------------------------------
+# The road network
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class WomdRoad:
+    """A WOMD map as a highway-env road.
+
+    Attributes:
+      network:    the highway-env `RoadNetwork`.
+      lane_index: map lane id -> highway-env lane index (from node, to node, position), built lanes only.
+      skipped:    lane ids whose polylines were degenerate (left out of the network).
+    """
+
+    network: RoadNetwork
+    lane_index: Mapping[int, LaneIndex]
+    skipped: tuple[int, ...]
+
+
+def _clean_polyline(points: np.ndarray) -> np.ndarray | None:
+    """The polyline without repeated consecutive vertices, or None when highway-env cannot build it."""
+    pts = np.asarray(points, np.float64)
+    if pts.shape[0] < 2:
+        return None
+    keep = np.concatenate([[True], np.linalg.norm(np.diff(pts, axis=0), axis=1) > DUPLICATE_POINT_M])
+    pts = pts[keep]
+    if pts.shape[0] < 2 or np.linalg.norm(np.diff(pts, axis=0), axis=1).sum() < MIN_LANE_LENGTH_M:
+        return None
+    return pts
+
+
+class _Nodes:
+    """Union-find over lane ends (lane id, 0 = start / 1 = end)."""
+
+    def __init__(self) -> None:
+        self.parent: dict[tuple[int, int], tuple[int, int]] = {}
+
+    def find(self, key: tuple[int, int]) -> tuple[int, int]:
+        root = key
+        while self.parent.get(root, root) != root:
+            root = self.parent[root]
+        while key != root:  # path compression
+            self.parent[key], key = root, self.parent.get(key, key)
+        return root
+
+    def union(self, a: tuple[int, int], b: tuple[int, int]) -> None:
+        ra, rb = self.find(a), self.find(b)
+        if ra != rb:  # the smaller key names the node
+            lo, hi = min(ra, rb), max(ra, rb)
+            self.parent[hi] = lo
+
+    def name(self, key: tuple[int, int]) -> str:
+        lane, side = self.find(key)
+        return f"{lane}:{'end' if side else 'start'}"
+
+
+class WomdRoadNetwork(RoadNetwork):
+    """A `RoadNetwork` whose closest-lane search is one numpy pass over every lane segment.
+
+    highway-env searches lane by lane in Python (every vehicle does it once when it is created:
+    ~10 ms per vehicle on a real map of ~200 lanes, seconds for a scene of 250 agents). The criterion
+    is the same in spirit: distance to the lane plus the absolute heading difference (radians) to it
+    there, lowest wins. Add lanes with `add_polyline_lane`, then call `freeze()`.
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._points: dict[LaneIndex, np.ndarray] = {}
+        self._lane_indices: list[LaneIndex] = []
+        self._seg_lane: np.ndarray | None = None
+
+    def add_polyline_lane(self, start: str, end: str, points_m: np.ndarray, width_m: float) -> LaneIndex:
+        """A `PolyLaneFixedWidth` through (n, 2) distinct points from node `start` to node `end`."""
+        self.add_lane(start, end, PolyLaneFixedWidth([(float(x), float(y)) for x, y in points_m], width=width_m))
+        index = (start, end, len(self.graph[start][end]) - 1)
+        self._points[index] = np.asarray(points_m, np.float64)
+        self._seg_lane = None  # freeze() again
+        return index
+
+    def freeze(self) -> None:
+        """Gather the lanes' segments for `get_closest_lane_index`."""
+        starts, ends, owners = [], [], []
+        self._lane_indices = []
+        for index, pts in self._points.items():
+            starts.append(pts[:-1])
+            ends.append(pts[1:])
+            owners.append(np.full(len(pts) - 1, len(self._lane_indices)))
+            self._lane_indices.append(index)
+        self._seg_start = np.concatenate(starts) if starts else np.zeros((0, 2))
+        seg = (np.concatenate(ends) if ends else np.zeros((0, 2))) - self._seg_start
+        self._seg_length = np.maximum(np.linalg.norm(seg, axis=1), 1e-9)
+        self._seg_dir = seg / self._seg_length[:, None]
+        self._seg_heading = np.arctan2(seg[:, 1], seg[:, 0])
+        self._seg_lane = np.concatenate(owners) if owners else np.zeros(0, np.int64)
+
+    def get_closest_lane_index(self, position: np.ndarray, heading: float | None = None) -> LaneIndex:
+        if self._seg_lane is None or not len(self._seg_lane):
+            return super().get_closest_lane_index(position, heading)
+        rel = np.asarray(position, np.float64)[None, :] - self._seg_start  # (N, 2)
+        along = np.clip((rel * self._seg_dir).sum(axis=1), 0.0, self._seg_length)
+        cost = np.linalg.norm(rel - along[:, None] * self._seg_dir, axis=1)  # (N,) distance to each segment
+        if heading is not None:
+            cost = cost + np.abs((float(heading) - self._seg_heading + np.pi) % (2 * np.pi) - np.pi)
+        return self._lane_indices[int(self._seg_lane[int(np.argmin(cost))])]
+
+
+def build_road(road: RoadMap, lane_width_m: float = LANE_WIDTH_M) -> WomdRoad:
+    """The highway-env road of a map's lane centres (see the module docstring)."""
+    lanes = np.flatnonzero(road.polyline_type == RoadType.LANE_CENTER)
+    lane_ids = {int(road.polyline_id[i]) for i in lanes}
+    polylines: dict[int, np.ndarray] = {}
+    skipped: list[int] = []
+    for i in lanes:
+        pts = _clean_polyline(road.polyline(int(i)))
+        if pts is None:
+            skipped.append(int(road.polyline_id[i]))
+        else:
+            polylines[int(road.polyline_id[i])] = pts
+    nodes = _Nodes()
+    for lane in skipped:  # a degenerate lane joins what enters it to what leaves it
+        nodes.union((lane, 0), (lane, 1))
+    for src, dst in road.lane_successors.tolist():
+        if src in lane_ids and dst in lane_ids:
+            nodes.union((int(src), 1), (int(dst), 0))
+    network = WomdRoadNetwork()
+    index: dict[int, LaneIndex] = {}
+    for lane, pts in polylines.items():
+        index[lane] = network.add_polyline_lane(nodes.name((lane, 0)), nodes.name((lane, 1)), pts, lane_width_m)
+    network.freeze()
+    return WomdRoad(network, index, tuple(skipped))
+
+
+def road_network(road: RoadMap, lane_width_m: float = LANE_WIDTH_M) -> RoadNetwork:
+    """The highway-env `RoadNetwork` of a map's lane centres (`build_road(road).network`)."""
+    return build_road(road, lane_width_m).network
+
+
+# ----------------------------------------------------------------------------------------------
+# The drivable area
+
+
+def _oriented_edge(edge: np.ndarray, lane_points: shapely.STRtree, lane_xy: np.ndarray) -> np.ndarray:
+    """The edge with the road on its left: WOMD's convention, kept unless the lane points within
+    `EDGE_ORIENT_RADIUS_M` lie mostly on its right (then it is reversed)."""
+    line = shapely.linestrings(edge)
+    near = lane_points.query(line, predicate="dwithin", distance=EDGE_ORIENT_RADIUS_M)
+    if not len(near):
+        return edge
+    points = shapely.points(lane_xy[near])
+    s = shapely.line_locate_point(line, points)
+    ahead = shapely.get_coordinates(shapely.line_interpolate_point(line, s + 0.1))
+    behind = shapely.get_coordinates(shapely.line_interpolate_point(line, np.maximum(s - 0.1, 0.0)))
+    direction, offset = ahead - behind, lane_xy[near] - behind
+    cross = direction[:, 0] * offset[:, 1] - direction[:, 1] * offset[:, 0]
+    return edge[::-1] if (cross < 0).sum() > (cross > 0).sum() else edge
+
+
+def _edge_strips(edge: np.ndarray, width_m: float) -> tuple[shapely.Geometry, shapely.Geometry]:
+    """The `width_m` strips on the left (road) and the right (off-road) side of an edge.
+
+    A closed edge (an island, a median, a block's outline) is split into its inside and outside
+    bands instead (GEOS's single-sided buffer of a closed line covers both sides): counter-clockwise
+    rings have the road inside, clockwise ones outside.
+    """
+    line = shapely.linestrings(edge)
+    if len(edge) >= 4 and np.linalg.norm(edge[0] - edge[-1]) <= DUPLICATE_POINT_M:
+        band = shapely.buffer(line, width_m, cap_style="flat")
+        inside = shapely.make_valid(shapely.polygons(edge))
+        inner, outer = shapely.intersection(band, inside), shapely.difference(band, inside)
+        return (inner, outer) if shapely.is_ccw(shapely.linearrings(edge)) else (outer, inner)
+    return (shapely.buffer(line, width_m, single_sided=True), shapely.buffer(line, -width_m, single_sided=True))
+
+
+def womd_drivable_area(road: RoadMap, lane_width_m: float = LANE_WIDTH_M,
+                       edge_strip_m: float = EDGE_STRIP_M) -> shapely.Geometry:
+    """The drivable area of a real map, with its road edges as the limit:
+
+        area = (lanes - off_strips) | on_strips
+
+    lanes: every lane centre widened to `lane_width_m` (`metrics.compliance.drivable_area`);
+    on_strips / off_strips: the `edge_strip_m` wide strips on the road side and on the other side of
+    every road edge. WOMD orients road edges with the road on their left (port side), the convention
+    of its Sim Agents off-road metric; an edge whose nearby lane centres lie mostly on its right is
+    reversed first. So within a strip of an edge, the edge decides (a lane widened past a curb is cut
+    back there, the shoulder up to the curb is added); farther from every edge, the lanes decide;
+    where two strips overlap (a narrow median between two carriageways) the road side wins. The
+    strips end flat at the edge's end points, so a gap in the edges (a driveway, the map's crop)
+    leaves the lanes in charge there. A map without road edges is its lanes alone.
+    """
+    lanes = [pts for pts in (_clean_polyline(p) for p in road.polylines_of_type(RoadType.LANE_CENTER))
+             if pts is not None]
+    edges = [pts for pts in (_clean_polyline(p) for p in road.polylines_of_type(RoadType.ROAD_EDGE))
+             if pts is not None]
+    if not lanes:
+        raise SpecError("road: the map has no lane centre to drive on")
+    area = drivable_area(lanes, lane_width_m / 2)
+    if edges:
+        lane_xy = np.concatenate(lanes)
+        tree = shapely.STRtree(shapely.points(lane_xy))
+        strips = [_edge_strips(_oriented_edge(e, tree, lane_xy), edge_strip_m) for e in edges]
+        on = shapely.union_all([strip[0] for strip in strips])
+        off = shapely.union_all([strip[1] for strip in strips])
+        area = shapely.union(shapely.difference(area, off), on)
+    shapely.prepare(area)
+    return area
+
+
+# ----------------------------------------------------------------------------------------------
+# The scene
+
+
+def agent_name(agent_type: int, track_id: int) -> str:
+    """'<type>-<track id>', e.g. 'vehicle-625'."""
+    try:
+        kind = AgentType(int(agent_type)).name.lower()
+    except ValueError:
+        kind = "agent"
+    return f"{kind}-{int(track_id)}"
+
+
+def _index_of(tracks: Tracks, track_id: int, field: str, pair: tuple[int, int]) -> int:
+    hits = np.flatnonzero(tracks.track_id == int(track_id))
+    if not len(hits):
+        raise SpecError(f"{field}: no track with id {track_id} in the scene (the interacting pair is "
+                        f"{int(tracks.track_id[pair[0]])}, {int(tracks.track_id[pair[1]])})")
+    return int(hits[0])
+
+
+def _default_pair(scenario: Scenario) -> tuple[int, int]:
+    """(influencer, reactor) of the interacting pair: the scene's relation, else the labeler, else the first."""
+    first, second = (int(i) for i in scenario.interacting)
+    relation = scenario.relation
+    if relation is None or relation.is_none:
+        relation = label_pair(scenario.tracks, first, second, scenario.current_index)
+    if relation.is_none:
+        return first, second
+    return relation.influencer, relation.reactor
+
+
+def _pair(scenario: Scenario, influencer: int | None, reactor: int | None) -> tuple[int, int]:
+    """(influencer, reactor) as scenario agent indices, from optional track ids."""
+    tracks = scenario.tracks
+    pair = (int(scenario.interacting[0]), int(scenario.interacting[1]))
+    if influencer is None and reactor is None:
+        return _default_pair(scenario)
+    inf = None if influencer is None else _index_of(tracks, influencer, "influencer", pair)
+    rea = None if reactor is None else _index_of(tracks, reactor, "reactor", pair)
+    if inf is None or rea is None:
+        given, field, other_field = (rea, "reactor", "influencer") if inf is None else (inf, "influencer", "reactor")
+        if given not in pair:
+            raise SpecError(f"{other_field}: needed when the {field} (track {int(tracks.track_id[given])}) is not one "
+                            f"of the interacting pair ({int(tracks.track_id[pair[0]])}, "
+                            f"{int(tracks.track_id[pair[1]])})")
+        other = pair[1] if given == pair[0] else pair[0]
+        inf, rea = (other, given) if inf is None else (given, other)
+    if inf == rea:
+        raise SpecError(f"reactor: the influencer and the reactor are both track {int(tracks.track_id[inf])}")
+    return inf, rea
+
+
+def _logged_plan(tracks: Tracks, agent: int, current_index: int, dt_s: float) -> Plan:
+    """The agent's logged states at its valid steps from "now" on, scene time (0 = now)."""
+    steps = np.flatnonzero(tracks.valid[agent, current_index:]) + current_index
+    if len(steps) < 2:
+        raise SpecError(f"influencer: track {int(tracks.track_id[agent])} has {len(steps)} valid step(s) from now "
+                        f"on; its logged plan needs two")
+    return Plan((steps - current_index) * dt_s, tracks.x_m[agent, steps], tracks.y_m[agent, steps],
+                np.unwrap(tracks.heading_rad[agent, steps].astype(np.float64)),
+                np.hypot(tracks.vx_mps[agent, steps], tracks.vy_mps[agent, steps]))
+
+
+def _subset(tracks: Tracks, keep: np.ndarray, steps: slice = slice(None)) -> Tracks:
+    return Tracks(**{f.name: (getattr(tracks, f.name)[keep][:, steps] if getattr(tracks, f.name).ndim == 2
+                              else getattr(tracks, f.name)[keep]) for f in dataclasses.fields(Tracks)})
+
+
+def scene_from_womd(scenario: Scenario, *, influencer: int | None = None, reactor: int | None = None,
+                    horizon_s: float = DEFAULT_HORIZON_S, reactor_policy: PolicyKind = PolicyKind.M2I,
+                    name: str | None = None, source: str | None = None) -> SimScene:
+    """A closed-loop scene from a real (WOMD) scenario (see the module docstring).
+
+    `influencer` / `reactor` are track ids (default: the interacting pair, ordered by its relation);
+    giving one of the pair picks the other as its partner. Both must be valid "now". `horizon_s`
+    may not run past the log. Errors are `SpecError`s naming the argument.
+    """
+    if not isinstance(reactor_policy, PolicyKind) or reactor_policy not in REACTOR_POLICIES + (PolicyKind.LOG,):
+        raise SpecError(f"reactor_policy: expected a reactor PolicyKind, got {reactor_policy!r}")
+    tracks, ci, dt = scenario.tracks, int(scenario.current_index), float(scenario.dt_s)
+    if not (isinstance(horizon_s, int | float) and np.isfinite(horizon_s) and horizon_s > 0):
+        raise SpecError(f"horizon_s: expected a positive number of seconds, got {horizon_s!r}")
+    horizon_steps = round(float(horizon_s) / dt)
+    logged_steps = tracks.num_steps - 1 - ci
+    if horizon_steps < 1 or horizon_steps > logged_steps:
+        raise SpecError(f"horizon_s: expected 0 < horizon_s <= {logged_steps * dt:.1f} s (the log after now), "
+                        f"got {horizon_s}")
+    inf, rea = _pair(scenario, influencer, reactor)
+    for field, agent in (("influencer", inf), ("reactor", rea)):
+        if not tracks.valid[agent, ci]:
+            raise SpecError(f"{field}: track {int(tracks.track_id[agent])} is not valid now (step {ci})")
+    plan = _logged_plan(tracks, inf, ci, dt)
+
+    keep = np.flatnonzero(tracks.valid.sum(axis=1) >= 2)  # replayable agents (the pair is among them)
+    where = {int(a): k for k, a in enumerate(keep)}
+    log = _subset(tracks, keep)
+    history = _subset(tracks, keep, slice(0, ci + 1))
+    num = len(keep)
+    policies = [PolicyKind.LOG] * num
+    policies[where[rea]] = reactor_policy
+    names = tuple(agent_name(t, i) for t, i in zip(log.agent_type, log.track_id))
+    context = SceneContext(road=scenario.road, length_m=log.length_m.astype(np.float32),
+                           width_m=log.width_m.astype(np.float32), agent_type=log.agent_type.copy(),
+                           routes=(None,) * num, dt_s=dt, current_index=ci, synthetic=None)
+    return SimScene(name=name or scenario.scenario_id, context=context,
+                    network=build_road(scenario.road).network, history=history,
+                    influencer=where[inf], reactor=where[rea], influencer_plan=plan,
+                    relations=(Relation(where[inf], where[rea]),), policies=tuple(policies), names=names,
+                    horizon_steps=horizon_steps, log=log,
+                    source=source or f"{scenario.source}#{scenario.scenario_id}")
+
+
+def womd_scenario_ids(path: str | Path) -> list[str]:
+    """The scenario ids of a WOMD file (or directory / glob), in file order."""
+    return [scenario.scenario_id for scenario in iter_womd(Path(path))]
+
+
+def womd_scenario(path: str | Path, scenario_id: str) -> Scenario:
+    """The scenario `scenario_id` of a WOMD file (or directory / glob, see `load_womd`).
+
+    A missing id is a `SpecError` on `scenario_id` listing the ids found; a damaged file is the
+    reader's `FormatError` (naming the file and record).
+    """
+    found = []
+    for scenario in iter_womd(Path(path)):
+        if scenario.scenario_id == scenario_id:
+            return scenario
+        found.append(scenario.scenario_id)
+    raise SpecError(f"scenario_id: no scenario {scenario_id!r} in {path} (found: {', '.join(found) or 'none'})")

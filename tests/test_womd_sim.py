@@ -1,0 +1,257 @@
+"""Real scenes in closed loop: the highway-env road from WOMD lane centres, `scene_from_womd`, log replay,
+off-road against the road edges, and `[womd]` specs (on the shared WOMD files, never copied here)."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+import shapely
+
+import m2i_sim
+from m2i_sim.errors import SpecError
+from m2i_sim.metrics.compliance import drivable_area, off_road
+from m2i_sim.policies.perturbations import HardBrake
+from m2i_sim.predict.m2i import M2IPredictor
+from m2i_sim.scenario.relation_labels import label_pair
+from m2i_sim.scenario.types import AgentType, RoadType
+from m2i_sim.sim.rollout import rollout
+from m2i_sim.sim.scene import PolicyKind
+from m2i_sim.sim.scene_policies import make_policies
+from m2i_sim.sim.scoring import scene_drivable_area, score_rollout
+from m2i_sim.sim.spec import load_spec
+from m2i_sim.sim.types import RolloutConfig
+from m2i_sim.sim.womd_scene import (
+    LANE_WIDTH_M,
+    build_road,
+    scene_from_womd,
+    womd_drivable_area,
+    womd_scenario,
+)
+
+WOMD_DIR = Path(__file__).resolve().parents[2] / "shared" / "data" / "womd"
+SCENARIO_FILE = WOMD_DIR / "womd_scenario_input.tfrecord"
+SCENARIO_ID = "ee519cf571686d19"
+PAIR_IDS = {625, 2694}  # objects_of_interest of that scene (docs/womd_format.md)
+FILES = ("motion_data_one_scenario.tfrecord", "womd_scenario_input.tfrecord", "motion_data_one_example.tfrecord")
+
+pytestmark = pytest.mark.skipif(not SCENARIO_FILE.exists(), reason=f"shared WOMD files not found at {WOMD_DIR}")
+
+
+@pytest.fixture(scope="module")
+def scenario():
+    return womd_scenario(SCENARIO_FILE, SCENARIO_ID)
+
+
+@pytest.fixture(scope="module")
+def scene(scenario):
+    return scene_from_womd(scenario, horizon_s=2.0)
+
+
+@pytest.fixture(scope="module")
+def cv_result(scene):
+    return rollout(scene, make_policies(scene, PolicyKind.CV))
+
+
+# ---------------------------------------------------------------------------------- road network
+
+
+@pytest.mark.parametrize("name", FILES)
+def test_road_network_has_one_lane_per_lane_centre(name):
+    scenario = next(iter(m2i_sim.load_womd(WOMD_DIR / name)))
+    road = scenario.road
+    lanes = np.flatnonzero(road.polyline_type == RoadType.LANE_CENTER)
+    built = build_road(road)
+    graph_lanes = [lane for ends in built.network.graph.values() for lst in ends.values() for lane in lst]
+    assert len(built.lane_index) + len(built.skipped) == len(lanes) > 100
+    assert len(graph_lanes) == len(built.lane_index)
+    assert len(built.skipped) <= 3  # only degenerate polylines are left out
+    ids = road.polyline_id.tolist()
+    for lane_id in built.skipped:
+        pts = road.polyline(ids.index(lane_id))
+        assert len(pts) < 2 or np.linalg.norm(np.diff(pts, axis=0), axis=1).sum() < 1.0
+    # A lane runs through its polyline: its ends and every vertex are on it.
+    for lane_id, index in list(built.lane_index.items())[::10]:
+        lane = built.network.get_lane(index)
+        pts = road.polyline(ids.index(lane_id)).astype(np.float64)
+        np.testing.assert_allclose(lane.position(0.0, 0.0), pts[0], atol=1e-6)
+        np.testing.assert_allclose(lane.position(lane.length, 0.0), pts[-1], atol=1e-3)
+        assert lane.length == pytest.approx(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum(), rel=1e-6, abs=1e-3)
+        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+        for s, vertex in list(zip(arc, pts))[1:-1:5]:
+            np.testing.assert_allclose(lane.position(float(s), 0.0), vertex, atol=1e-4)
+        assert lane.width_at(0.0) == LANE_WIDTH_M
+    # Successors share a node: the end node of a lane is the start node of its successor, also
+    # through a left-out (degenerate) lane between them.
+    links = road.lane_successors.tolist()
+    assert len(links) > 100 or name == "motion_data_one_example.tfrecord"  # tf.Examples carry no connectivity
+    for a, b in links:
+        if a in built.lane_index and b in built.lane_index:
+            assert built.lane_index[a][1] == built.lane_index[b][0]
+    for lane_id in built.skipped:
+        before = [a for a, b in links if b == lane_id and a in built.lane_index]
+        after = [b for a, b in links if a == lane_id and b in built.lane_index]
+        for a in before:
+            for b in after:
+                assert built.lane_index[a][1] == built.lane_index[b][0]
+
+
+def test_closest_lane_search_finds_the_lane_under_a_point(scenario):
+    built = build_road(scenario.road)
+    ids = scenario.road.polyline_id.tolist()
+    lane_of = {index: lane_id for lane_id, index in built.lane_index.items()}
+    for lane_id in list(built.lane_index)[::5]:
+        pts = scenario.road.polyline(ids.index(lane_id)).astype(np.float64)
+        k = len(pts) // 2
+        heading = float(np.arctan2(*(pts[k + 1] - pts[k])[::-1]))
+        found = lane_of[built.network.get_closest_lane_index(pts[k], heading)]
+        found_line = shapely.LineString(scenario.road.polyline(ids.index(found)))
+        assert shapely.distance(found_line, shapely.Point(pts[k])) < 1e-3  # that lane or one through the same point
+
+
+# ---------------------------------------------------------------------------------- the scene
+
+
+def test_scene_from_womd_puts_the_interacting_pair_in_charge(scenario, scene):
+    ci = scenario.current_index
+    assert {int(scene.log.track_id[scene.influencer]), int(scene.log.track_id[scene.reactor])} == PAIR_IDS
+    first, second = (int(i) for i in scenario.interacting)
+    label = label_pair(scenario.tracks, first, second, ci)  # the default: the labeler on the logged future
+    assert not label.is_none
+    assert scene.log.track_id[scene.influencer] == scenario.tracks.track_id[label.influencer]
+    assert scene.history.num_steps == ci + 1 and scene.log.num_steps == scenario.tracks.num_steps
+    assert scene.context.synthetic is None and all(route is None for route in scene.context.routes)
+    assert scene.policies[scene.reactor] is PolicyKind.M2I
+    assert all(kind is PolicyKind.LOG for a, kind in enumerate(scene.policies) if a != scene.reactor)
+    assert scene.num_agents == int((scenario.tracks.valid.sum(axis=1) >= 2).sum())  # unreplayable agents dropped
+    assert scene.names[scene.reactor] == f"vehicle-{int(scene.log.track_id[scene.reactor])}"
+    assert len(set(scene.names)) == scene.num_agents
+    # The influencer's plan is its logged future at its valid steps.
+    inf = scene.influencer
+    steps = np.flatnonzero(scene.log.valid[inf, ci:]) + ci
+    np.testing.assert_allclose(scene.influencer_plan.t_s, (steps - ci) * scenario.dt_s)
+    np.testing.assert_allclose(scene.influencer_plan.xy_m, scene.log.xy_m[inf, steps], atol=1e-6)
+
+
+def test_the_pair_can_be_chosen_and_bad_choices_are_named(scenario):
+    swapped = scene_from_womd(scenario, reactor=2694, horizon_s=1.0)
+    assert (int(swapped.log.track_id[swapped.influencer]), int(swapped.log.track_id[swapped.reactor])) == (625, 2694)
+    with pytest.raises(SpecError, match="influencer: no track with id 12345"):
+        scene_from_womd(scenario, influencer=12345)
+    with pytest.raises(SpecError, match="reactor: needed when the influencer"):
+        other = next(int(i) for i in scenario.tracks.track_id if int(i) not in PAIR_IDS)
+        scene_from_womd(scenario, influencer=other)
+    with pytest.raises(SpecError, match="horizon_s"):
+        scene_from_womd(scenario, horizon_s=9.0)
+
+
+def test_others_replay_their_log_exactly_and_appear_as_logged(scene, cv_result):
+    ci, end = scene.current_index, cv_result.num_steps
+    log = scene.log
+    others = [a for a in range(scene.num_agents) if a != scene.reactor]
+    assert set(np.array(cv_result.policies)[others]) == {"log", "scripted"}
+    logged_valid = log.valid[others, ci:end]
+    # Valid exactly where the log is: agents appear, disappear and skip gaps as recorded.
+    np.testing.assert_array_equal(cv_result.valid[others, ci:], logged_valid)
+    assert (~log.valid[others, ci] & log.valid[others, ci + 1:end].any(axis=1)).any()  # some appear later
+    assert (np.diff(log.valid[others, ci:end].astype(int), axis=1) == 1).any()  # some come back after a gap
+    xy = cv_result.xy_m[others, ci:]
+    np.testing.assert_allclose(xy[logged_valid], log.xy_m[others, ci:end][logged_valid], atol=1e-4)
+    assert cv_result.valid[scene.reactor, ci:].all() and np.isfinite(cv_result.xy_m[scene.reactor]).all()
+
+
+def test_off_road_is_measured_against_the_road_edges(scene, cv_result):
+    area = scene_drivable_area(scene)
+    score = score_rollout(scene, cv_result, None, area)
+    assert score.compliance.reactor_off_road_steps is not None
+    # The log's own vehicles in motion are on the road.
+    log = scene.log
+    moving = log.valid & (log.speed_mps > 2.0) & (log.agent_type == AgentType.VEHICLE)[:, None]
+    off = off_road(log.xy_m[[scene.reactor]], log.heading_rad[[scene.reactor]], log.length_m[[scene.reactor]],
+                   log.width_m[[scene.reactor]], log.valid[[scene.reactor]], area)
+    assert not off.any() and moving[scene.reactor].any()
+    # Against the lanes alone: the edges cut lanes widened past a curb back, and add the shoulders.
+    lanes = [p for p in scene.context.road.polylines_of_type(RoadType.LANE_CENTER) if len(p) >= 2
+             and np.linalg.norm(np.diff(p, axis=0), axis=1).sum() >= 1.0]
+    lanes_only = drivable_area(lanes, LANE_WIDTH_M / 2)
+    cut, added = lanes_only.difference(area), area.difference(lanes_only)
+    assert cut.area > 1.0 and added.area > 1.0
+    edges = shapely.union_all([shapely.LineString(e) for e in scene.context.road.polylines_of_type(RoadType.ROAD_EDGE)])
+    assert shapely.distance(edges, cut.representative_point()) <= LANE_WIDTH_M / 2 + 1e-6
+    # A map without road edges is its lanes alone.
+    assert womd_drivable_area(scene.context.road, edge_strip_m=1e-3).area == pytest.approx(lanes_only.area, rel=0.01)
+
+
+def test_log_reference_is_the_reactor_replaying_its_log(scene, cv_result):
+    reference = rollout(scene, make_policies(scene, PolicyKind.LOG))
+    ci, r = scene.current_index, scene.reactor
+    valid = scene.log.valid[r, ci:reference.num_steps]
+    np.testing.assert_allclose(reference.xy_m[r, ci:][valid], scene.log.xy_m[r, ci:reference.num_steps][valid],
+                               atol=1e-4)
+    self_score = score_rollout(scene, reference, reference, scene_drivable_area(scene))
+    assert self_score.fidelity.ade_m == pytest.approx(0.0, abs=1e-9)
+    assert score_rollout(scene, cv_result, reference).fidelity.ade_m > 0.0
+
+
+def test_m2i_reactor_runs_on_a_real_scene_under_a_perturbed_plan(scene):
+    predictor = M2IPredictor.from_checkpoints()
+    braking = scene.with_plan(HardBrake(at_s=0.2, decel_mps2=4.0).apply(scene.influencer_plan))
+    result = rollout(braking, make_policies(braking, PolicyKind.M2I, predictor=predictor),
+                     RolloutConfig(horizon_steps=4))  # one replan: it checks its modes against 250 logged plans
+    ci, r = scene.current_index, scene.reactor
+    assert result.policies[r] == "m2i" and any(rep.agent == r for rep in result.replans)
+    assert result.valid[r, ci:].all() and np.isfinite(result.xy_m[r]).all()
+    inf_xy, _ = braking.influencer_plan.positions_at(result.t_s[ci:])
+    np.testing.assert_allclose(result.xy_m[scene.influencer, ci:], inf_xy, atol=1e-6)
+
+
+# ---------------------------------------------------------------------------------- specs
+
+
+def _spec(tmp_path: Path, body: str) -> Path:
+    path = tmp_path / "real.toml"
+    path.write_text(body, encoding="utf-8")
+    return path
+
+
+def test_a_womd_spec_loads_the_scene(tmp_path):
+    relative = os.path.relpath(SCENARIO_FILE, tmp_path)
+    spec = _spec(tmp_path, f'name = "ped-crossing"\n[womd]\nfile = "{relative}"\nscenario_id = "{SCENARIO_ID}"\n'
+                           f'reactor = 625\nhorizon_s = 3.0\n')
+    scene = load_spec(spec)
+    assert scene.name == "ped-crossing" and scene.horizon_steps == 30
+    assert int(scene.log.track_id[scene.reactor]) == 625 and int(scene.log.track_id[scene.influencer]) == 2694
+    assert SCENARIO_ID in scene.source and str(spec) in scene.source
+
+
+@pytest.mark.parametrize(("body", "match"), [
+    (f'[womd]\nfile = "{SCENARIO_FILE}"\nscenario_id = "nope"\n', f"womd.scenario_id: no scenario 'nope' .*{SCENARIO_ID}"),
+    (f'[womd]\nfile = "{SCENARIO_FILE}"\n', f"womd.scenario_id: missing .*{SCENARIO_ID}"),
+    ('[womd]\nfile = "missing.tfrecord"\nscenario_id = "x"\n', "womd.file: no such file"),
+    (f'family = "merge"\n[womd]\nfile = "{SCENARIO_FILE}"\nscenario_id = "{SCENARIO_ID}"\n',
+     "family: not allowed with \\[womd\\]"),
+    (f'[womd]\nfile = "{SCENARIO_FILE}"\nscenario_id = "{SCENARIO_ID}"\ninfluencer = 7\n', "womd.influencer: no track"),
+    (f'horizon_s = 20.0\n[womd]\nfile = "{SCENARIO_FILE}"\nscenario_id = "{SCENARIO_ID}"\n', r"real.toml: horizon_s: expected"),
+    (f'[womd]\nfile = "{SCENARIO_FILE}"\nscenario_id = "{SCENARIO_ID}"\nlanes = 3\n', "womd.lanes: unknown field"),
+])
+def test_bad_womd_specs_name_the_file_and_field(tmp_path, body, match):
+    spec = _spec(tmp_path, body)
+    with pytest.raises(SpecError, match=match) as err:
+        load_spec(spec)
+    assert str(err.value).startswith(str(spec))
+
+
+def test_rollout_command_on_a_real_scene_uses_the_log_as_reference(tmp_path, capsys):
+    from m2i_sim.cli import main
+
+    spec = _spec(tmp_path, f'[womd]\nfile = "{SCENARIO_FILE}"\nscenario_id = "{SCENARIO_ID}"\nhorizon_s = 1.0\n')
+    out = tmp_path / "r.json"
+    assert main(["rollout", str(spec), "--policy", "cv", "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "fidelity vs the log" in printed and "(reactor, cv); 10 steps" in printed
+    assert "events among log-replayed agents only" in printed  # crowds overlap in the log; not listed
+    metrics = json.loads(out.read_text())["metrics"]
+    assert metrics["reactor_offroad"] is not None and metrics["fidelity_ade_m"] > 0.0
