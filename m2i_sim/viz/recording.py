@@ -1,120 +1,397 @@
 """rerun recordings of rollouts: one `log_*` function per kind of thing, a fixed entity tree.
 
-    world/map/lanes, world/map/edges             the road, logged once as static
-    world/<variant>/agents/<name>                 each agent's oriented footprint (closed line strip)
-    world/<variant>/influencer_plan               the influencer's scripted plan (static)
-    world/<variant>/plans/<name>                  each replan's plan (the reactor's chosen mode)
-    world/<variant>/modes/<name>                  a learned reactor's predicted modes at each replan
-    metrics/<variant>/reactor_speed_mps, gap_m   scalars over time
-    events/<variant>                              collisions and influencer changes as a text log
+Entity tree (`<variant>` is the label a rollout is passed under, `<name>` an agent's name, both
+escaped with `rr.escape_entity_path_part`):
 
-One timeline, `step` (10 Hz, 0 at the scene's first history step); no wall-clock time, so the
-same rollout gives the same file. The file is written under a temporary name and renamed.
+    world/map/lanes, lines, edges, crosswalks  the road; static, logged once
+    world/<variant>/agents/<name>           each agent's oriented footprint (closed line strip), every
+                                            step it is valid, labelled "<name> (<policy>)"
+    world/<variant>/influencer/plan         the influencer's scripted plan (static): what it was told to do
+    world/<variant>/influencer/driven       the path it has driven up to each step: what it did
+    world/<variant>/reactor/driven          the same for the reactor
+    world/<variant>/reactor/plan            the reactor's plan at each of its replans
+    world/<variant>/reactor/modes           a learned reactor's predicted modes at each replan, labelled
+                                            with their probabilities; the chosen one drawn thicker
+    world/<variant>/plans/<name>            the plans of the other agents that replan
+    world/<variant>/relation                TextDocument, at each reactor replan where it changes: its
+                                            influencer, the predicted relation and its probabilities,
+                                            what the plan was conditioned on
+    metrics/<variant>/reactor_speed_mps     scalars: the reactor's speed,
+    metrics/<variant>/gap_m                 the centre distance reactor - influencer,
+    metrics/<variant>/ttc_s                 the pair's constant-velocity time to collision (steps where
+                                            the boxes would meet within 5 s only)
+    events/<variant>                        TextLog: collision, yield / resume, relation change,
+                                            influencer change
+
+Time: one timeline, `step` (a sequence at 10 Hz: the index into the Rollout's arrays, 0 at the
+scene's first history step, `current_index` at "now"). No wall-clock or log-tick timeline and no
+automatic recording properties, so the same rollouts give the same data.
+
+Yield (an event kind of this module, not of the simulator): after "now", the reactor yields from
+the first step its speed drops below `YIELD_SPEED_MPS` while its centre is within `YIELD_RADIUS_M`
+of the influencer's scripted path, until its speed is back above `RESUME_SPEED_MPS` ("resume").
+
+Determinism: rerun 0.41 cannot write byte-identical files for the same data: row and chunk ids are
+TUIDs (nanoseconds since the epoch plus a random per-thread counter), the SetStoreInfo message
+carries a fresh one, the Arrow metadata maps are serialised in hash-map order, and the blueprint
+store gets a random store id and random view ids. What is fixed: the recording's application and
+store id (`m2i_sim` and a hash of the content), every entity, timeline value and component value,
+and the chunking (the batcher never flushes on a timer). `recording_content` reads that content
+back for comparison.
+
+The default blueprint: map views (all variants overlaid, then one tab per variant, zoomed on the
+agents), the three metrics over time and the events log. The file is written under a temporary
+name and renamed, so a reader never sees half a recording.
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
 import tempfile
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
+import shapely
 
+from m2i_sim.metrics.compliance import time_to_collision_s
 from m2i_sim.scenario.geometry import box_corners
-from m2i_sim.scenario.types import RoadMap, RoadType
-from m2i_sim.sim.types import Rollout
+from m2i_sim.scenario.types import RelationLabel, RoadMap, RoadType
+from m2i_sim.sim.types import EventKind, Replan, Rollout
 
+APPLICATION_ID = "m2i_sim"
 TIMELINE = "step"
-ROLE_COLOURS = {"influencer": (230, 120, 30), "reactor": (40, 140, 230), "other": (150, 150, 150)}
+METRICS = {"reactor_speed_mps": "speed m/s", "gap_m": "gap m", "ttc_s": "TTC s"}  # entity name: view title
+YIELD_SPEED_MPS = 1.0  # the reactor yields below this speed ...
+RESUME_SPEED_MPS = 2.0  # ... and resumes above this one (hysteresis, so a crawl is one yield)
+YIELD_RADIUS_M = 15.0  # ... while within this distance of the influencer's scripted path
+TTC_HORIZON_S = 5.0
+
+INFLUENCER_COLOUR = (230, 120, 30)
+OTHER_COLOUR = (150, 150, 150)
+REACTOR_COLOURS = ((40, 140, 230), (60, 190, 110), (180, 90, 220), (220, 60, 90), (40, 190, 190), (200, 180, 40))
+MAP_STYLE = {RoadType.LANE_CENTER: ("lanes", (70, 70, 70), 0.05), RoadType.ROAD_LINE: ("lines", (120, 120, 120), 0.05),
+             RoadType.ROAD_EDGE: ("edges", (200, 200, 200), 0.10), RoadType.CROSSWALK: ("crosswalks", (110, 110, 60), 0.08)}
+# Draw order (higher on top): map, plans and modes, driven paths, footprints.
+ORDER_MAP, ORDER_MODES, ORDER_PLAN, ORDER_DRIVEN, ORDER_AGENT = 10.0, 20.0, 22.0, 24.0, 30.0
 
 
-def blueprint(variants: list[str]) -> rrb.Blueprint:
-    """Map view on top, reactor speed and gap over time, and the events log."""
+def part(text: str) -> str:
+    """One entity-path part for a variant label or an agent name (slashes, spaces, ... escaped)."""
+    return rr.escape_entity_path_part(text)
+
+
+def variant_path(variant: str) -> str:
+    return f"world/{part(variant)}"
+
+
+def reactor_colour(index: int) -> tuple[int, int, int]:
+    return REACTOR_COLOURS[index % len(REACTOR_COLOURS)]
+
+
+# ------------------------------------------------------------------------------------------ blueprint
+def _bounds(rollouts: Iterable[Rollout], margin_m: float = 10.0) -> rrb.VisualBounds2D | None:
+    """The box around every valid agent position, plus a margin: the map view's initial zoom."""
+    xs, ys = [], []
+    for result in rollouts:
+        xs.append(result.x_m[result.valid])
+        ys.append(result.y_m[result.valid])
+    x, y = (np.concatenate(xs), np.concatenate(ys)) if xs else (np.empty(0), np.empty(0))
+    if x.size == 0:
+        return None
+    return rrb.VisualBounds2D(x_range=[float(x.min()) - margin_m, float(x.max()) + margin_m],
+                              y_range=[float(y.min()) - margin_m, float(y.max()) + margin_m])
+
+
+def blueprint(variants: list[str], bounds: rrb.VisualBounds2D | None = None) -> rrb.Blueprint:
+    """Map views on top (all variants overlaid, then one per variant when there are several),
+    the reactor's speed, the gap and the TTC over time below, next to the events log."""
+    maps = [rrb.Spatial2DView(origin="world", name="map", visual_bounds=bounds)]
+    if len(variants) > 1:
+        maps += [rrb.Spatial2DView(origin="world", contents=["world/map/**", f"{variant_path(v)}/**"], name=f"map: {v}",
+                                   visual_bounds=bounds) for v in variants]
+    series = [rrb.TimeSeriesView(origin="metrics", contents=[f"metrics/{part(v)}/{metric}" for v in variants],
+                                 name=title) for metric, title in METRICS.items()]
     return rrb.Blueprint(
         rrb.Vertical(
-            rrb.Spatial2DView(origin="world", name="map"),
-            rrb.Horizontal(
-                rrb.TimeSeriesView(origin="metrics", name="metrics"),
-                rrb.TextLogView(origin="events", name="events"),
-            ),
+            rrb.Tabs(*maps, active_tab=0),
+            rrb.Horizontal(*series, rrb.TextLogView(origin="events", name="events"), column_shares=[1, 1, 1, 2]),
             row_shares=[3, 1],
         ),
+        rrb.TimePanel(timeline=TIMELINE, state="collapsed"),
         collapse_panels=True,
     )
 
 
+# ------------------------------------------------------------------------------------------ map
 def log_map(rec: rr.RecordingStream, road: RoadMap) -> None:
-    lanes = road.polylines_of_type(RoadType.LANE_CENTER)
-    edges = road.polylines_of_type(RoadType.ROAD_EDGE)
-    rec.log("world/map/lanes", rr.LineStrips2D([p[:, :2] for p in lanes], colors=[(70, 70, 70)], radii=0.05),
-            static=True)
-    if edges:
-        rec.log("world/map/edges", rr.LineStrips2D([p[:, :2] for p in edges], colors=[(200, 200, 200)], radii=0.1),
-                static=True)
+    """The road's polylines by type, static."""
+    for road_type, (name, colour, radius) in MAP_STYLE.items():
+        lines = road.polylines_of_type(road_type)
+        if lines:
+            rec.log(f"world/map/{name}", rr.LineStrips2D([p[:, :2] for p in lines], colors=[colour], radii=radius,
+                                                         draw_order=ORDER_MAP), static=True)
 
 
-def _role(result: Rollout, agent: int) -> str:
-    return "influencer" if agent == result.influencer else "reactor" if agent == result.reactor else "other"
+# ------------------------------------------------------------------------------------------ agents
+def _role_colour(result: Rollout, agent: int, index: int) -> tuple[int, int, int]:
+    if agent == result.influencer:
+        return INFLUENCER_COLOUR
+    return reactor_colour(index) if agent == result.reactor else OTHER_COLOUR
 
 
-def log_rollout(rec: rr.RecordingStream, result: Rollout, variant: str) -> None:
-    base = f"world/{variant}"
-    rec.log(f"{base}/influencer_plan", rr.LineStrips2D([result.influencer_plan.xy_m], colors=[(230, 120, 30, 90)],
-                                                        radii=0.15), static=True)
+def send_strips(rec: rr.RecordingStream, path: str, steps: np.ndarray, strips: list[np.ndarray],
+                colour: tuple[int, ...], radius: float, draw_order: float, label: str | None = None) -> None:
+    """One line strip per step at `steps` (K,), all in one style: a single columnar send."""
+    if len(strips) == 0:
+        return
+    n = len(strips)
+    columns = rr.LineStrips2D.columns(strips=strips, colors=[colour] * n, radii=[radius] * n,
+                                      labels=None if label is None else [label] * n, draw_order=[draw_order] * n)
+    rec.send_columns(path, indexes=[rr.TimeColumn(TIMELINE, sequence=np.asarray(steps, dtype=np.int64))],
+                     columns=columns)
+
+
+def log_agents(rec: rr.RecordingStream, result: Rollout, variant: str, index: int = 0) -> None:
+    """Every agent's oriented footprint at every step it is valid."""
+    base = variant_path(variant)
     corners = box_corners(result.x_m, result.y_m, result.heading_rad, result.length_m[:, None],
                           result.width_m[:, None])  # (A, T, 4, 2)
-    replans_at: dict[int, list] = {}
+    closed = np.concatenate([corners, corners[:, :, :1]], axis=2)  # (A, T, 5, 2)
+    for agent in range(result.num_agents):
+        steps = np.flatnonzero(result.valid[agent])
+        send_strips(rec, f"{base}/agents/{part(result.names[agent])}", steps, list(closed[agent, steps]),
+                    _role_colour(result, agent, index), 0.12, ORDER_AGENT,
+                    label=f"{result.names[agent]} ({result.policies[agent]})")
+
+
+def log_influencer_plan(rec: rr.RecordingStream, result: Rollout, variant: str) -> None:
+    """The influencer's scripted plan, static (each variant has its own)."""
+    rec.log(f"{variant_path(variant)}/influencer/plan",
+            rr.LineStrips2D([result.influencer_plan.xy_m], colors=[(*INFLUENCER_COLOUR, 110)], radii=0.15,
+                            draw_order=ORDER_PLAN), static=True)
+
+
+def log_driven(rec: rr.RecordingStream, result: Rollout, variant: str, index: int = 0) -> None:
+    """The influencer's and the reactor's driven paths so far, at every step after "now"."""
+    base = variant_path(variant)
+    for role, agent, colour in (("influencer", result.influencer, INFLUENCER_COLOUR),
+                                ("reactor", result.reactor, reactor_colour(index))):
+        xy = result.xy_m[agent]  # (T, 2)
+        valid = result.valid[agent]
+        steps = [s for s in range(result.current_index, result.num_steps) if valid[:s + 1].sum() >= 2]
+        send_strips(rec, f"{base}/{role}/driven", np.array(steps, dtype=np.int64),
+                    [xy[:s + 1][valid[:s + 1]] for s in steps], colour, 0.1, ORDER_DRIVEN)
+
+
+# ------------------------------------------------------------------------------------------ replans
+def relation_key(result: Rollout, replan: Replan) -> tuple[Any, ...]:
+    """What the reactor's relation is at a replan: (influencer, predicted label or None, conditioned_on)."""
+    log_probs = replan.debug.get("relation_log_probs")
+    label = None if log_probs is None else RelationLabel(int(np.argmax(log_probs)))
+    return replan.influencer, label, replan.debug.get("conditioned_on", "-")
+
+
+def relation_text(result: Rollout, replan: Replan, *, detail: bool = True) -> str:
+    """The reactor's relation at a replan, in words (markdown when `detail`)."""
+    name = result.names
+    me = name[replan.agent]
+    influencer, label, conditioned = relation_key(result, replan)
+    parts = [f"influencer: {name[influencer]}" if influencer is not None else "influencer: none"]
+    if label is not None and influencer is not None:
+        other = name[influencer]
+        words = {RelationLabel.FIRST_INFLUENCES: f"{me} passes {other}",
+                 RelationLabel.SECOND_INFLUENCES: f"{me} yields to {other}",
+                 RelationLabel.NONE: f"no relation between {me} and {other}"}
+        p = np.exp(np.asarray(replan.debug["relation_log_probs"], dtype=float))
+        p = p / p.sum()
+        text = f"predicted: {words[label]} ({p[int(label)]:.2f})"
+        if detail:
+            text += f"; pass {p[0]:.2f}, yield {p[1]:.2f}, none {p[2]:.2f}"
+        parts.append(text)
+    if conditioned != "-":
+        parts.append(f"conditioned on {name[conditioned]}'s plan" if conditioned is not None
+                     else "marginal (not conditioned)")
+    if not detail:
+        return "; ".join(parts)
+    return f"**{me}**\n\n" + "\n".join(f"- {p}" for p in parts)
+
+
+def _future(result: Rollout, replan: Replan) -> np.ndarray:
+    """(P, 2) the part of a replan's plan from its replan time on (all of it if that is under 2 points)."""
+    future = replan.plan.xy_m[replan.plan.t_s >= result.t_s[replan.step] - 1e-9]
+    return future if len(future) >= 2 else replan.plan.xy_m
+
+
+def log_replans(rec: rr.RecordingStream, result: Rollout, variant: str, index: int = 0) -> None:
+    """Each replanning agent's plan; the reactor's modes and relation at each of its replans."""
+    base = variant_path(variant)
+    others: dict[int, list[Replan]] = {}
     for replan in result.replans:
-        replans_at.setdefault(replan.step, []).append(replan)
-    events_at: dict[int, list] = {}
-    for event in result.events:
-        events_at.setdefault(event.step, []).append(event)
-    speed = np.hypot(result.vx_mps, result.vy_mps)
-    gap = np.hypot(result.x_m[result.reactor] - result.x_m[result.influencer],
-                   result.y_m[result.reactor] - result.y_m[result.influencer])
-    for step in range(result.num_steps):
+        if replan.agent not in (result.influencer, result.reactor):
+            others.setdefault(replan.agent, []).append(replan)
+    for agent, replans in others.items():
+        send_strips(rec, f"{base}/plans/{part(result.names[agent])}", np.array([p.step for p in replans]),
+                    [_future(result, p) for p in replans], (*OTHER_COLOUR, 160), 0.06, ORDER_PLAN)
+    colour, last_text = reactor_colour(index), None
+    for replan in result.replans:  # the relation document is logged when it changes
+        if replan.agent != result.reactor:
+            continue
+        rec.set_time(TIMELINE, sequence=replan.step)
+        plan_xy = _future(result, replan)
+        rec.log(f"{base}/reactor/plan", rr.LineStrips2D([plan_xy], colors=[(*colour, 200)], radii=0.1,
+                                                          draw_order=ORDER_PLAN))
+        modes = replan.debug.get("modes_xy_m")
+        if modes is not None:
+            log_modes(rec, f"{base}/reactor/modes", np.asarray(modes), np.asarray(replan.debug["mode_log_probs"]),
+                      replan.debug.get("chosen"), colour)
+        text = relation_text(result, replan)
+        if text != last_text:
+            rec.log(f"{base}/relation", rr.TextDocument(text, media_type="text/markdown"))
+            last_text = text
+
+
+def log_modes(rec: rr.RecordingStream, path: str, modes_xy_m: np.ndarray, log_probs: np.ndarray,
+              chosen: int | None, colour: tuple[int, int, int]) -> None:
+    """N predicted modes (N, T, 2) labelled with their probabilities (exp of `log_probs`, (N,))."""
+    p = np.exp(log_probs.astype(float))
+    chosen = -1 if chosen is None else int(chosen)
+    rec.log(path, rr.LineStrips2D(list(modes_xy_m), colors=[(*colour, 230 if k == chosen else 90) for k in range(len(p))],
+                                  radii=[0.09 if k == chosen else 0.04 for k in range(len(p))],
+                                  labels=[f"p={v:.2f}" + (" (chosen)" if k == chosen else "") for k, v in enumerate(p)],
+                                  draw_order=ORDER_MODES))
+
+
+# ------------------------------------------------------------------------------------------ metrics
+def pair_metrics(result: Rollout) -> dict[str, np.ndarray]:
+    """(T,) per step: the reactor's speed, the centre gap and the pair's TTC (NaN where undefined)."""
+    r, i = result.reactor, result.influencer
+    both = result.valid[r] & result.valid[i]
+    speed = np.where(result.valid[r], np.hypot(result.vx_mps[r], result.vy_mps[r]), np.nan)
+    gap = np.where(both, np.hypot(result.x_m[r] - result.x_m[i], result.y_m[r] - result.y_m[i]), np.nan)
+    pair = [i, r]
+    ttc = time_to_collision_s(result.xy_m[pair], result.heading_rad[pair], result.velocity_mps[pair],
+                              result.length_m[pair], result.width_m[pair], result.valid[pair],
+                              horizon_s=TTC_HORIZON_S)[0, 1]  # (T,)
+    return {"reactor_speed_mps": speed, "gap_m": gap, "ttc_s": np.where(np.isfinite(ttc), ttc, np.nan)}
+
+
+def log_metrics(rec: rr.RecordingStream, result: Rollout, variant: str) -> None:
+    """The pair's metrics as scalars over time (steps where a value is undefined are left out)."""
+    for metric, values in pair_metrics(result).items():
+        steps = np.flatnonzero(np.isfinite(values))
+        if steps.size:
+            rec.send_columns(f"metrics/{part(variant)}/{metric}", indexes=[rr.TimeColumn(TIMELINE, sequence=steps)],
+                             columns=rr.Scalars.columns(scalars=values[steps]))
+
+
+# ------------------------------------------------------------------------------------------ events
+def yield_events(result: Rollout) -> list[tuple[int, str, str]]:
+    """(step, kind, text) for each yield and resume of the reactor (see the module docstring)."""
+    r = result.reactor
+    path = result.influencer_plan.xy_m
+    line = shapely.LineString(path) if len(path) >= 2 else shapely.Point(path[0])
+    distance = shapely.distance(shapely.points(result.xy_m[r]), line)  # (T,)
+    speed = np.hypot(result.vx_mps[r], result.vy_mps[r])
+    out, yielding = [], False
+    for step in range(result.current_index + 1, result.num_steps):
+        if not result.valid[r, step]:
+            continue
+        if not yielding and speed[step] < YIELD_SPEED_MPS and distance[step] <= YIELD_RADIUS_M:
+            yielding = True
+            text = (f"{result.names[r]} slows below {YIELD_SPEED_MPS:g} m/s, "
+                    f"{distance[step]:.1f} m from {result.names[result.influencer]}'s path")
+            out.append((step, "yield", text))
+        elif yielding and speed[step] > RESUME_SPEED_MPS:
+            yielding = False
+            out.append((step, "resume", f"{result.names[r]} moves on ({speed[step]:.1f} m/s)"))
+    return out
+
+
+def relation_events(result: Rollout) -> list[tuple[int, str, str]]:
+    """(step, kind, text): the reactor's relation at its first replan, then each change of it."""
+    out, last = [], None
+    for replan in result.replans:
+        if replan.agent != result.reactor:
+            continue
+        key = relation_key(result, replan)
+        if key != last:
+            out.append((replan.step, "relation" if last is None else "relation_change",
+                        relation_text(result, replan, detail=False)))
+            last = key
+    return out
+
+
+LEVELS = {EventKind.COLLISION.value: rr.TextLogLevel.ERROR, EventKind.INFLUENCER_CHANGE.value: rr.TextLogLevel.WARN,
+          "relation_change": rr.TextLogLevel.WARN, "yield": rr.TextLogLevel.INFO, "resume": rr.TextLogLevel.INFO,
+          "relation": rr.TextLogLevel.INFO, "scene": rr.TextLogLevel.INFO}
+
+
+def events_of(result: Rollout) -> list[tuple[int, str, str]]:
+    """All events of a rollout as (step, kind, text), in time order (the simulator's first at a step)."""
+    r, i = result.reactor, result.influencer
+    text = (f"{result.scene_name}: {result.names[i]} (influencer, {result.policies[i]}) "
+            f"-> {result.names[r]} (reactor, {result.policies[r]})")
+    scene = (result.current_index, "scene", text)
+    simulated = [(e.step, e.kind.value, e.text) for e in result.events]
+    derived = relation_events(result) + yield_events(result)
+    return [scene] + sorted(simulated + derived, key=lambda e: e[0])  # stable: the simulator's first
+
+
+def log_events(rec: rr.RecordingStream, result: Rollout, variant: str) -> None:
+    """The events as a text log, one entity per variant."""
+    for step, kind, text in events_of(result):
         rec.set_time(TIMELINE, sequence=step)
-        for agent in range(result.num_agents):
-            if not result.valid[agent, step]:
-                continue
-            box = corners[agent, step]
-            rec.log(f"{base}/agents/{result.names[agent]}",
-                    rr.LineStrips2D([np.concatenate([box, box[:1]])], colors=[ROLE_COLOURS[_role(result, agent)]],
-                                    radii=0.12, labels=[f"{result.names[agent]} ({result.policies[agent]})"]))
-        for replan in replans_at.get(step, []):
-            if replan.agent == result.influencer:
-                continue
-            name = result.names[replan.agent]
-            rec.log(f"{base}/plans/{name}", rr.LineStrips2D([replan.plan.xy_m[:81]], colors=[(40, 200, 120)],
-                                                              radii=0.08))
-            modes = replan.debug.get("modes_xy_m")
-            if modes is not None:
-                scores = np.exp(np.asarray(replan.debug["mode_log_probs"]))
-                rec.log(f"{base}/modes/{name}", rr.LineStrips2D(list(modes), radii=0.04, colors=[(120, 120, 255, 120)],
-                                                                  labels=[f"p={p:.2f}" for p in scores]))
-        for event in events_at.get(step, []):
-            rec.log(f"events/{variant}", rr.TextLog(f"[{event.kind.value}] {event.text}", level=rr.TextLogLevel.WARN))
-        rec.log(f"metrics/{variant}/reactor_speed_mps", rr.Scalars(float(speed[result.reactor, step])))
-        rec.log(f"metrics/{variant}/gap_m", rr.Scalars(float(gap[step])))
+        rec.log(f"events/{part(variant)}", rr.TextLog(f"[{kind}] {text}", level=LEVELS.get(kind, rr.TextLogLevel.INFO)))
 
 
-def write_recording(path: str | Path, road: RoadMap, rollouts: Mapping[str, Rollout], application: str = "m2i_sim") -> Path:
+# ------------------------------------------------------------------------------------------ rollouts
+def log_rollout(rec: rr.RecordingStream, result: Rollout, variant: str, index: int = 0) -> None:
+    """Everything of one rollout under its variant's part of the tree (`index` picks its colour)."""
+    log_influencer_plan(rec, result, variant)
+    log_agents(rec, result, variant, index)
+    log_driven(rec, result, variant, index)
+    log_replans(rec, result, variant, index)
+    log_metrics(rec, result, variant)
+    log_events(rec, result, variant)
+
+
+def recording_id(rollouts: Mapping[str, Rollout]) -> str:
+    """A store id from the content: the same rollouts share it, different ones do not (so the viewer
+    never merges two different recordings into one)."""
+    digest = hashlib.sha256()
+    for variant, result in rollouts.items():
+        digest.update(f"{variant}\0{result.scene_name}\0{result.names}\0{result.policies}\0".encode())
+        for array in (result.x_m, result.y_m, result.heading_rad, result.vx_mps, result.vy_mps, result.valid,
+                      result.influencer_plan.x_m, result.influencer_plan.y_m):
+            digest.update(np.ascontiguousarray(array).tobytes())
+        digest.update(f"{len(result.replans)}\0{[(e.step, e.text) for e in result.events]}".encode())
+    name = next(iter(rollouts.values())).scene_name if rollouts else "empty"
+    return f"{name}-{digest.hexdigest()[:16]}"
+
+
+def write_recording(path: str | Path, road: RoadMap, rollouts: Mapping[str, Rollout],
+                    application: str = APPLICATION_ID) -> Path:
     """Write rollouts (variant label -> Rollout) of one scene to an .rrd file, atomically."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    name = next(iter(rollouts.values())).scene_name if rollouts else "scene"
-    rec = rr.RecordingStream(application, recording_id=f"{application}-{name}", send_properties=False)
+    rec = rr.RecordingStream(application, recording_id=recording_id(rollouts), send_properties=False,
+                             batcher_config=rr.ChunkBatcherConfig.NEVER())
     rec.set_log_time_enabled(False)
+    rec.set_log_tick_enabled(False)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
     os.close(fd)
     try:
-        rec.save(tmp, default_blueprint=blueprint(list(rollouts)))
+        rec.save(tmp, default_blueprint=blueprint(list(rollouts), _bounds(rollouts.values())))
+        if rollouts:
+            rec.send_recording_name(next(iter(rollouts.values())).scene_name)
         log_map(rec, road)
-        for variant, result in rollouts.items():
-            log_rollout(rec, result, variant)
+        for index, (variant, result) in enumerate(rollouts.items()):
+            log_rollout(rec, result, variant, index)
         rec.flush()
         rec.disconnect()
         os.replace(tmp, path)
@@ -122,3 +399,21 @@ def write_recording(path: str | Path, road: RoadMap, rollouts: Mapping[str, Roll
         Path(tmp).unlink(missing_ok=True)
         raise
     return path
+
+
+# ------------------------------------------------------------------------------------------ reading back
+def recording_content(path: str | Path) -> dict[str, list[dict[str, Any]]]:
+    """The recording store of an .rrd as {entity path: rows}, without row ids: each row a dict of
+    its timeline values and component values, static rows first, then in `step` order. Two
+    recordings of the same rollouts give equal results (the files themselves differ, see above)."""
+    from rerun.chunk import RrdReader
+
+    rows: dict[str, list[dict[str, Any]]] = {}
+    for chunk in RrdReader(path).stream().to_chunks():
+        batch = chunk.to_record_batch()
+        keep = [name for name in batch.schema.names if name != "rerun.controls.RowId"]
+        for row in batch.select(keep).to_pylist():
+            rows.setdefault(chunk.entity_path, []).append(row)
+    for entity_rows in rows.values():
+        entity_rows.sort(key=lambda row: (TIMELINE in row, row.get(TIMELINE) or 0))
+    return dict(sorted(rows.items()))

@@ -1,0 +1,173 @@
+"""rerun recordings of rollouts, read back with `rerun.chunk.RrdReader`: the fixed entity tree, one
+`step` timeline with a frame per simulation step, the static map, a learned reactor's modes and
+relation, derived events, and equal content for the same rollouts."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rerun.chunk import RrdReader
+
+from m2i_sim.cli import main
+from m2i_sim.predict.m2i import M2IPredictor
+from m2i_sim.sim.rollout import rollout
+from m2i_sim.sim.scene import PolicyKind
+from m2i_sim.sim.scene_policies import make_policies
+from m2i_sim.sim.spec import load_spec
+from m2i_sim.sim.types import RolloutConfig
+from m2i_sim.viz import recording
+from m2i_sim.viz.recording import part, recording_content, write_recording, yield_events
+from m2i_sim.viz.viewer import BIND, viewer_command
+
+SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
+HORIZON = 20
+
+
+@pytest.fixture(scope="module")
+def left_turn():
+    return load_spec(SCENARIOS / "unprotected_left.toml")
+
+
+@pytest.fixture(scope="module")
+def runs(left_turn):
+    """Two variants of the left turn: a constant-velocity and an oracle reactor, 20 steps."""
+    config = RolloutConfig(horizon_steps=HORIZON)
+    return {kind.value: rollout(left_turn, make_policies(left_turn, kind), config)
+            for kind in (PolicyKind.CV, PolicyKind.ORACLE)}
+
+
+@pytest.fixture(scope="module")
+def m2i_run(left_turn):
+    predictor = M2IPredictor.from_checkpoints()
+    return rollout(left_turn, make_policies(left_turn, PolicyKind.M2I, predictor=predictor),
+                   RolloutConfig(horizon_steps=HORIZON))
+
+
+def _chunks(path: Path) -> dict[str, list]:
+    out: dict[str, list] = {}
+    for chunk in RrdReader(path).stream().to_chunks():
+        out.setdefault(chunk.entity_path, []).append(chunk)
+    return out
+
+
+def test_entity_tree_timeline_and_static_map(tmp_path, left_turn, runs):
+    path = write_recording(tmp_path / "left.rrd", left_turn.context.road, runs)
+    chunks = _chunks(path)
+    content = recording_content(path)
+    num_steps = left_turn.history.num_steps + HORIZON
+    for variant, result in runs.items():
+        assert result.num_steps == num_steps
+        base = f"/world/{variant}"
+        expected = [f"{base}/agents/{name}" for name in result.names] + [
+            f"{base}/influencer/plan", f"{base}/influencer/driven", f"{base}/reactor/driven",
+            f"{base}/reactor/plan", f"{base}/relation", f"/metrics/{variant}/reactor_speed_mps",
+            f"/metrics/{variant}/gap_m", f"/events/{variant}"]
+        assert set(expected) <= set(chunks), set(expected) - set(chunks)
+        for name in result.names:  # a footprint at every step, on the step timeline
+            rows = content[f"{base}/agents/{name}"]
+            assert [row["step"] for row in rows] == list(range(num_steps))
+            assert all(len(row["LineStrips2D:strips"][0]) == 5 for row in rows)  # a closed box
+        assert [row["step"] for row in content[f"/metrics/{variant}/reactor_speed_mps"]] == list(range(num_steps))
+        driven = content[f"{base}/reactor/driven"]
+        assert [row["step"] for row in driven] == list(range(result.current_index, num_steps))
+        assert all(chunk.is_static for chunk in chunks[f"{base}/influencer/plan"])
+        speeds = [row["Scalars:scalars"][0] for row in content[f"/metrics/{variant}/reactor_speed_mps"]]
+        np.testing.assert_allclose(speeds, np.hypot(result.vx_mps[result.reactor], result.vy_mps[result.reactor]),
+                                   rtol=1e-6)
+    for entity in ("/world/map/lanes", "/world/map/edges"):
+        assert chunks[entity] and all(chunk.is_static for chunk in chunks[entity])
+        assert len(content[entity]) == 1  # logged once
+    timelines = {name for entity_chunks in chunks.values() for chunk in entity_chunks for name in chunk.timeline_names}
+    assert timelines == {"step"}  # no wall-clock or log-tick timeline
+    temporal = [e for e, cs in chunks.items() if not e.startswith(("/world/map", "/__properties"))
+                and not e.endswith("/influencer/plan")]
+    assert all(not chunk.is_static for entity in temporal for chunk in chunks[entity])
+    reader = RrdReader(path)
+    assert [store.application_id for store in reader.recordings()] == ["m2i_sim"]
+    assert len(reader.blueprints()) == 1  # the default blueprint travels in the file
+    assert not list(tmp_path.glob("*.partial"))
+
+
+def test_m2i_reactor_logs_modes_with_scores_and_relation(tmp_path, left_turn, m2i_run):
+    path = write_recording(tmp_path / "m2i.rrd", left_turn.context.road, {"m2i": m2i_run})
+    content = recording_content(path)
+    reactor_replans = [r for r in m2i_run.replans if r.agent == m2i_run.reactor]
+    modes = content["/world/m2i/reactor/modes"]
+    assert [row["step"] for row in modes] == [r.step for r in reactor_replans]
+    for row, replan in zip(modes, reactor_replans):
+        n = len(replan.debug["mode_log_probs"])
+        assert len(row["LineStrips2D:strips"]) == n and len(row["LineStrips2D:strips"][0]) == 80
+        scores = [float(label.split("=")[1].split()[0]) for label in row["LineStrips2D:labels"]]
+        np.testing.assert_allclose(scores, np.exp(replan.debug["mode_log_probs"]), atol=0.006)
+        assert sum("(chosen)" in label for label in row["LineStrips2D:labels"]) == 1
+    relation = content["/world/m2i/relation"]
+    assert relation[0]["step"] == reactor_replans[0].step
+    assert "influencer: oncoming" in relation[0]["TextDocument:text"][0]
+    assert "predicted:" in relation[0]["TextDocument:text"][0]
+    events = [row["TextLog:text"][0] for row in content["/events/m2i"]]
+    assert events[0].startswith("[scene] unprotected-left")
+    assert any(text.startswith("[relation] influencer: oncoming; predicted:") for text in events)
+
+
+def test_same_rollouts_give_the_same_content(tmp_path, left_turn, runs):
+    a = write_recording(tmp_path / "a.rrd", left_turn.context.road, runs)
+    b = write_recording(tmp_path / "b.rrd", left_turn.context.road, runs)
+    assert recording_content(a) == recording_content(b)
+    ids = [RrdReader(p).recordings()[0].recording_id for p in (a, b)]
+    assert ids[0] == ids[1]
+    chunk_shapes = [[(c.entity_path, c.num_rows) for c in RrdReader(p).stream().to_chunks()] for p in (a, b)]
+    assert chunk_shapes[0] == chunk_shapes[1]  # the batcher never flushes on a timer
+    other = write_recording(tmp_path / "c.rrd", left_turn.context.road, {"cv": runs["cv"]})
+    assert RrdReader(other).recordings()[0].recording_id != ids[0]  # different content, different store
+    assert recording_content(other) != recording_content(a)
+
+
+def test_ttc_is_logged_where_the_pair_is_on_a_collision_course(tmp_path):
+    scene = load_spec(SCENARIOS / "four_way_crossing.toml")
+    result = rollout(scene, make_policies(scene, PolicyKind.CV), RolloutConfig(horizon_steps=10))
+    content = recording_content(write_recording(tmp_path / "x.rrd", scene.context.road, {"cv": result}))
+    ttc = content["/metrics/cv/ttc_s"]
+    assert ttc and all(0 <= row["Scalars:scalars"][0] <= recording.TTC_HORIZON_S for row in ttc)
+
+
+def test_yield_and_resume_events(runs):
+    result = runs["cv"]
+    r, ci = result.reactor, result.current_index
+    vx, vy = result.vx_mps.copy(), result.vy_mps.copy()
+    vx[r, ci + 3:ci + 8] = vy[r, ci + 3:ci + 8] = 0.0  # stops for five steps, then drives on
+    stopped = dataclasses.replace(result, vx_mps=vx, vy_mps=vy)
+    events = yield_events(stopped)
+    assert [(step, kind) for step, kind, _ in events] == [(ci + 3, "yield"), (ci + 8, "resume")]
+    assert "from oncoming's path" in events[0][2]
+    far = dataclasses.replace(stopped, x_m=result.x_m + np.where(np.arange(result.num_agents) == r, 500.0, 0.0)[:, None])
+    assert yield_events(far) == []  # stopping far from the influencer's path is not yielding
+    assert yield_events(result) == []
+
+
+def test_odd_variant_labels_are_escaped(tmp_path, left_turn, runs):
+    label = "speed x0.8 / late"
+    content = recording_content(write_recording(tmp_path / "odd.rrd", left_turn.context.road, {label: runs["cv"]}))
+    assert f"/world/{part(label)}/agents/oncoming" in content
+    assert f"/events/{part(label)}" in content
+
+
+def test_a_failed_write_leaves_nothing(tmp_path, left_turn, runs, monkeypatch):
+    def broken(*args, **kwargs):
+        raise RuntimeError("disk on fire")
+
+    monkeypatch.setattr(recording, "log_events", broken)
+    with pytest.raises(RuntimeError, match="disk on fire"):
+        write_recording(tmp_path / "broken.rrd", left_turn.context.road, runs)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_view_command_binds_to_localhost_and_reports_a_missing_file(tmp_path, capsys):
+    for web in (False, True):
+        command = viewer_command(tmp_path / "x.rrd", web=web, port=9999, web_port=9998)
+        assert command[command.index("--bind") + 1] == BIND == "127.0.0.1"
+        assert ("--web-viewer" in command) is web
+    assert main(["view", str(tmp_path / "missing.rrd")]) == 2
+    assert "no such recording" in capsys.readouterr().err
