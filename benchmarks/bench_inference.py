@@ -1,36 +1,48 @@
 """M2I inference speed on one CPU thread, on real (synthetic) scenes with random-init models.
 
     python benchmarks/bench_inference.py [--preset cpu|paper] [--scenes 4] [--repeats 30] [--pairs 16]
+        [--replan-repeats 50] [--checkpoints DIR | --random-replan]
 
-Reported (p50 / p90 over repeats, milliseconds):
+First, what the closed loop pays per replan (medians over `--replan-repeats` calls, milliseconds):
+  conditional / marginal query, batch 1: `M2IPredictor.conditionals([query])` / `marginals([query])` on a
+      live window (`window_from_scenario`; the influencer's true future is the plan), split into
+      features (`build_sample`), model (`predict` on the collated batch) and the whole call (features,
+      collate, predict, back to the scene frame). The shipped checkpoints by default (their goal NMS is
+      that of a trained model); `--checkpoints DIR` for others, `--random-replan` for random weights
+      (the only choice with `--preset paper`). Scenes: the specs in scenarios/ when the sim layer
+      loads them, plus `--scenes` synthetic ones.
+Then (p50 / p90 over repeats, milliseconds, random-init models):
   relation+conditional, with features: build the relation sample and the reactor's conditional sample
-      (true influencer future), collate, both `predict` calls, batch 1 each: what one closed-loop replan
-      of a reactor costs when the influencer plan is given.
+      (true influencer future), collate, both `predict` calls, batch 1 each.
   relation+conditional, model only: the same two `predict` calls on pre-built batches.
   M2I predict_pair: relation -> influencer marginal -> N = 6 reactor conditionals in one batch ->
       selector (relation forced to non-NONE so the conditional branch always runs).
   predict_pairs throughput: `--pairs` pairs in one call (one forward per model), pairs per second.
-Random weights give the same cost as trained ones (goal NMS aside), so this needs no checkpoint.
+Random weights give the same cost as trained ones (goal NMS aside), so those need no checkpoint.
 """
 
 from __future__ import annotations
 
 import argparse
+import glob
 import os
 import statistics
+from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
+import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from m2i_sim.features import FeatureConfig, build_sample, collate  # noqa: E402
+from m2i_sim.features import FeatureConfig, build_sample, collate, window_from_scenario  # noqa: E402
 from m2i_sim.features.training import ground_truth_future  # noqa: E402
 from m2i_sim.features.vectors import NUM_CHANNELS  # noqa: E402
 from m2i_sim.models import ModelConfig, RelationPredictor, TrajectoryPredictor  # noqa: E402
 from m2i_sim.predict import M2IPredictor  # noqa: E402
+from m2i_sim.predict.m2i import ConditionalQuery, MarginalQuery  # noqa: E402
 from m2i_sim.scenario.synthetic.generator import generate_episode  # noqa: E402
-from m2i_sim.scenario.types import Relation  # noqa: E402
+from m2i_sim.scenario.types import NUM_FUTURE_STEPS, Relation  # noqa: E402
 from timing import p50_p90_ms, timed  # noqa: E402  (benchmarks/timing.py)
 
 
@@ -39,12 +51,83 @@ def percentiles_ms(samples_s: list[float]) -> str:
     return f"p50 {p50:7.2f} ms   p90 {p90:7.2f} ms"
 
 
+def median_ms(samples_s: list[float]) -> float:
+    return 1000.0 * statistics.median(samples_s)
+
+
+def spec_queries() -> list[tuple[str, ConditionalQuery, MarginalQuery]]:
+    """Live-window queries of the specs in scenarios/ (the reactor given the influencer's plan); [] when the
+    sim layer cannot load them here."""
+    try:
+        from m2i_sim.sim.spec import load_spec
+    except Exception as error:  # noqa: BLE001 (the sim layer is optional for this benchmark)
+        print(f"(no spec scenes: {type(error).__name__}: {error})")
+        return []
+    from m2i_sim.features import window_from_states
+
+    out = []
+    root = Path(__file__).resolve().parent.parent / "scenarios"
+    for path in sorted(glob.glob(str(root / "*.toml"))):
+        try:
+            spec = load_spec(path)
+        except Exception as error:  # noqa: BLE001
+            print(f"(skipping {Path(path).name}: {type(error).__name__}: {error})")
+            continue
+        h = spec.history
+        window = window_from_states(h.x_m, h.y_m, h.heading_rad, h.vx_mps, h.vy_mps, h.valid, h.length_m,
+                                    h.width_m, spec.context.road, agent_type=h.agent_type,
+                                    interacting=(spec.reactor, spec.influencer))
+        future, covered = spec.influencer_plan.positions_at(0.1 * np.arange(1, NUM_FUTURE_STEPS + 1))
+        out.append((Path(path).stem, ConditionalQuery(window, spec.reactor, spec.influencer, future, covered),
+                    MarginalQuery(window, spec.reactor, spec.influencer)))
+    return out
+
+
+def replan_costs(predictor: M2IPredictor, queries: list[tuple[str, ConditionalQuery, MarginalQuery]],
+                 repeats: int) -> None:
+    """Median ms per batch-1 call: features, model, whole call; conditional and marginal."""
+    cf, mf = predictor.conditional_features, predictor.marginal_features
+    rows = []
+    for name, cq, mq in queries:
+        def cond_features(q: ConditionalQuery = cq) -> object:
+            return build_sample(q.scene, q.reactor, cf, influencer_future_xy_m=np.asarray(q.influencer_future_xy_m),
+                                influencer_future_valid=q.influencer_future_valid, other=q.influencer)
+
+        def marg_features(q: MarginalQuery = mq) -> object:
+            return build_sample(q.scene, q.agent, mf, other=q.other)
+
+        cond_batch, marg_batch = collate([cond_features()], cf), collate([marg_features()], mf)
+        goals = int(cond_batch.goal_mask.sum())
+        rows.append((name, goals,
+                     median_ms(timed(cond_features, repeats)),
+                     median_ms(timed(lambda b=cond_batch: predictor.conditional_model.predict(b), repeats)),
+                     median_ms(timed(lambda q=cq: predictor.conditionals([q]), repeats)),
+                     median_ms(timed(marg_features, repeats)),
+                     median_ms(timed(lambda b=marg_batch: predictor.marginal_model.predict(b), repeats)),
+                     median_ms(timed(lambda q=mq: predictor.marginals([q]), repeats))))
+    print(f"closed-loop replan, batch 1, median ms over {repeats} calls "
+          f"(features = build_sample, model = predict, total = the whole M2IPredictor call):")
+    print(f"  {'scene':30s} {'goals':>5s} | {'conditional: features':>21s} {'model':>6s} {'total':>6s} | "
+          f"{'marginal: features':>18s} {'model':>6s} {'total':>6s}")
+    for name, goals, *ms in rows:
+        print(f"  {name:30s} {goals:5d} | {ms[0]:21.2f} {ms[1]:6.2f} {ms[2]:6.2f} | "
+              f"{ms[3]:18.2f} {ms[4]:6.2f} {ms[5]:6.2f}")
+    if len(rows) > 1:
+        med = [statistics.median(r[2 + i] for r in rows) for i in range(6)]
+        print(f"  {'median over scenes':30s} {'':5s} | {med[0]:21.2f} {med[1]:6.2f} {med[2]:6.2f} | "
+              f"{med[3]:18.2f} {med[4]:6.2f} {med[5]:6.2f}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--preset", choices=("cpu", "paper"), default="cpu")
     parser.add_argument("--scenes", type=int, default=4)
     parser.add_argument("--repeats", type=int, default=30)
     parser.add_argument("--pairs", type=int, default=16)
+    parser.add_argument("--replan-repeats", type=int, default=50)
+    parser.add_argument("--checkpoints", type=Path, default=None,
+                        help="checkpoint directory for the replan costs (default: the shipped checkpoints)")
+    parser.add_argument("--random-replan", action="store_true", help="random-init models for the replan costs")
     args = parser.parse_args()
     torch.set_num_threads(1)
     torch.manual_seed(0)
@@ -69,6 +152,20 @@ def main() -> None:
         rel = scene.relation
         a, b = scene.interacting.tolist()
         pairs.append((scene, *((rel.influencer, rel.reactor) if rel is not None and not rel.is_none else (a, b))))
+
+    # --- what one closed-loop replan costs (batch 1)
+    replan_predictor = predictor
+    if not args.random_replan and args.preset == "cpu":
+        replan_predictor = M2IPredictor.from_checkpoints(args.checkpoints)
+    print(f"replan models: {'random init' if replan_predictor is predictor else replan_predictor.checkpoint_dir}")
+    queries = spec_queries()
+    for scene, inf, rea in pairs:
+        future, valid = ground_truth_future(scene, inf)
+        window = window_from_scenario(scene)
+        queries.append((scene.source, ConditionalQuery(window, rea, inf, future, valid),
+                        MarginalQuery(window, rea, inf)))
+    replan_costs(replan_predictor, queries, args.replan_repeats)
+    print()
     counter = iter(range(10**9))
 
     def with_features() -> None:

@@ -18,9 +18,8 @@ from m2i_sim.features.batch import FeatureBatch
 from m2i_sim.features.config import NUM_HISTORY_STEPS, FeatureConfig
 from m2i_sim.features.frame import AgentFrame
 from m2i_sim.features.goals import goal_candidates, nearest_goal
-from m2i_sim.features.vectors import (NUM_CHANNELS, ROLE_CONTEXT, ROLE_OTHER, ROLE_TARGET, Polyline,
-                                      agent_polyline, influencer_future_polyline, road_pieces,
-                                      road_polylines)
+from m2i_sim.features.vectors import (NUM_CHANNELS, ROLE_CONTEXT, ROLE_OTHER, ROLE_TARGET, agent_polylines,
+                                      influencer_future_polyline, road_pieces, road_polylines)
 from m2i_sim.scenario.types import NUM_FUTURE_STEPS, Scenario
 
 POLYLINE_ROAD = -1  # `AgentSample.polyline_agent` of a road polyline
@@ -148,21 +147,16 @@ def build_sample(scene: Scenario, agent: int, config: FeatureConfig, *,
 
     # --- polylines in this order: target, other, influencer future, context agents (nearest first, at most
     # half of what is left of P, so a crowded scene still leaves room for the road), road (nearest first)
-    polylines: list[Polyline] = []
-    owners: list[int] = []
-    context = []
     first = [agent] + ([other] if other is not None else [])
-    candidates = first + [a for a in range(num_agents) if a not in first]
-    for a in candidates:
-        role = ROLE_TARGET if a == agent else ROLE_OTHER if a == other else ROLE_CONTEXT
-        line = agent_polyline(tracks, a, history, frame, role, config, dt_s)  # the target always has one
-        if line is None or (role == ROLE_CONTEXT and line.distance_m > config.radius_m):
-            continue
-        if role == ROLE_CONTEXT:
-            context.append((line.distance_m, a, line))
-        else:
-            polylines.append(line)
-            owners.append(a)
+    candidates = np.array(first + [a for a in range(num_agents) if a not in first], np.int64)  # (A,)
+    roles = np.full(num_agents, ROLE_CONTEXT, np.int64)
+    roles[: len(first)] = [ROLE_TARGET, ROLE_OTHER][: len(first)]
+    agent_vectors, agent_mask, agent_dist, has_line = agent_polylines(
+        tracks, candidates, history, frame, roles, config, dt_s)  # (A, V, C), (A, V), (A,), (A,); target has one
+    keep = has_line & ((roles != ROLE_CONTEXT) | (agent_dist <= config.radius_m))  # (A,)
+    rows = [i for i in range(len(first)) if keep[i]]
+    vector_blocks, mask_blocks = [agent_vectors[rows]], [agent_mask[rows]]
+    owners = candidates[rows].tolist()
     influencer_local = np.zeros((NUM_FUTURE_STEPS, 2))
     if has_influencer:
         future, influencer_valid = _check_influencer(influencer_future_xy_m, influencer_future_valid)
@@ -171,23 +165,24 @@ def build_sample(scene: Scenario, agent: int, config: FeatureConfig, *,
         line = influencer_future_polyline(influencer_local, influencer_valid, config, dt_s, *size,
                                           agent_type=None if other is None else int(tracks.agent_type[other]))
         if line is not None:
-            polylines.append(line)
+            vector_blocks.append(line.vectors[None])
+            mask_blocks.append(line.mask[None])
             owners.append(POLYLINE_INFLUENCER_FUTURE)
-    context.sort(key=lambda item: item[:2])
-    for _, a, line in context[: max((config.max_polylines - len(polylines)) // 2, 0)]:
-        polylines.append(line)
-        owners.append(a)
+    context = np.flatnonzero(keep & (roles == ROLE_CONTEXT))
+    context = context[np.lexsort((candidates[context], agent_dist[context]))]  # nearest first, then by index
+    context = context[: max((config.max_polylines - len(owners)) // 2, 0)]
+    vector_blocks.append(agent_vectors[context])
+    mask_blocks.append(agent_mask[context])
+    owners += candidates[context].tolist()
 
     # --- road
     raster_reach_m = config.raster_size_px * config.raster_resolution_m / np.sqrt(2.0)  # half diagonal
     road_points, road_types = _road_in_reach(scene, frame, raster_reach_m)  # for the raster only
     road_vectors, road_mask, road_dist = road_polylines(road_pieces(scene.road, config.road_vector_length_m),
                                                         frame, config)  # (L_r, V, C), (L_r, V), (L_r,)
-    order = np.argsort(road_dist, kind="stable")[: max(config.max_polylines - len(polylines), 0)]
-    agent_vectors = np.stack([p.vectors for p in polylines])  # (P_a, V, C)
-    agent_mask = np.stack([p.mask for p in polylines])  # (P_a, V)
-    vectors = np.concatenate([agent_vectors, road_vectors[order]])[: config.max_polylines]  # (P_s, V, C)
-    vector_mask = np.concatenate([agent_mask, road_mask[order]])[: config.max_polylines]  # (P_s, V)
+    order = np.argsort(road_dist, kind="stable")[: max(config.max_polylines - len(owners), 0)]
+    vectors = np.concatenate(vector_blocks + [road_vectors[order]])[: config.max_polylines]  # (P_s, V, C)
+    vector_mask = np.concatenate(mask_blocks + [road_mask[order]])[: config.max_polylines]  # (P_s, V)
     owners = (owners + [POLYLINE_ROAD] * len(order))[: config.max_polylines]
 
     # --- raster
@@ -196,8 +191,7 @@ def build_sample(scene: Scenario, agent: int, config: FeatureConfig, *,
     xy_hist = frame.points_to_local(np.stack([tracks.x_m[:, steps], tracks.y_m[:, steps]], -1))  # (A, 11, 2)
     heading_hist = frame.headings_to_local(tracks.heading_rad[:, steps])  # (A, 11)
     valid_hist = tracks.valid[:, steps] & exists[None]  # (A, 11)
-    groups = np.array([raster_lib.agent_group(int(tracks.agent_type[a]), a == agent, a == other)
-                       for a in range(num_agents)])
+    groups = raster_lib.agent_group_indices(tracks.agent_type, agent, other)  # (A,)
     sizes = np.stack([tracks.length_m, tracks.width_m], -1)  # (A, 2)
     raster = raster_lib.rasterize(
         config, road_points, road_types, xy_hist, heading_hist, valid_hist, sizes, groups,

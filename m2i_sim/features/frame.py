@@ -8,6 +8,7 @@ frame can be put back into the scene (the closed loop needs that).
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import numpy as np
 
@@ -33,15 +34,23 @@ class AgentFrame:
     def of(x_m: float, y_m: float, heading_rad: float) -> AgentFrame:
         return AgentFrame((float(x_m), float(y_m)), float(heading_rad))
 
-    @property
+    @functools.cached_property
     def rotation(self) -> np.ndarray:
-        """(2, 2) R such that local = (scene - origin) @ R, i.e. rotation by -heading."""
+        """(2, 2) R such that local = (scene - origin) @ R, i.e. rotation by -heading (computed once, read-only)."""
         c, s = np.cos(self.heading_rad), np.sin(self.heading_rad)
-        return np.array([[c, -s], [s, c]])
+        rotation = np.array([[c, -s], [s, c]])
+        rotation.flags.writeable = False
+        return rotation
+
+    @functools.cached_property
+    def _origin(self) -> np.ndarray:
+        origin = np.asarray(self.origin_xy_m)
+        origin.flags.writeable = False
+        return origin
 
     def points_to_local(self, xy_m: np.ndarray) -> np.ndarray:
         """(..., 2) scene-frame points -> (..., 2) agent-frame points."""
-        return (np.asarray(xy_m, np.float64) - np.asarray(self.origin_xy_m)) @ self.rotation
+        return (np.asarray(xy_m, np.float64) - self._origin) @ self.rotation
 
     def vectors_to_local(self, v: np.ndarray) -> np.ndarray:
         """(..., 2) free vectors (velocities, displacements): rotation only."""
@@ -53,7 +62,7 @@ class AgentFrame:
 
     def points_to_scene(self, xy_m: np.ndarray) -> np.ndarray:
         """(..., 2) agent-frame points -> scene frame (inverse of `points_to_local`)."""
-        return np.asarray(xy_m, np.float64) @ self.rotation.T + np.asarray(self.origin_xy_m)
+        return np.asarray(xy_m, np.float64) @ self.rotation.T + self._origin
 
     def headings_to_scene(self, heading_rad: np.ndarray) -> np.ndarray:
         return wrap_angle_rad(np.asarray(heading_rad, np.float64) + self.heading_rad)

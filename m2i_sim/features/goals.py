@@ -9,10 +9,9 @@ finer square grid so the goal is not tied to lane centres.
 
 from __future__ import annotations
 
-import weakref
-
 import numpy as np
 
+from m2i_sim.features import map_cache
 from m2i_sim.features.config import FeatureConfig
 from m2i_sim.features.frame import AgentFrame
 from m2i_sim.scenario.types import RoadMap, RoadType
@@ -29,17 +28,15 @@ def resample_polyline(points_m: np.ndarray, spacing_m: float) -> np.ndarray:
     return np.stack([np.interp(s_new, s, points_m[:, 0]), np.interp(s_new, s, points_m[:, 1])], -1)
 
 
-_LANE_POINTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
-
-
 def lane_points(road: RoadMap, spacing_m: float) -> np.ndarray:
-    """(M, 2) scene-frame lane-centre points at <= spacing_m along every lane (cached per map and spacing)."""
-    per_map = _LANE_POINTS.setdefault(road, {})
-    if spacing_m not in per_map:
-        lanes = [resample_polyline(p.astype(np.float64), spacing_m)
-                 for p in road.polylines_of_type(RoadType.LANE_CENTER)]
-        per_map[spacing_m] = np.concatenate(lanes) if lanes else np.zeros((0, 2))
-    return per_map[spacing_m]
+    """(M, 2) scene-frame lane-centre points at <= spacing_m along every lane: computed once per RoadMap object
+    and spacing (`map_cache`), read-only."""
+    return map_cache.cached(road, ("lane_points", float(spacing_m)), lambda: _lane_points(road, float(spacing_m)))
+
+
+def _lane_points(road: RoadMap, spacing_m: float) -> np.ndarray:
+    lanes = [resample_polyline(p.astype(np.float64), spacing_m) for p in road.polylines_of_type(RoadType.LANE_CENTER)]
+    return map_cache.freeze(np.concatenate(lanes) if lanes else np.zeros((0, 2)))
 
 
 def goal_candidates(road: RoadMap, frame: AgentFrame, config: FeatureConfig) -> np.ndarray:

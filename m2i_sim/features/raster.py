@@ -17,6 +17,8 @@ Values are 0 or 1: uint8 in an `AgentSample`, float32 in a `FeatureBatch`.
 
 from __future__ import annotations
 
+import functools
+
 import cv2
 import numpy as np
 
@@ -38,14 +40,33 @@ _SHIFT = 3  # fixed-point bits for sub-pixel OpenCV drawing
 _ONE = 1 << _SHIFT
 
 
+@functools.lru_cache(maxsize=32)
+def _step_groups(num_steps: int, num_groups: int) -> tuple[np.ndarray, ...]:
+    """np.array_split(arange(num_steps), num_groups), computed once per size (read-only arrays)."""
+    groups = tuple(np.array_split(np.arange(num_steps), num_groups))
+    for group in groups:
+        group.flags.writeable = False
+    return groups
+
+
 def history_step_groups(config: FeatureConfig) -> list[np.ndarray]:
     """The history slots (0..10) of each history channel group."""
-    return np.array_split(np.arange(NUM_HISTORY_STEPS), config.raster_history_groups)
+    return list(_step_groups(NUM_HISTORY_STEPS, config.raster_history_groups))
 
 
 def influencer_step_groups(config: FeatureConfig) -> list[np.ndarray]:
     """The future steps (0..79) of each influencer channel group."""
-    return np.array_split(np.arange(NUM_FUTURE_STEPS), config.raster_influencer_groups)
+    return list(_step_groups(NUM_FUTURE_STEPS, config.raster_influencer_groups))
+
+
+@functools.lru_cache(maxsize=32)
+def _slot_groups(num_groups: int) -> np.ndarray:
+    """(11,) the history channel group of each history slot (read-only)."""
+    slot_group = np.zeros(NUM_HISTORY_STEPS, np.int64)
+    for g, slots in enumerate(_step_groups(NUM_HISTORY_STEPS, num_groups)):
+        slot_group[slots] = g
+    slot_group.flags.writeable = False
+    return slot_group
 
 
 def raster_channel_names(config: FeatureConfig) -> list[str]:
@@ -70,6 +91,18 @@ def agent_group(agent_type: int, is_target: bool, is_other: bool) -> int:
     return GROUP_VEHICLE
 
 
+def agent_group_indices(agent_type: np.ndarray, target: int, other: int | None) -> np.ndarray:
+    """`agent_group` of every agent at once: (A,) `AgentType` codes -> (A,) AGENT_GROUPS indices."""
+    agent_type = np.asarray(agent_type)
+    groups = np.full(agent_type.shape, GROUP_VEHICLE, np.int64)
+    groups[agent_type == AgentType.PEDESTRIAN] = GROUP_PEDESTRIAN
+    groups[agent_type == AgentType.CYCLIST] = GROUP_CYCLIST
+    if other is not None:
+        groups[other] = GROUP_OTHER
+    groups[target] = GROUP_TARGET
+    return groups
+
+
 def to_pixels(xy_local_m: np.ndarray, config: FeatureConfig) -> np.ndarray:
     """(..., 2) agent-frame metres -> (..., 2) float (col, row) pixel coordinates.
 
@@ -87,18 +120,31 @@ def _fixed(pixels: np.ndarray) -> np.ndarray:
     return np.round(np.clip(pixels, -1e4, 1e4) * _ONE).astype(np.int32)
 
 
+def _road_group_of() -> dict[int, int]:
+    return {int(t): g for g, (_, types) in enumerate(ROAD_GROUPS) for t in types}
+
+
+_ROAD_GROUP_OF = _road_group_of()  # RoadType code -> road channel (a constant table)
+
+
 def draw_road(planes: np.ndarray, road_points_local: list[np.ndarray], road_types: list[int],
               config: FeatureConfig) -> None:
     """Draw road polylines into planes[0:5] (uint8, in place)."""
-    group_of = {int(t): g for g, (_, types) in enumerate(ROAD_GROUPS) for t in types}
+    if not road_points_local:
+        return
+    # one pixel conversion for all points (elementwise, so the same as polyline by polyline)
+    counts = [len(points) for points in road_points_local]
+    ends = np.cumsum(counts).tolist()
+    all_pixels = _fixed(to_pixels(np.concatenate(road_points_local), config))  # (sum n, 2) int32
     lines: dict[int, list[np.ndarray]] = {}
-    for points, road_type in zip(road_points_local, road_types):
-        g = group_of[int(road_type)]
-        pix = _fixed(to_pixels(points, config))  # (n, 2)
-        if len(points) == 1 or road_type == RoadType.STOP_SIGN:
-            for p in pix:
-                cv2.circle(planes[g], (int(p[0]), int(p[1])), 2 * _ONE, 1, -1, cv2.LINE_8, _SHIFT)
-        elif int(road_type) in _AREA_TYPES and len(points) >= 3:
+    for end, count, road_type in zip(ends, counts, road_types):
+        pix = all_pixels[end - count:end]  # (n, 2) this polyline's pixels
+        road_type = int(road_type)
+        g = _ROAD_GROUP_OF[road_type]
+        if count == 1 or road_type == RoadType.STOP_SIGN:
+            for p in pix.tolist():
+                cv2.circle(planes[g], (p[0], p[1]), 2 * _ONE, 1, -1, cv2.LINE_8, _SHIFT)
+        elif road_type in _AREA_TYPES and count >= 3:
             cv2.fillPoly(planes[g], [pix], 1, cv2.LINE_8, _SHIFT)
         else:
             lines.setdefault(g, []).append(pix)
@@ -106,13 +152,24 @@ def draw_road(planes: np.ndarray, road_points_local: list[np.ndarray], road_type
         cv2.polylines(planes[g], pts, False, 1, 1, cv2.LINE_8, _SHIFT)
 
 
-def draw_discs(plane: np.ndarray, centres_m: np.ndarray, radius_m: float, config: FeatureConfig) -> None:
-    """Filled discs at (n, 2) agent-frame points (at least one pixel across); off-image ones are skipped."""
-    radius = max(int(round(radius_m / config.raster_resolution_m * _ONE)), _ONE // 2)
+def _disc_radius(radius_m: float, config: FeatureConfig) -> int:
+    """Fixed-point radius of `draw_discs` (at least half a pixel)."""
+    return max(int(round(radius_m / config.raster_resolution_m * _ONE)), _ONE // 2)
+
+
+def _disc_pixels(centres_m: np.ndarray, radius: int, config: FeatureConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(n, 2) agent-frame centres -> (n, 2) fixed-point pixels and (n,) bool: whether a disc can touch the image."""
     pixels = to_pixels(centres_m, config)  # (n, 2)
     margin = radius / _ONE + 1
     inside = ((pixels > -margin) & (pixels < config.raster_size_px + margin)).all(-1)
-    for p in _fixed(pixels[inside]).tolist():
+    return _fixed(pixels), inside
+
+
+def draw_discs(plane: np.ndarray, centres_m: np.ndarray, radius_m: float, config: FeatureConfig) -> None:
+    """Filled discs at (n, 2) agent-frame points (at least one pixel across); off-image ones are skipped."""
+    radius = _disc_radius(radius_m, config)
+    pixels, inside = _disc_pixels(centres_m, radius, config)
+    for p in pixels[inside].tolist():
         cv2.circle(plane, (p[0], p[1]), radius, 1, -1, cv2.LINE_8, _SHIFT)
 
 
@@ -147,20 +204,24 @@ def rasterize(config: FeatureConfig, road_points_local: list[np.ndarray], road_t
     planes = empty_planes(config)  # (R, H, W) uint8
     draw_road(planes, road_points_local, road_types, config)
     N = len(agent_groups)
-    if N:
+    if N and agent_valid.any():
         corners = box_corners(agent_xy_m[..., 0], agent_xy_m[..., 1], agent_heading_rad,
                               agent_size_m[:, None, 0], agent_size_m[:, None, 1])  # (N, 11, 4, 2)
         pixels = _fixed(to_pixels(corners, config))  # (N, 11, 4, 2) fixed-point (col, row)
-        for g, slots in enumerate(history_step_groups(config)):
-            for who in np.unique(agent_groups):
-                mine = agent_groups == who
-                boxes = pixels[mine][:, slots][agent_valid[mine][:, slots]]  # (k, 4, 2)
-                plane = planes[history_channel(g, int(who))]
-                for box in boxes:  # one call per box: fillPoly on a list would XOR overlapping boxes
-                    cv2.fillConvexPoly(plane, box, 1, cv2.LINE_8, _SHIFT)
+        slot_group = _slot_groups(config.raster_history_groups)  # (11,) history slot -> channel group
+        agent_index, slot = np.nonzero(agent_valid)  # (k,) each: every valid box
+        channels = (len(ROAD_GROUPS) + slot_group[slot] * len(AGENT_GROUPS)
+                    + np.asarray(agent_groups)[agent_index])  # (k,) = history_channel(group, agent group)
+        # one call per box: fillPoly on a list would XOR overlapping boxes (filling is idempotent, so
+        # the drawing order does not matter)
+        for box, channel in zip(pixels[agent_index, slot], channels.tolist()):
+            cv2.fillConvexPoly(planes[channel], box, 1, cv2.LINE_8, _SHIFT)
     if config.conditional and influencer_future_m is not None:
+        radius = _disc_radius(influencer_width_m / 2.0, config)
+        pixels, inside = _disc_pixels(influencer_future_m, radius, config)  # (T_f, 2), (T_f,)
+        inside &= influencer_valid
         for g, steps in enumerate(influencer_step_groups(config)):
-            steps = steps[influencer_valid[steps]]
-            draw_discs(planes[influencer_channel(config, g)], influencer_future_m[steps],
-                       influencer_width_m / 2.0, config)
+            plane = planes[influencer_channel(config, g)]
+            for p in pixels[steps[inside[steps]]].tolist():
+                cv2.circle(plane, (p[0], p[1]), radius, 1, -1, cv2.LINE_8, _SHIFT)
     return planes  # (R, H, W) uint8

@@ -26,10 +26,11 @@ so slot j always means the same time and a missing step is a masked slot.
 from __future__ import annotations
 
 import dataclasses
-import weakref
+import functools
 
 import numpy as np
 
+from m2i_sim.features import map_cache
 from m2i_sim.features.config import NUM_HISTORY_STEPS, NUM_HISTORY_VECTORS, FeatureConfig
 from m2i_sim.features.frame import AgentFrame
 from m2i_sim.features.goals import resample_polyline
@@ -93,35 +94,53 @@ def agent_polyline(tracks: Tracks, agent: int, history: np.ndarray, frame: Agent
 
     `history` is (11,) int: the scene step of each history slot, -1 where the scene has no such step.
     """
+    vectors, mask, distance, has_line = agent_polylines(tracks, np.array([agent]), history, frame,
+                                                        np.array([role]), config, dt_s)
+    return Polyline(vectors[0], mask[0], float(distance[0])) if has_line[0] else None
+
+
+def agent_polylines(tracks: Tracks, agents: np.ndarray, history: np.ndarray, frame: AgentFrame,
+                    roles: np.ndarray, config: FeatureConfig,
+                    dt_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """`agent_polyline` of n agents at once (the builder's path: one set of array ops for all agents).
+
+    Args: agents (n,) indices, roles (n,) ROLE offsets, the rest as in `agent_polyline`.
+    Returns vectors (n, V, C) float32, mask (n, V) bool, distance_m (n,) (distance of the last valid
+    position now; 0 where there is none) and has_line (n,) bool (False: `agent_polyline` gives None,
+    and that agent's rows are all zeros).
+    """
+    agents = np.asarray(agents, np.int64)
+    n, n_vec = len(agents), NUM_HISTORY_VECTORS
     exists = history >= 0
     steps = np.where(exists, history, 0)
-    valid = exists & tracks.valid[agent, steps]  # (11,)
-    if not valid[1:].any():
-        return None
-    xy = frame.points_to_local(np.stack([tracks.x_m[agent, steps], tracks.y_m[agent, steps]], -1))  # (11, 2)
-    vel = frame.vectors_to_local(np.stack([tracks.vx_mps[agent, steps], tracks.vy_mps[agent, steps]], -1))
-    heading = frame.headings_to_local(tracks.heading_rad[agent, steps])  # (11,)
-    end = slice(1, NUM_HISTORY_STEPS)
-    start_xy = np.where(valid[:-1, None], xy[:-1], xy[1:])  # (10, 2): a missing start gives a point vector
+    valid = exists & tracks.valid[agents][:, steps]  # (n, 11)
+    has_line = valid[:, 1:].any(axis=1)  # (n,)
+    xy = frame.points_to_local(np.stack([tracks.x_m[agents][:, steps], tracks.y_m[agents][:, steps]], -1))  # (n, 11, 2)
+    vel = frame.vectors_to_local(np.stack([tracks.vx_mps[agents][:, steps], tracks.vy_mps[agents][:, steps]], -1))
+    heading = frame.headings_to_local(tracks.heading_rad[agents][:, steps][:, 1:])  # (n, 10) at the vector ends
+    start_xy = np.where(valid[:, :-1, None], xy[:, :-1], xy[:, 1:])  # (n, 10, 2): a missing start gives a point vector
 
-    vectors, mask = _empty(config.max_vectors)
-    n = NUM_HISTORY_VECTORS
-    mask[:n] = valid[1:]
-    v = vectors[:n]  # (10, C) view
-    v[:, START_XY] = start_xy
-    v[:, END_XY] = xy[end]
-    v[:, HEADING] = np.stack([np.sin(heading[end]), np.cos(heading[end])], -1)
-    v[:, VELOCITY] = vel[end]
-    v[:, LENGTH] = tracks.length_m[agent]
-    v[:, WIDTH] = tracks.width_m[agent]
-    v[:, AGENT_TYPE.start + int(tracks.agent_type[agent])] = 1.0
-    v[:, TIME] = (np.arange(1, NUM_HISTORY_STEPS) - (NUM_HISTORY_STEPS - 1)) * dt_s
-    v[:, ROLE.start + role] = 1.0
-    v[:, POLYLINE_TYPE.start + PTYPE_AGENT] = 1.0
-    vectors[:n][~mask[:n]] = 0.0  # masked slots carry nothing
-    last = int(np.flatnonzero(valid)[-1])
-    distance = float(np.hypot(*xy[last]))
-    return Polyline(vectors, mask, distance)
+    vectors = np.zeros((n, config.max_vectors, NUM_CHANNELS), np.float32)  # (n, V, C)
+    mask = np.zeros((n, config.max_vectors), bool)
+    mask[:, :n_vec] = valid[:, 1:]
+    v = vectors[:, :n_vec]  # (n, 10, C) view
+    v[..., START_XY] = start_xy
+    v[..., END_XY] = xy[:, 1:]
+    v[..., HEADING.start] = np.sin(heading)
+    v[..., HEADING.start + 1] = np.cos(heading)
+    v[..., VELOCITY] = vel[:, 1:]
+    v[..., LENGTH] = tracks.length_m[agents][:, None]
+    v[..., WIDTH] = tracks.width_m[agents][:, None]
+    rows = np.arange(n)
+    v[rows, :, AGENT_TYPE.start + tracks.agent_type[agents].astype(np.int64)] = 1.0
+    v[..., TIME] = (np.arange(1, NUM_HISTORY_STEPS) - (NUM_HISTORY_STEPS - 1)) * dt_s
+    v[rows, :, ROLE.start + np.asarray(roles, np.int64)] = 1.0
+    v[..., POLYLINE_TYPE.start + PTYPE_AGENT] = 1.0
+    v[~mask[:, :n_vec]] = 0.0  # masked slots carry nothing (an agent without a line: all zeros)
+    last = NUM_HISTORY_STEPS - 1 - np.argmax(valid[:, ::-1], axis=1)  # (n,) last valid slot
+    end = xy[rows, last]  # (n, 2)
+    distance = np.where(valid.any(axis=1), np.hypot(end[:, 0], end[:, 1]), 0.0)  # (n,)
+    return vectors, mask, distance, has_line
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -129,7 +148,7 @@ class RoadPieces:
     """A map's polylines resampled into vectors of <= road_vector_length_m, in the SCENE frame (N vectors).
 
     Agent-independent, so it is computed once per (map, length) and reused by every sample of a scene and
-    every replan of a closed loop (see `road_pieces`).
+    every replan of a closed loop (see `road_pieces` and `map_cache`); the arrays are read-only.
 
     Attributes:
       start_m, end_m: (N, 2); polyline: (N,) index of the map polyline; road_type: (N,) `RoadType` codes.
@@ -141,29 +160,27 @@ class RoadPieces:
     road_type: np.ndarray
 
 
-_PIECES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
-
-
 def road_pieces(road: RoadMap, vector_length_m: float) -> RoadPieces:
-    """The map cut into short vectors (cached per RoadMap object and length; maps are immutable)."""
-    per_map = _PIECES.setdefault(road, {})
-    if vector_length_m not in per_map:
-        starts, ends, owner = [], [], []
-        for i in range(road.num_polylines):
-            pts = resample_polyline(road.polyline(i).astype(np.float64), vector_length_m)  # (m, 2)
-            if len(pts) == 1:
-                pts = np.concatenate([pts, pts])  # (2, 2): single-point features become one point vector
-            starts.append(pts[:-1])
-            ends.append(pts[1:])
-            owner.append(np.full(len(pts) - 1, i))
-        if starts:
-            polyline = np.concatenate(owner)
-            per_map[vector_length_m] = RoadPieces(np.concatenate(starts), np.concatenate(ends), polyline,
-                                                  road.polyline_type[polyline].astype(np.int64))
-        else:
-            empty = np.zeros((0, 2))
-            per_map[vector_length_m] = RoadPieces(empty, empty, np.zeros(0, np.int64), np.zeros(0, np.int64))
-    return per_map[vector_length_m]
+    """The map cut into short vectors: computed once per RoadMap object and length (`map_cache`), read-only."""
+    return map_cache.cached(road, ("road_pieces", float(vector_length_m)),
+                            lambda: _cut_road(road, float(vector_length_m)))
+
+
+def _cut_road(road: RoadMap, vector_length_m: float) -> RoadPieces:
+    starts, ends, owner = [], [], []
+    for i in range(road.num_polylines):
+        pts = resample_polyline(road.polyline(i).astype(np.float64), vector_length_m)  # (m, 2)
+        if len(pts) == 1:
+            pts = np.concatenate([pts, pts])  # (2, 2): single-point features become one point vector
+        starts.append(pts[:-1])
+        ends.append(pts[1:])
+        owner.append(np.full(len(pts) - 1, i))
+    if starts:
+        polyline = np.concatenate(owner)
+        arrays = (np.concatenate(starts), np.concatenate(ends), polyline, road.polyline_type[polyline].astype(np.int64))
+    else:
+        arrays = (np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, np.int64), np.zeros(0, np.int64))
+    return RoadPieces(*(map_cache.freeze(a) for a in arrays))
 
 
 def road_polylines(pieces: RoadPieces, frame: AgentFrame,
@@ -195,18 +212,27 @@ def road_polylines(pieces: RoadPieces, frame: AgentFrame,
     d = e - s
     length = np.hypot(d[:, 0], d[:, 1])
     safe = np.maximum(length, 1e-12)
+    rows = np.zeros((len(keep), NUM_CHANNELS), np.float32)  # (K, C) the kept vectors, then one scatter
+    rows[:, START_XY] = s
+    rows[:, END_XY] = e
+    rows[:, HEADING.start] = np.where(length > 0, d[:, 1] / safe, 0.0)
+    rows[:, HEADING.start + 1] = np.where(length > 0, d[:, 0] / safe, 1.0)
+    rows[np.arange(len(keep)), POLYLINE_TYPE.start + pieces.road_type[keep]] = 1.0  # offset r for RoadType r
     vectors = np.zeros((count, V, NUM_CHANNELS), np.float32)  # (L_r, V, C)
+    vectors[line, slot] = rows
     mask = np.zeros((count, V), bool)
     mask[line, slot] = True
-    vectors[line, slot, START_XY.start] = s[:, 0]
-    vectors[line, slot, START_XY.start + 1] = s[:, 1]
-    vectors[line, slot, END_XY.start] = e[:, 0]
-    vectors[line, slot, END_XY.start + 1] = e[:, 1]
-    vectors[line, slot, HEADING.start] = np.where(length > 0, d[:, 1] / safe, 0.0)
-    vectors[line, slot, HEADING.start + 1] = np.where(length > 0, d[:, 0] / safe, 1.0)
-    vectors[line, slot, POLYLINE_TYPE.start + pieces.road_type[keep]] = 1.0  # offset r for RoadType r
     distance = np.minimum.reduceat(dist[keep], np.flatnonzero(new_chunk))  # (L_r,)
     return vectors, mask, distance
+
+
+@functools.lru_cache(maxsize=32)
+def _future_vector_steps(num_steps: int, num_vectors: int) -> tuple[np.ndarray, np.ndarray]:
+    """The (start, end) future steps of the influencer-future vectors (computed once per size, read-only)."""
+    idx = np.unique(np.linspace(0, num_steps - 1, num_vectors + 1).round().astype(int))  # (<= V+1,)
+    a, b = idx[:-1].copy(), idx[1:].copy()
+    a.flags.writeable = b.flags.writeable = False
+    return a, b
 
 
 def influencer_future_polyline(future_local_m: np.ndarray, future_valid: np.ndarray, config: FeatureConfig,
@@ -217,10 +243,8 @@ def influencer_future_polyline(future_local_m: np.ndarray, future_valid: np.ndar
     Vector k joins future steps idx[k] -> idx[k + 1] with idx = linspace(0, T_f - 1, V + 1); it is real
     iff both steps are valid.
     """
-    num_steps = len(future_local_m)
     V = config.max_vectors
-    idx = np.unique(np.linspace(0, num_steps - 1, V + 1).round().astype(int))  # (<= V+1,)
-    a, b = idx[:-1], idx[1:]
+    a, b = _future_vector_steps(len(future_local_m), V)  # (n,) each, n <= V
     mask_n = future_valid[a] & future_valid[b]
     if not mask_n.any():
         return None

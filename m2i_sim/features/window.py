@@ -25,6 +25,13 @@ def _array(name: str, value: object, shape: tuple[int, ...], kind: str) -> np.nd
     return arr
 
 
+def _pad_front(arr: np.ndarray, pad: int) -> np.ndarray:
+    """(A, n) -> (A, pad + n) with `pad` zero (False) columns in front (np.pad's result, without its overhead)."""
+    out = np.zeros((arr.shape[0], pad + arr.shape[1]), arr.dtype)
+    out[:, pad:] = arr
+    return out
+
+
 def window_from_states(x_m: np.ndarray, y_m: np.ndarray, heading_rad: np.ndarray, vx_mps: np.ndarray,
                        vy_mps: np.ndarray, valid: np.ndarray, length_m: np.ndarray, width_m: np.ndarray,
                        road: RoadMap, *, agent_type: np.ndarray | None = None, track_id: np.ndarray | None = None,
@@ -47,12 +54,11 @@ def window_from_states(x_m: np.ndarray, y_m: np.ndarray, heading_rad: np.ndarray
     num_agents, num_steps = valid.shape
     keep = slice(max(num_steps - NUM_HISTORY_STEPS, 0), num_steps)
     pad = NUM_HISTORY_STEPS - min(num_steps, NUM_HISTORY_STEPS)
-    valid_w = np.pad(valid[:, keep], ((0, 0), (pad, 0)), constant_values=False)  # (A, 11)
+    valid_w = _pad_front(valid[:, keep], pad)  # (A, 11)
     states = {}
     named = (("x_m", x_m), ("y_m", y_m), ("heading_rad", heading_rad), ("vx_mps", vx_mps), ("vy_mps", vy_mps))
     for name, value in named:
-        arr = _array(name, value, (num_agents, num_steps), "f").astype(np.float64)[:, keep]
-        arr = np.pad(arr, ((0, 0), (pad, 0)))  # (A, 11)
+        arr = _pad_front(_array(name, value, (num_agents, num_steps), "f")[:, keep].astype(np.float64), pad)  # (A, 11)
         bad = valid_w & ~np.isfinite(arr)
         if bad.any():
             a, t = np.argwhere(bad)[0]

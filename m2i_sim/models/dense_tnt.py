@@ -2,6 +2,8 @@
 
 1. Goal scoring: each candidate (B, G, 2) goes through an MLP, attends to the polyline embeddings,
    is fused with the scene context and scored; a masked log-softmax over the G candidates.
+   At inference `predict` uses `goal_log_probs_inference`, the same function with the linear maps
+   folded into per-sample matrices (less work per candidate; equal up to float rounding).
 2. Goal selection (inference): greedy NMS over the candidates, best first, suppressing every
    candidate closer than `radius = nms_radius_m * clip(speed / nms_reference_speed_mps, min, max)`
    to a goal already taken, until `num_modes` goals are taken. (DenseTNT's optional local-grid
@@ -14,6 +16,7 @@ Loss: NLL of `goal_target` (ignored where -1) + smooth-L1 of the completed traje
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -28,7 +31,15 @@ def nms_radius_m(speed_mps: torch.Tensor, config: ModelConfig) -> torch.Tensor:
     return config.nms_radius_m * scale
 
 
-@torch.no_grad()
+def _vector_norm_f32(dx: np.ndarray, dy: np.ndarray) -> np.ndarray:
+    """float32 sqrt(fma(dy, dy, dx * dx)): the float32 formula of torch's CPU `vector_norm` over a size-2
+    dimension (the fused multiply-add is exact in float64, whose sum is then rounded to float32)."""
+    square = (dx * dx).astype(np.float64)  # float32 product, as torch rounds it
+    dy64 = dy.astype(np.float64)
+    return np.sqrt((square + dy64 * dy64).astype(np.float32))
+
+
+@torch.inference_mode()
 def select_goals_nms(goals_m: torch.Tensor, log_probs: torch.Tensor, goal_mask: torch.Tensor,
                      radius_m: torch.Tensor, num_modes: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Greedy NMS: goals (B, G, 2), scores (B, G), mask (B, G), radius (B,) -> indices (B, N), scores (B, N).
@@ -37,14 +48,65 @@ def select_goals_nms(goals_m: torch.Tensor, log_probs: torch.Tensor, goal_mask: 
     candidates, the best unpicked valid candidates fill the remaining slots (closer than the
     radius); when even those run out, the slot repeats a pick with score -inf. Rows with no valid
     candidate at all get index 0 and score -inf everywhere (the caller supplies a fallback).
+
+    `select_goals_nms_reference` states the rule step by step in torch. On CPU, for the inputs the model
+    gives (every radius > 0, a finite score on every valid candidate), this runs the same steps in numpy
+    at a third of the cost (a dozen torch ops per step cost more than the arithmetic): the candidates are
+    sorted once (best first, equal scores by index, as argmax breaks ties), so "the best candidate not yet
+    suppressed" is the first one still available in that order, and since a pick suppresses itself
+    (radius > 0) "not yet suppressed" also means "not yet taken". Distances use torch's float32 formula
+    (`_vector_norm_f32`), so the picks and scores are those of the reference (tests compare them). A step
+    that finds nothing left to pick in some row hands over to the reference loop from there.
     """
+    on_cpu = all(t.device.type == "cpu" for t in (goals_m, log_probs, goal_mask, radius_m))
+    if not on_cpu or any(t.dtype != torch.float32 for t in (goals_m, log_probs, radius_m)):
+        return select_goals_nms_reference(goals_m, log_probs, goal_mask, radius_m, num_modes)
+    mask = goal_mask.detach().numpy()  # (B, G) (CPU tensors: views, no copies)
+    score = np.where(mask, log_probs.detach().numpy(), np.float32(-np.inf))  # (B, G) the reference's masked scores
+    radius = radius_m.detach().numpy()[:, None]  # (B, 1)
+    if not (radius > 0).all() or not np.array_equal(np.isfinite(score), mask):
+        return select_goals_nms_reference(goals_m, log_probs, goal_mask, radius_m, num_modes)
+    B = score.shape[0]
+    rows, column = np.arange(B), np.arange(B)[:, None]
+    order = np.argsort(-score, axis=1, kind="stable")  # (B, G) best first; equal scores by index
+    goals = goals_m.detach().numpy()
+    x, y = goals[..., 0][column, order], goals[..., 1][column, order]  # (B, G) each, in that order
+    available = mask[column, order]  # (B, G) in that order: not yet suppressed (nor taken)
+    picks: list[np.ndarray] = []  # (B,) candidate indices
+    for _ in range(num_modes):
+        first = available.argmax(axis=1)  # (B,) the first still available in score order
+        if not available[rows, first].all():  # rare: a row has nothing left to pick; the general loop
+            unsorted = np.zeros_like(available)
+            unsorted[column, order] = available
+            scores = torch.from_numpy(score)
+            taken = [torch.from_numpy(i) for i in picks]
+            return _nms_steps(goals_m, scores, goal_mask, torch.from_numpy(unsorted), taken,
+                              [scores[torch.arange(B), i] for i in taken], radius_m, num_modes)
+        picks.append(order[rows, first])
+        distance = _vector_norm_f32(x - x[rows, first][:, None], y - y[rows, first][:, None])  # (B, G)
+        available &= distance >= radius
+    index = np.stack(picks, axis=1)  # (B, N)
+    return torch.from_numpy(index), torch.from_numpy(score[column, index])  # (B, N), (B, N)
+
+
+@torch.inference_mode()
+def select_goals_nms_reference(goals_m: torch.Tensor, log_probs: torch.Tensor, goal_mask: torch.Tensor,
+                               radius_m: torch.Tensor, num_modes: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """`select_goals_nms`, step by step as stated there (any radius)."""
+    scores = log_probs.masked_fill(~goal_mask, float("-inf"))  # (B, G)
+    return _nms_steps(goals_m, scores, goal_mask, goal_mask.clone(), [], [], radius_m, num_modes)
+
+
+def _nms_steps(goals_m: torch.Tensor, scores: torch.Tensor, goal_mask: torch.Tensor, available: torch.Tensor,
+               indices: list[torch.Tensor], picked_scores: list[torch.Tensor], radius_m: torch.Tensor,
+               num_modes: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The general NMS loop from the state after len(indices) picks (`available`: not yet suppressed)."""
     B = goals_m.shape[0]
     rows = torch.arange(B, device=goals_m.device)
-    scores = log_probs.masked_fill(~goal_mask, float("-inf"))  # (B, G)
-    available = goal_mask.clone()  # not yet suppressed by NMS
     unpicked = goal_mask.clone()  # not yet taken
-    indices, picked_scores = [], []
-    for _ in range(num_modes):
+    for index in indices:
+        unpicked[rows, index] = False
+    for _ in range(num_modes - len(indices)):
         index = scores.masked_fill(~available, float("-inf")).argmax(dim=1)  # (B,)
         has_available = available[rows, index]  # (B,) False when NMS has nothing left in that row
         if not bool(has_available.all()):  # rare: few candidates; fill from the unpicked ones
@@ -60,6 +122,14 @@ def select_goals_nms(goals_m: torch.Tensor, log_probs: torch.Tensor, goal_mask: 
         indices.append(index)
         picked_scores.append(score)
     return torch.stack(indices, dim=1), torch.stack(picked_scores, dim=1)  # (B, N), (B, N)
+
+
+def _batched_mm(a: torch.Tensor, b: torch.Tensor, add: torch.Tensor | None = None) -> torch.Tensor:
+    """(B, n, k) @ (B, k, m) (+ add, (B, n, m) or (B, 1, m)); batch 1 goes through one mm / addmm (faster than bmm)."""
+    if a.shape[0] == 1:
+        out = torch.mm(a[0], b[0]) if add is None else torch.addmm(add[0], a[0], b[0])
+        return out.unsqueeze(0)
+    return torch.bmm(a, b) if add is None else torch.baddbmm(add, a, b)  # add broadcasts over n
 
 
 def mlp(in_features: int, hidden: int, out_features: int) -> nn.Sequential:
@@ -98,6 +168,65 @@ class DenseTNTHead(nn.Module):
         log_probs = logits.masked_fill(~keep, float("-inf")).log_softmax(dim=1)  # (B, G)
         return log_probs.masked_fill(~goal_mask, float("-inf"))
 
+    def goal_log_probs_inference(self, context: torch.Tensor, polylines: torch.Tensor,
+                                 polyline_mask: torch.Tensor, goals_m: torch.Tensor,
+                                 goal_mask: torch.Tensor) -> torch.Tensor:
+        """`goal_log_probs` (same arguments, same function up to float rounding) with less work per candidate.
+
+        Per candidate, `goal_log_probs` runs the goal encoder's second linear, the attention's query and
+        output projections, score_goal and score_map: five (H x H) maps around a softmax over the P
+        polylines. All of them are linear in the encoder's hidden layer r = ReLU(W_1 goal + b_1), so they
+        fold into per-sample matrices (g = W_2 r + b_2, q = W_q g + b_q, d = H / heads):
+          score_h,j = q_h . k_h,j / sqrt(d) = r . (W_2^T W_q,h^T k_h,j) / sqrt(d) + (bias, per j)
+          score_goal(g) = (W_goal W_2) r + W_goal b_2 + b_goal
+          score_map(out(attention)) = sum_h,j p_h,j (W_map W_out,h v_h,j) + W_map b_out
+        so per candidate there are three products, (G, H) x (H, heads P) for every attention score,
+        (G, H) x (H, H) for score_goal and (G, heads P) x (heads P, H) for the attended-map term, each with
+        its bias added inside: ~40% fewer multiply-adds per candidate than the unfolded form, and far fewer
+        ops. Used by `predict` (eval mode); training keeps `goal_log_probs`, the unfolded form, which is
+        also what tests/test_inference_speed.py compares this with.
+        """
+        attention = self.goal_attention
+        B, P, H = polylines.shape
+        heads = attention.heads
+        d = H // heads
+        scale = d ** -0.5
+        first, second = self.goal_encoder[0], self.goal_encoder[2]  # Linear(2, H), Linear(H, H) around a ReLU
+        all_goals = bool(goal_mask.all())  # (no padding: the usual batch-1 case after trimming)
+        if not all_goals:
+            goals_m = torch.where(goal_mask.unsqueeze(-1), goals_m, 0.0)  # (B, G, 2), padded candidates are inert
+        r = torch.relu_(first(goals_m / self.config.goal_scale_m))  # (B, G, H): the goal encoder's hidden layer
+        # --- per-sample maps (cost independent of G)
+        k, v = attention.key_value(polylines).split(H, dim=-1)  # (B, P, H) each
+        k = k.view(B, P, heads, d).transpose(1, 2)  # (B, h, P, d)
+        v = v.view(B, P, heads, d).transpose(1, 2)  # (B, h, P, d)
+        key_maps = torch.matmul(k, attention.query.weight.view(heads, d, H)) * scale  # (B, h, P, H), g-space
+        key_bias = torch.matmul(k, attention.query.bias.view(heads, d, 1)).squeeze(-1) * scale  # (B, h, P)
+        g_maps = torch.cat([key_maps.reshape(B, heads * P, H),
+                            self.score_goal.weight.expand(B, H, H)], dim=1)  # (B, h P + H, H), g-space
+        r_maps = torch.matmul(g_maps, second.weight)  # (B, h P + H, H): through W_2, into r-space
+        r_bias = torch.matmul(g_maps, second.bias)  # (B, h P + H): what b_2 adds
+        key_bias = (key_bias.reshape(B, heads * P) + r_bias[:, :heads * P]).view(B, heads, P)
+        if not bool(polyline_mask.all()):
+            key_bias = key_bias.masked_fill(~polyline_mask[:, None, :], float("-inf"))  # (B, h, P)
+        map_out = self.score_map.weight @ attention.out.weight  # (H, H): W_map W_out
+        value_maps = torch.matmul(v, map_out.view(H, heads, d).permute(1, 2, 0))  # (B, h, P, H)
+        constant = (self.score_goal.bias + self.score_map.weight @ attention.out.bias
+                    + self.score_context(context) + r_bias[:, heads * P:])  # (B, H)
+        # --- per candidate: three products, the biases added inside them
+        scores = _batched_mm(r, r_maps[:, :heads * P].transpose(1, 2),
+                             add=key_bias.reshape(B, 1, heads * P))  # (B, G, h P)
+        G = scores.shape[1]
+        weights = scores.view(B, G, heads, P).softmax(dim=-1).view(B, G, heads * P)  # (B, G, h P)
+        goal_term = _batched_mm(r, r_maps[:, heads * P:].transpose(1, 2), add=constant.unsqueeze(1))  # (B, G, H)
+        fused = _batched_mm(weights, value_maps.reshape(B, heads * P, H), add=goal_term)  # (B, G, H)
+        logits = self.goal_scorer(fused).squeeze(-1)  # (B, G)
+        if all_goals:
+            return logits.log_softmax(dim=1)  # (B, G)
+        keep = goal_mask | ~goal_mask.any(dim=1, keepdim=True)  # (B, G)
+        log_probs = logits.masked_fill(~keep, float("-inf")).log_softmax(dim=1)  # (B, G)
+        return log_probs.masked_fill(~goal_mask, float("-inf"))
+
     def complete(self, context: torch.Tensor, goals_m: torch.Tensor) -> torch.Tensor:
         """context (B, H), goals (B, K, 2) -> trajectories (B, K, T_f, 2) ending near their goals."""
         B, K, _ = goals_m.shape
@@ -129,13 +258,15 @@ class DenseTNTHead(nn.Module):
                    "goal_top1": float(top1), "teacher_forced_ade_m": float(ade)}
         return goal_nll + trajectory_loss, metrics
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def predict(self, context: torch.Tensor, polylines: torch.Tensor, polyline_mask: torch.Tensor,
                 t: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
         """-> trajectories (B, N, T_f, 2), log-probs (B, N) normalised over the N selected goals."""
         config = self.config
         goal_mask = t["goal_mask"]
-        log_probs = self.goal_log_probs(context, polylines, polyline_mask, t["goals_m"], goal_mask)  # (B, G)
+        # the folded scorer has no attention dropout: in train mode (dropout > 0) score the unfolded way
+        score = self.goal_log_probs if self.training else self.goal_log_probs_inference
+        log_probs = score(context, polylines, polyline_mask, t["goals_m"], goal_mask)  # (B, G)
         radius = nms_radius_m(t["speed_mps"], config)  # (B,)
         index, scores = select_goals_nms(t["goals_m"], log_probs, goal_mask, radius, config.num_modes)  # (B, N)
         rows = torch.arange(index.shape[0], device=index.device)[:, None]

@@ -10,6 +10,12 @@ features carry the influencer's future as an extra polyline).
 Both take either a `FeatureBatch` (numpy; checked against the config, then moved to the model's
 device) or the dict that `to_tensors` returns. Polyline 0 of every sample is the target agent's
 history (for the relation model: the first agent of the ordered pair).
+
+`predict` is the inference path (the closed loop calls it at every replan, batch 1): it runs in
+`torch.inference_mode`, drops the batch's shared trailing padding (`trim_padding`), encodes only the real
+vectors (`Subgraph.forward_packed`), scores goals with the folded scorer
+(`DenseTNTHead.goal_log_probs_inference`) and runs NMS in numpy on CPU: the outputs of `forward` / `loss` /
+`goal_log_probs` (the training path, unchanged) up to float rounding (tests/test_inference_speed.py).
 """
 
 from __future__ import annotations
@@ -82,6 +88,38 @@ def to_tensors(batch: FeatureBatch, device: torch.device | str = "cpu") -> dict[
     return out
 
 
+def _used_length(used: np.ndarray) -> int:
+    """(N,) bool -> 1 + the index of the last True (at least 1, so no dimension becomes empty)."""
+    index = np.flatnonzero(used)
+    return int(index[-1]) + 1 if len(index) else 1
+
+
+def trim_padding(t: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """Inference only: drop the trailing polylines, vectors and goal candidates that are padding in EVERY
+    sample of the batch (a batch-1 closed-loop call pads ~40 real polylines to P = 64 and ~1200 real
+    goal candidates to G = 1600).
+
+    Padding never changes an output (test_padding_never_changes_the_output), so the outputs are the same
+    up to float rounding: padded polylines are never attended to and come out as zeros, padded vectors
+    never win a max-pool, padded goals are never picked. Only trailing entries go, so goal indices are
+    unchanged and a trimmed batch selects the same candidates. Fields the trimmed dimensions do not
+    touch are passed through.
+    """
+    vector_mask = t["vector_mask"].cpu().numpy()  # (B, P, V); the masks are small, numpy is cheapest
+    real_polyline = t["polyline_mask"].cpu().numpy() & vector_mask.any(axis=-1)  # (B, P)
+    real_polyline[:, 0] = True  # polyline 0 (the target) is always attendable (vectornet.attendable)
+    P = _used_length(real_polyline.any(axis=0))
+    V = _used_length(vector_mask[:, :P].any(axis=(0, 1)))
+    G = _used_length(t["goal_mask"].cpu().numpy().any(axis=0))
+    out = dict(t)
+    out["vectors"] = t["vectors"][:, :P, :V]  # (B, P', V', C)
+    out["vector_mask"] = t["vector_mask"][:, :P, :V]  # (B, P', V')
+    out["polyline_mask"] = t["polyline_mask"][:, :P]  # (B, P')
+    out["goals_m"] = t["goals_m"][:, :G]  # (B, G', 2)
+    out["goal_mask"] = t["goal_mask"][:, :G]  # (B, G')
+    return out
+
+
 class _Predictor(nn.Module):
     config: ModelConfig
 
@@ -120,10 +158,10 @@ class RelationPredictor(_Predictor):
         accuracy = ((logits.argmax(dim=1) == label) & known).sum() / known.sum().clamp(min=1)
         return loss, {"loss": float(loss.detach()), "relation_accuracy": float(accuracy)}
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def predict(self, batch: Batch) -> torch.Tensor:
         """-> log-probs (B, 3) over `RelationLabel`."""
-        return self(batch).log_softmax(dim=1)
+        return self(trim_padding(self._tensors(batch))).log_softmax(dim=1)
 
 
 class TrajectoryPredictor(_Predictor):
@@ -147,9 +185,9 @@ class TrajectoryPredictor(_Predictor):
         loss, metrics = self.head.loss(context, polylines, mask, t)
         return loss, {"loss": float(loss.detach()), **metrics}
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def predict(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
         """-> trajectories (B, N, T_f, 2) in the target's frame (metres), log-probs (B, N) over the N samples."""
-        t = self._tensors(batch)
+        t = trim_padding(self._tensors(batch))
         context, polylines, mask = self.encoder(t)
         return self.head.predict(context, polylines, mask, t)

@@ -3,7 +3,9 @@
 Convention (shared with the feature builder): polyline 0 of every sample is the TARGET agent's
 history, so its embedding after global attention is the target's vector context. Padded vectors
 (`vector_mask` False) are zeroed before the MLP and can never win a max-pool; padded polylines
-(`polyline_mask` False) are never attended to and come out as zeros.
+(`polyline_mask` False) are never attended to and come out as zeros. Without autograd (no_grad /
+inference_mode) the subgraph runs on the real vectors only (`Subgraph.forward_packed`, the same outputs
+up to float rounding); with autograd, the padded form (training).
 """
 
 from __future__ import annotations
@@ -58,12 +60,38 @@ class Subgraph(nn.Module):
             for i in range(config.subgraph_layers))
 
     def forward(self, vectors: torch.Tensor, vector_mask: torch.Tensor) -> torch.Tensor:
+        if not torch.is_grad_enabled():  # inference: the same function on the real vectors only
+            return self.forward_packed(vectors, vector_mask)
         x = torch.where(vector_mask.unsqueeze(-1), vectors, 0.0)  # (B, P, V, C), padding (even NaN) -> 0
         pooled = None
         for layer in self.layers:
             x, pooled = layer(x, vector_mask, pooled)  # (B, P, V, H), (B, P, H)
         assert pooled is not None
         return pooled  # (B, P, H)
+
+    def forward_packed(self, vectors: torch.Tensor, vector_mask: torch.Tensor) -> torch.Tensor:
+        """`forward` computed on the real vectors only (same outputs up to float rounding; no autograd use).
+
+        A closed-loop sample has ~40% real vectors (agents' 10-step histories and short road pieces in
+        V = 16 slots), so the per-vector linears and norms run on ~2.5x fewer rows. The max-pool becomes a
+        scatter-max into zeros, which equals the masked max-pool exactly because h >= 0 after the ReLU.
+        """
+        B, P, V, C = vectors.shape
+        real = torch.nonzero(vector_mask.reshape(-1)).squeeze(1)  # (n,) flat (b, p, v) indices of real vectors
+        owner = torch.div(real, V, rounding_mode="floor")  # (n,) flat (b, p) polyline of each
+        x = vectors.reshape(-1, C).index_select(0, real)  # (n, C)
+        pooled = None
+        scatter_index = None
+        for layer in self.layers:
+            y = layer.linear(x)  # (n, H)
+            if layer.pooled_linear is not None and pooled is not None:
+                y = y + layer.pooled_linear(pooled).index_select(0, owner)  # (n, H)
+            x = F.relu(layer.norm(y))  # (n, H)
+            if scatter_index is None:
+                scatter_index = owner.unsqueeze(1).expand(-1, x.shape[1])  # (n, H)
+            pooled = x.new_zeros(B * P, x.shape[1]).scatter_reduce_(0, scatter_index, x, "amax")  # (B P, H)
+        assert pooled is not None
+        return pooled.view(B, P, -1)  # (B, P, H)
 
 
 class MaskedAttention(nn.Module):

@@ -171,7 +171,7 @@ class M2IPredictor:
                    checkpoint_dir=directory)
 
     # ------------------------------------------------------------------ the steps, batched
-    @torch.no_grad()
+    @torch.inference_mode()
     def relation_log_probs(self, items: Sequence[tuple[Scenario, Pair]]) -> np.ndarray:
         """(B, 3) log-probs over `RelationLabel` of each ordered pair (one relation forward per max_batch)."""
         if not items:
