@@ -89,14 +89,24 @@ def _rollout(args: argparse.Namespace) -> int:
     config = RolloutConfig(tracking=Tracking.PERFECT if args.perfect_tracking else Tracking.CONTROLLER)
     learned = LearnedPolicyConfig(replan_hz=args.replan_hz, seed=args.seed)
     result = rollout(scene, make_policies(scene, kind, predictor=predictor, learned=learned), config)
-    reference = result if kind is PolicyKind.ORACLE else rollout(scene, make_policies(scene, PolicyKind.ORACLE), config)
+    # A real (WOMD) scene has no oracle: the reference is its log (the reactor replaying its logged track).
+    reference_kind = PolicyKind.LOG if scene.context.synthetic is None else PolicyKind.ORACLE
+    reference = result if kind is reference_kind else rollout(scene, make_policies(scene, reference_kind), config)
     score = score_rollout(scene, result, reference, scene_drivable_area(scene)).as_dict()
     print(f"{scene.name}: {scene.names[scene.influencer]} (influencer, scripted) -> "
           f"{scene.names[scene.reactor]} (reactor, {kind.value}); {result.num_steps - result.current_index - 1} steps "
           f"in {result.wall_time_s:.2f} s ({score['real_time_factor']:.0f}x real time)")
+    if reference_kind is PolicyKind.LOG:
+        print("fidelity vs the log: a real scene has no oracle, so the reference (the 'oracle' columns) is the "
+              "reactor's logged track, the only reference a log gives")
     print(table([{"policy": kind.value, **score}], ROLLOUT_COLUMNS))
-    for event in result.events:
+    # What log-replayed agents do among themselves is in the log, not the closed loop's doing.
+    shown = [event for event in result.events if any(result.policies[a] != "log" for a in event.agents)]
+    for event in shown:
         print(f"  t = {result.t_s[event.step]:5.1f} s  {event.kind.value}: {event.text}")
+    if len(shown) < len(result.events):
+        print(f"  (+{len(result.events) - len(shown)} events among log-replayed agents only, as in the log; "
+              f"all are in --json)")
     if args.json:
         write_json_atomically(args.json, {"spec": str(args.spec), "scene": scene.name, "policy": kind.value,
                                           "metrics": score, "events": [vars(e) | {"kind": e.kind.value}
@@ -105,7 +115,7 @@ def _rollout(args: argparse.Namespace) -> int:
     if args.rrd:
         from m2i_sim.viz.recording import write_recording
 
-        runs = {kind.value: result} if reference is result else {kind.value: result, "oracle": reference}
+        runs = {kind.value: result} if reference is result else {kind.value: result, reference_kind.value: reference}
         write_recording(args.rrd, scene.context.road, runs)
         print(f"recording written to {args.rrd} (open it with: m2i-sim view {args.rrd})")
     return 0
@@ -134,6 +144,30 @@ def _suite(args: argparse.Namespace) -> int:
     print(suite_table(result["policies"]))
     write_json_atomically(args.json, result)
     print(f"results written to {args.json}")
+    return 0
+
+
+def _sweep(args: argparse.Namespace) -> int:
+    from m2i_sim.policies.learned import LearnedPolicyConfig
+    from m2i_sim.sim.scene import PolicyKind
+    from m2i_sim.sim.sweep import Backend, SweepConfig, run_sweep
+
+    config = SweepConfig(policy=PolicyKind.parse(args.policy), oracle=args.oracle,
+                         learned=LearnedPolicyConfig(replan_hz=args.replan_hz, seed=args.seed),
+                         checkpoints=args.checkpoints, backend=Backend.parse(args.backend), workers=args.workers,
+                         batch_size=args.batch_size, recording=not args.no_rrd)
+    result = run_sweep(args.spec, args.grid, config, args.out, resume=args.resume, progress=not args.quiet)
+    summary = result.summary
+    counts = summary["status_counts"]
+    print(f"{summary['scene']}: {summary['num_variants']} variants ({counts['ok']} ok, {counts['infeasible']} "
+          f"infeasible, {counts['error']} error); computed {len(result.computed)}, reused {len(result.reused)}")
+    print("outcomes: " + ", ".join(f"{k} {v}" for k, v in sorted(summary["outcome_counts"].items())))
+    if "fidelity" in summary:
+        fidelity = summary["fidelity"]
+        shown = {k: "-" if v is None else f"{v:.3f}" for k, v in fidelity.items()}
+        print(f"against the oracle: order agreement {shown['order_agreement']}, mean ADE {shown['mean_ade_m']} m")
+    print(f"results written to {result.out_dir} (report.md, results.csv, results.parquet, summary.json, plots/"
+          f"{', sweep.rrd' if 'sweep.rrd' in summary['files'] else ''})")
     return 0
 
 
@@ -243,6 +277,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--quiet", action="store_true", help="no progress bar")
     ev.set_defaults(handler=_evaluate)
     _add_sim_commands(commands)
+    _add_sweep_command(commands)
+    _add_view_command(commands)
     return parser
 
 
@@ -269,6 +305,50 @@ def _add_sim_commands(commands) -> None:
     suite.add_argument("--checkpoints", type=Path, help="model directory (default: the shipped checkpoints)")
     suite.add_argument("--quiet", action="store_true", help="no progress bar")
     suite.set_defaults(handler=_suite)
+
+
+def _view(args: argparse.Namespace) -> int:
+    from m2i_sim.viz.viewer import view
+
+    return view(args.recording, web=args.web, port=args.port, web_port=args.web_port)
+
+
+def _add_view_command(commands) -> None:
+    view = commands.add_parser("view", help="open a recording (.rrd) in the rerun viewer")
+    view.add_argument("recording", type=Path, help="an .rrd file, e.g. from `m2i-sim rollout --rrd`")
+    view.add_argument("--web", action="store_true",
+                      help="serve the web viewer instead, on 127.0.0.1 only (forward the ports to watch remotely)")
+    view.add_argument("--port", type=int, help="the viewer's gRPC port (default 9876)")
+    view.add_argument("--web-port", type=int, help="with --web: the web viewer's HTTP port (default 9090)")
+    view.set_defaults(handler=_view)
+
+
+def _add_sweep_command(commands) -> None:
+    sweep = commands.add_parser("sweep", help="counterfactual sweep: one spec under a grid of influencer perturbations",
+                                description="Run every variant of the grid (the cartesian product of the --grid "
+                                            "axes) in closed loop and write a results table, summary, report, plots "
+                                            "and one recording to --out.")
+    sweep.add_argument("spec", type=Path, help="a scene spec (TOML), e.g. scenarios/unprotected_left.toml")
+    sweep.add_argument("--grid", action="append", required=True, metavar="AXIS=VALUES",
+                       help="a swept influencer parameter (repeat for more axes): start:stop:step (inclusive) or "
+                            "a comma list; axes: delay (s), speed (factor), stop_at (m), stop_wait (s), brake_at (s), "
+                            "brake_decel (m/s^2), brake_to (m/s), brake_hold (s), offset (m), gap (factor), route "
+                            "(names, e.g. route=arm2-left,arm2-straight)")
+    sweep.add_argument("--policy", default="m2i", help="reactor policy: m2i, marginal, oracle, idm or cv (default m2i)")
+    sweep.add_argument("--oracle", action="store_true",
+                       help="also run the oracle reactor under every variant and score fidelity against it")
+    sweep.add_argument("--out", type=Path, required=True, help="output directory (new or empty, or one to --resume)")
+    sweep.add_argument("--resume", action="store_true", help="finish an interrupted sweep in --out")
+    sweep.add_argument("--backend", default="local", choices=("local", "ray"), help="where variants run (default local)")
+    sweep.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="parallel processes")
+    sweep.add_argument("--batch-size", type=int, default=16,
+                       help="variants replanned in lockstep, one batched model forward per round (default 16)")
+    sweep.add_argument("--checkpoints", type=Path, help="model directory (default: the shipped checkpoints)")
+    sweep.add_argument("--replan-hz", type=float, default=2.0, help="learned policies' replanning rate, 1-10 Hz")
+    sweep.add_argument("--seed", type=int, default=0, help="seed of sampled modes")
+    sweep.add_argument("--no-rrd", action="store_true", help="skip sweep.rrd (the recording of every rollout)")
+    sweep.add_argument("--quiet", action="store_true", help="no progress bar")
+    sweep.set_defaults(handler=_sweep)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -1,0 +1,138 @@
+"""Counterfactual sweep throughput: batched against unbatched replanning.
+
+    python benchmarks/bench_sweep.py [--workers 2] [--batch-sizes 8,32] [--repeats 1] [--no-gate]
+
+A 64-variant sweep (8 delays x 8 speed factors of the influencer) of scenarios/unprotected_left.toml
+with the m2i reactor, run on a warmed-up process pool of `--workers` processes (spawn, one torch
+thread each), as `run_sweep` runs it:
+  unbatched: every variant of a chunk alone with `rollout` (one model forward per query);
+  batched:   the chunk's variants in lockstep with `rollout_batched` (one forward per round).
+Reported: variants simulated per second (wall clock), CPU seconds per variant (the workers' own
+process time, less sensitive to other load on the machine), and that cost against one m2i rollout
+alone in this process (the per-variant cost of a sweep). `--no-gate` also runs both modes without
+the relation gate (learned.gate_by_relation=False), whose per-query relation forward is not batched.
+Timing covers the simulation and scoring only: not the pool start, tables, plots or recording.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing
+import os
+import statistics
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np
+
+from m2i_sim.policies.learned import LearnedPolicyConfig
+from m2i_sim.predict.m2i import M2IPredictor
+from m2i_sim.sim.rollout import rollout
+from m2i_sim.sim.scene import PolicyKind
+from m2i_sim.sim.scene_policies import make_policies
+from m2i_sim.sim.spec import load_spec
+from m2i_sim.sim.sweep import (
+    ChunkTask,
+    GridAxis,
+    SweepConfig,
+    _worker_init,
+    chunk_variants,
+    grid_variants,
+    run_chunk,
+)
+
+SPEC = Path(__file__).resolve().parents[1] / "scenarios" / "unprotected_left.toml"
+DELAYS_S = tuple(float(v) for v in np.round(np.linspace(-1.5, 2.0, 8), 3))
+SPEED_FACTORS = tuple(float(v) for v in np.round(np.linspace(0.65, 1.35, 8), 3))
+
+
+def one_rollout_s(learned: LearnedPolicyConfig, repeats: int = 3) -> float:
+    """Median seconds of one m2i rollout of the spec, alone, in this process (one thread)."""
+    import torch
+
+    torch.set_num_threads(1)
+    scene = load_spec(SPEC)
+    predictor = M2IPredictor.from_checkpoints()
+    rollout(scene, make_policies(scene, PolicyKind.M2I, predictor=predictor, learned=learned))  # warm-up
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        rollout(scene, make_policies(scene, PolicyKind.M2I, predictor=predictor, learned=learned))
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def cpu_timed_chunk(task: ChunkTask) -> tuple[list, float]:
+    """`run_chunk` in a worker, with the CPU seconds it took there (less sensitive than wall time to
+    other load on the machine)."""
+    start = time.process_time()
+    outcomes = run_chunk(task)
+    return outcomes, time.process_time() - start
+
+
+def timed_sweep(pool: ProcessPoolExecutor, config: SweepConfig) -> tuple[float, float, int]:
+    """Wall seconds and worker CPU seconds to run every chunk of the 64 variants on the pool, and how
+    many variants were simulated (the infeasible ones are not)."""
+    variants = grid_variants([GridAxis("delay", DELAYS_S), GridAxis("speed", SPEED_FACTORS)])
+    tasks = [ChunkTask(str(SPEC), chunk, config) for chunk in chunk_variants(variants, config.batch_size)]
+    start = time.perf_counter()
+    done = list(pool.map(cpu_timed_chunk, tasks))
+    wall = time.perf_counter() - start
+    outcomes = [o for chunk, _ in done for o in chunk]
+    failed = [o.row for o in outcomes if o.row["status"] == "error"]
+    if failed:
+        raise RuntimeError(f"{len(failed)} variants failed, e.g. {failed[0]['error']}")
+    return wall, sum(cpu for _, cpu in done), sum(o.row["status"] == "ok" for o in outcomes)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--batch-sizes", default="8,32", help="chunk sizes of the batched runs (comma list)")
+    parser.add_argument("--repeats", type=int, default=1, help="timed runs per mode (the median is shown)")
+    parser.add_argument("--no-gate", action="store_true", help="also time both modes without the relation gate")
+    args = parser.parse_args()
+    batch_sizes = [int(b) for b in args.batch_sizes.split(",")]
+    gates = (True, False) if args.no_gate else (True,)
+
+    ctx = multiprocessing.get_context("spawn")
+    print(f"{len(DELAYS_S)} delays x {len(SPEED_FACTORS)} speeds = {len(DELAYS_S) * len(SPEED_FACTORS)} variants of "
+          f"{SPEC.name}, m2i reactor, {args.workers} workers (one torch thread each), {os.cpu_count()} CPUs")
+    rows = []
+    with ProcessPoolExecutor(args.workers, mp_context=ctx, initializer=_worker_init) as pool:
+        warm = SweepConfig(batch_size=1)
+        start = time.perf_counter()
+        variants = grid_variants([GridAxis("delay", (0.0,))])
+        list(pool.map(run_chunk, [ChunkTask(str(SPEC), tuple(variants), warm)] * args.workers))
+        print(f"pool start and warm-up: {time.perf_counter() - start:.1f} s (not timed below)")
+        for gate in gates:
+            learned = LearnedPolicyConfig(gate_by_relation=gate)
+            single_s = one_rollout_s(learned)
+            modes = [("unbatched (rollout each)", SweepConfig(learned=learned, batched=False, batch_size=max(batch_sizes)))]
+            modes += [(f"batched, chunks of {b}", SweepConfig(learned=learned, batch_size=b)) for b in batch_sizes]
+            results: dict[str, list[tuple[float, float, int]]] = {}
+            for _ in range(args.repeats):  # interleaved, so that load from elsewhere hits every mode alike
+                for name, config in modes:
+                    results.setdefault(name, []).append(timed_sweep(pool, config))
+            for name, _ in modes:
+                wall = statistics.median(w for w, _, _ in results[name])
+                cpu = statistics.median(c for _, c, _ in results[name])
+                simulated = results[name][0][2]
+                rows.append((f"{'' if gate else 'no gate: '}{name}", simulated, wall, simulated / wall,
+                             cpu / simulated, cpu / simulated / single_s))
+            base = rows[-len(modes)]
+            best = max(rows[-len(modes) + 1:], key=lambda r: r[3])
+            print(f"{'gated' if gate else 'no gate'}: one m2i rollout alone {single_s:.3f} s; best batched / "
+                  f"unbatched: {best[3] / base[3]:.2f}x in variants/s, {base[4] / best[4]:.2f}x in CPU s/variant")
+    print()
+    print(f"{'mode':<36} {'variants':>8} {'wall s':>8} {'variants/s':>11} {'CPU s/variant':>14} {'/ one rollout':>14}")
+    for name, simulated, wall, rate, cpu, ratio in rows:
+        print(f"{name:<36} {simulated:>8d} {wall:>8.2f} {rate:>11.2f} {cpu:>14.3f} {ratio:>14.2f}")
+
+
+if __name__ == "__main__":
+    main()
