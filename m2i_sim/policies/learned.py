@@ -199,7 +199,11 @@ class MarginalPolicy(LearnedPolicy):
     name = "marginal"
     sees_plans = False
 
-    def query(self, obs: Observation) -> tuple[MarginalQuery, dict]:
+    def relation_item(self, obs: Observation) -> None:
+        """No relation to ask the relation model about."""
+        del obs
+
+    def query(self, obs: Observation, relation_log_probs: np.ndarray | None = None) -> tuple[MarginalQuery, dict]:
         other = self._other(obs)
         return MarginalQuery(self.window(obs, other), self.agent, other), {"conditioned_on": None}
 
@@ -212,18 +216,34 @@ class M2IReactorPolicy(LearnedPolicy):
 
     name = "m2i"
 
-    def query(self, obs: Observation) -> tuple[ConditionalQuery | MarginalQuery, dict]:
+    def _conditioning(self, obs: Observation) -> int | None:
+        """The influencer whose plan this reactor may condition on (None: predict marginally)."""
         influencer = obs.influencer
-        if influencer is None or influencer not in obs.plans:
+        return influencer if influencer is not None and influencer in obs.plans else None
+
+    def relation_item(self, obs: Observation) -> tuple[Scenario, tuple[int, int]] | None:
+        """The (window, ordered pair) the relation gate asks about, or None when there is no gate."""
+        influencer = self._conditioning(obs)
+        if influencer is None or not self.config.gate_by_relation:
+            return None
+        return self.window(obs, influencer), (self.agent, influencer)
+
+    def query(self, obs: Observation, relation_log_probs: np.ndarray | None = None,
+              ) -> tuple[ConditionalQuery | MarginalQuery, dict]:
+        """The model query for this replan; with the gate on, `relation_log_probs` ((3,), the relation
+        model's answer to `relation_item`) decides whether to condition (computed here if not given)."""
+        influencer = self._conditioning(obs)
+        if influencer is None:
             other = self._other(obs)
             return MarginalQuery(self.window(obs, other), self.agent, other), {"conditioned_on": None}
         scene = self.window(obs, influencer)
         debug: dict = {"conditioned_on": influencer}
         if self.config.gate_by_relation:
-            log_probs = self.predictor.relation_log_probs([(scene, (self.agent, influencer))])[0]  # (3,)
-            relation = Relation.from_label(RelationLabel(int(np.argmax(log_probs))), self.agent, influencer)
+            if relation_log_probs is None:
+                relation_log_probs = self.predictor.relation_log_probs([(scene, (self.agent, influencer))])[0]
+            relation = Relation.from_label(RelationLabel(int(np.argmax(relation_log_probs))), self.agent, influencer)
             debug["relation"] = str(relation)
-            debug["relation_log_probs"] = log_probs
+            debug["relation_log_probs"] = relation_log_probs
             if relation.is_none or relation.reactor != self.agent:
                 debug["conditioned_on"] = None
                 return MarginalQuery(scene, self.agent, influencer), debug
@@ -237,13 +257,20 @@ class M2IReactorPolicy(LearnedPolicy):
 
 
 def act_batched(items: Sequence[tuple[LearnedPolicy, Observation]]) -> list[PolicyOutput]:
-    """Replan many learned policies with one forward per model kind (they must share a predictor)."""
+    """Replan many learned policies with one forward per model (they must share a predictor): one
+    relation forward for every gated reactor, then one conditional and one marginal forward."""
     if not items:
         return []
     predictor = items[0][0].predictor
     if any(policy.predictor is not predictor for policy, _ in items):
         raise SpecError("act_batched: the policies must share one M2IPredictor")
-    queries = [policy.query(obs) for policy, obs in items]  # type: ignore[attr-defined]
+    asks = [policy.relation_item(obs) for policy, obs in items]  # type: ignore[attr-defined]
+    gated = [i for i, ask in enumerate(asks) if ask is not None]
+    relation_lp: list[np.ndarray | None] = [None] * len(items)
+    for i, lp in zip(gated, predictor.relation_log_probs([asks[i] for i in gated])):
+        relation_lp[i] = lp
+    queries = [policy.query(obs, relation_lp[i])  # type: ignore[attr-defined]
+               for i, (policy, obs) in enumerate(items)]
     conditional = [i for i, (q, _) in enumerate(queries) if isinstance(q, ConditionalQuery)]
     marginal = [i for i, (q, _) in enumerate(queries) if isinstance(q, MarginalQuery)]
     predictions: list[MarginalPrediction | None] = [None] * len(items)
