@@ -64,9 +64,23 @@ def _evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _learned_config(args: argparse.Namespace):
+    from m2i_sim.policies.learned import LearnedPolicyConfig, ModeChoice
+
+    return LearnedPolicyConfig(replan_hz=getattr(args, "replan_hz", 2.0), seed=getattr(args, "seed_modes", 0),
+                               mode=ModeChoice(args.mode), gate_by_relation=not args.no_relation_gate)
+
+
+def _add_learned_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--mode", default="clear_of_plans", choices=("clear_of_plans", "most_likely", "sample"),
+                        help="which predicted mode a learned reactor drives: the most likely one clear of the "
+                             "influencer's plan (default), the most likely, or one sampled (seeded)")
+    parser.add_argument("--no-relation-gate", action="store_true",
+                        help="m2i: always condition on the influencer (skip the relation predictor's gate)")
+
+
 def _rollout(args: argparse.Namespace) -> int:
     from m2i_sim.atomic_write import write_json_atomically
-    from m2i_sim.policies.learned import LearnedPolicyConfig
     from m2i_sim.sim.report import ROLLOUT_COLUMNS, table
     from m2i_sim.sim.rollout import rollout
     from m2i_sim.sim.scene import PolicyKind
@@ -87,7 +101,7 @@ def _rollout(args: argparse.Namespace) -> int:
 
         predictor = M2IPredictor.from_checkpoints(args.checkpoints)
     config = RolloutConfig(tracking=Tracking.PERFECT if args.perfect_tracking else Tracking.CONTROLLER)
-    learned = LearnedPolicyConfig(replan_hz=args.replan_hz, seed=args.seed)
+    learned = _learned_config(args)
     result = rollout(scene, make_policies(scene, kind, predictor=predictor, learned=learned), config)
     # A real (WOMD) scene has no oracle: the reference is its log (the reactor replaying its logged track).
     reference_kind = PolicyKind.LOG if scene.context.synthetic is None else PolicyKind.ORACLE
@@ -132,7 +146,7 @@ def _suite(args: argparse.Namespace) -> int:
     directory = Path(args.scenarios) if args.scenarios else default_scenarios_dir()
     policies = tuple(PolicyKind.parse(p) for p in args.policies)
     config = SuiteConfig(seed=args.seed, variants_per_spec=args.variants, policies=policies, workers=args.workers,
-                         checkpoints=args.checkpoints)
+                         checkpoints=args.checkpoints, learned=_learned_config(args))
     with tqdm(total=0, desc="specs", unit="spec", disable=args.quiet) as bar:
         def progress(done: int, total: int) -> None:
             bar.total = total
@@ -148,12 +162,11 @@ def _suite(args: argparse.Namespace) -> int:
 
 
 def _sweep(args: argparse.Namespace) -> int:
-    from m2i_sim.policies.learned import LearnedPolicyConfig
     from m2i_sim.sim.scene import PolicyKind
     from m2i_sim.sim.sweep import Backend, SweepConfig, run_sweep
 
     config = SweepConfig(policy=PolicyKind.parse(args.policy), oracle=args.oracle,
-                         learned=LearnedPolicyConfig(replan_hz=args.replan_hz, seed=args.seed),
+                         learned=_learned_config(args),
                          checkpoints=args.checkpoints, backend=Backend.parse(args.backend), workers=args.workers,
                          batch_size=args.batch_size, recording=not args.no_rrd)
     result = run_sweep(args.spec, args.grid, config, args.out, resume=args.resume, progress=not args.quiet)
@@ -168,6 +181,34 @@ def _sweep(args: argparse.Namespace) -> int:
         print(f"against the oracle: order agreement {shown['order_agreement']}, mean ADE {shown['mean_ade_m']} m")
     print(f"results written to {result.out_dir} (report.md, results.csv, results.parquet, summary.json, plots/"
           f"{', sweep.rrd' if 'sweep.rrd' in summary['files'] else ''})")
+    return 0
+
+
+DEMO_COLUMNS = (("delay", "delay s"), ("speed", "speed x"), ("status", "status"), ("passed_first", "M2I: first"),
+                ("oracle_passed_first", "oracle: first"), ("reactor_entry_s", "M2I enters s"),
+                ("oracle_reactor_entry_s", "oracle enters s"), ("pet_s", "PET s"), ("min_gap_m", "min gap m"),
+                ("reactor_collided", "collided"), ("oracle_reactor_collided", "oracle collided"),
+                ("fidelity_ade_m", "ADE vs oracle m"))
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from m2i_sim.sim import demo
+    from m2i_sim.sim.report import table
+
+    spec = demo.demo_spec()
+    print(f"m2i-sim demo: {spec.name}, the oncoming car's plan swept over {' x '.join(demo.DEMO_GRID)}; the M2I reactor "
+          f"(shipped checkpoints) beside the oracle reactor (the true counterfactual response)")
+    result = demo.run_demo(args.out, workers=args.workers, progress=not args.quiet)
+    print(table(sorted(result.rows, key=lambda r: r["index"]), DEMO_COLUMNS))
+    fidelity = result.summary.get("fidelity", {})
+    if fidelity:
+        agreement, ade = fidelity.get("order_agreement"), fidelity.get("mean_ade_m")
+        print(f"M2I against the oracle over {len(result.rows)} variants: who passes first agrees in "
+              f"{'-' if agreement is None else f'{agreement:.0%}'}, mean distance "
+              f"{'-' if ade is None else f'{ade:.2f}'} m")
+    print(f"report, tables and plots in {result.out_dir} (report.md, results.csv, plots/)")
+    if (Path(result.out_dir) / "sweep.rrd").is_file():
+        print(f"open the recording with: m2i-sim view {Path(result.out_dir) / 'sweep.rrd'}   (add --web for a browser)")
     return 0
 
 
@@ -279,6 +320,11 @@ def build_parser() -> argparse.ArgumentParser:
     _add_sim_commands(commands)
     _add_sweep_command(commands)
     _add_view_command(commands)
+    demo = commands.add_parser("demo", help="the main job: a counterfactual sweep on embedded defaults (< 2 min)")
+    demo.add_argument("--out", type=Path, default=Path("runs/demo"), help="output directory (default runs/demo)")
+    demo.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="parallel processes")
+    demo.add_argument("--quiet", action="store_true", help="no progress bar")
+    demo.set_defaults(handler=_demo)
     return parser
 
 
@@ -290,7 +336,8 @@ def _add_sim_commands(commands) -> None:
     roll.add_argument("--rrd", type=Path, help="write a rerun recording here (with the oracle reactor alongside)")
     roll.add_argument("--checkpoints", type=Path, help="model directory (default: the shipped checkpoints)")
     roll.add_argument("--replan-hz", type=float, default=2.0, help="learned policies' replanning rate, 1-10 Hz")
-    roll.add_argument("--seed", type=int, default=0, help="seed of sampled modes")
+    roll.add_argument("--seed", dest="seed_modes", type=int, default=0, help="seed of sampled modes")
+    _add_learned_arguments(roll)
     roll.add_argument("--perfect-tracking", action="store_true", help="place agents on their plans (debugging)")
     roll.set_defaults(handler=_rollout)
 
@@ -304,6 +351,7 @@ def _add_sim_commands(commands) -> None:
     suite.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="parallel processes")
     suite.add_argument("--checkpoints", type=Path, help="model directory (default: the shipped checkpoints)")
     suite.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_learned_arguments(suite)
     suite.set_defaults(handler=_suite)
 
 
@@ -345,7 +393,8 @@ def _add_sweep_command(commands) -> None:
                        help="variants replanned in lockstep, one batched model forward per round (default 16)")
     sweep.add_argument("--checkpoints", type=Path, help="model directory (default: the shipped checkpoints)")
     sweep.add_argument("--replan-hz", type=float, default=2.0, help="learned policies' replanning rate, 1-10 Hz")
-    sweep.add_argument("--seed", type=int, default=0, help="seed of sampled modes")
+    sweep.add_argument("--seed", dest="seed_modes", type=int, default=0, help="seed of sampled modes")
+    _add_learned_arguments(sweep)
     sweep.add_argument("--no-rrd", action="store_true", help="skip sweep.rrd (the recording of every rollout)")
     sweep.add_argument("--quiet", action="store_true", help="no progress bar")
     sweep.set_defaults(handler=_sweep)
