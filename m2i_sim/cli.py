@@ -387,7 +387,9 @@ def _add_sweep_command(commands) -> None:
                        help="also run the oracle reactor under every variant and score fidelity against it")
     sweep.add_argument("--out", type=Path, required=True, help="output directory (new or empty, or one to --resume)")
     sweep.add_argument("--resume", action="store_true", help="finish an interrupted sweep in --out")
-    sweep.add_argument("--backend", default="local", choices=("local", "ray"), help="where variants run (default local)")
+    sweep.add_argument("--backend", default="local", choices=("local", "ray"),
+                       help="where variants run (default local); ray: a local Ray instance, or the cluster "
+                            "that RAY_ADDRESS names")
     sweep.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="parallel processes")
     sweep.add_argument("--batch-size", type=int, default=16,
                        help="variants replanned in lockstep, one batched model forward per round (default 16)")

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import csv
 import json
-import pickle
 import shutil
 from pathlib import Path
 
@@ -17,6 +16,7 @@ import m2i_sim.sim.sweep as sweep_module
 from m2i_sim.cli import main
 from m2i_sim.errors import SpecError
 from m2i_sim.policies.perturbations import Compose, SpeedScale, StopAndWait, TimeShift
+from m2i_sim.sim.rollout_io import load_rollouts
 from m2i_sim.sim.scene import PolicyKind
 from m2i_sim.sim.spec import load_spec
 from m2i_sim.sim.sweep import (
@@ -172,11 +172,10 @@ def test_infeasible_variants_are_recorded_with_their_error(cv_sweep):
 
 def test_the_recording_holds_every_variant_and_its_oracle(cv_sweep):
     out, _ = cv_sweep
-    with open(out / "variants" / "v0001.rollouts.pkl", "rb") as handle:
-        rollouts = pickle.load(handle)
+    rollouts = load_rollouts(out / "variants" / "v0001.rollouts.npz")
     assert set(rollouts) == {"v0001", "v0001-oracle"}
     assert rollouts["v0001"].policies[1] != rollouts["v0001-oracle"].policies[1]
-    assert not (out / "variants" / "v0003.rollouts.pkl").exists()  # infeasible: nothing was rolled out
+    assert not (out / "variants" / "v0003.rollouts.npz").exists()  # infeasible: nothing was rolled out
 
 
 # ----------------------------------------------------------------------------------------------
@@ -294,8 +293,7 @@ def test_batched_m2i_replanning_matches_per_variant_rollouts(tmp_path, monkeypat
     for variant in ("v0000", "v0001"):
         loaded = []
         for out in ("batched", "alone"):
-            with open(tmp_path / out / "variants" / f"{variant}.rollouts.pkl", "rb") as handle:
-                loaded.append(pickle.load(handle)[variant])
+            loaded.append(load_rollouts(tmp_path / out / "variants" / f"{variant}.rollouts.npz")[variant])
         assert np.abs(loaded[0].xy_m - loaded[1].xy_m).max() < 1e-4
     for a, b in zip(batched.rows, alone.rows):
         assert a["status"] == b["status"] == "ok"

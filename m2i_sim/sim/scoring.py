@@ -42,7 +42,7 @@ def scene_drivable_area(scene: SimScene) -> shapely.Geometry:
     return drivable_area(lanes, LANE_WIDTH_M / 2)
 
 
-def _path_ahead(scene: SimScene, agent: int, rollout: Rollout) -> np.ndarray | None:
+def path_ahead(scene: SimScene, agent: int, rollout: Rollout) -> np.ndarray | None:
     """The agent's route from where it is now, for the PET conflict area."""
     route = scene.context.routes[agent]
     if route is None:
@@ -98,7 +98,7 @@ def score_rollout(scene: SimScene, rollout: Rollout, reference: Rollout | None =
     """Compliance of the rollout's reactor, and (with `reference`, the oracle reactor's rollout of the
     same scene and plan) its counterfactual fidelity."""
     pair = (rollout.influencer, rollout.reactor)
-    paths = (_path_ahead(scene, pair[0], rollout), _path_ahead(scene, pair[1], rollout))
+    paths = (path_ahead(scene, pair[0], rollout), path_ahead(scene, pair[1], rollout))
     xy, heading, velocity, valid = _future(rollout)
     compliance = compliance_summary(xy, heading, velocity, rollout.length_m, rollout.width_m, valid, rollout.t_s[1]
                                     - rollout.t_s[0], pair, area, paths_xy_m=paths)

@@ -17,12 +17,14 @@ reactors replan in lockstep, all their queries answered by one batched model for
 (`rollout_batched`). Chunks run on a process pool (`backend="local"`, spawn, one torch thread per
 worker) or on Ray (`backend="ray"`, optional).
 
-Output directory:
+Output directory (`SweepLayout`):
     sweep.json                 the sweep's definition (spec hash, axes, policy, models, ...)
     variants/v0007.json        one finished variant's row, written atomically when it finishes
-    variants/v0007.rollouts.pkl  its rollouts (read back only to build sweep.rrd)
+    variants/v0007.rollouts.npz  its rollouts, labelled v0007 (and v0007-oracle), written just
+                               before the row, in the `sim.rollout_io` format (plain arrays and
+                               JSON; read back only to build sweep.rrd)
     results.csv, results.parquet, summary.json, report.md, plots/*.png, sweep.rrd
-                               rebuilt from all rows at the end of every run
+                               rebuilt from all rows at the end of every run (`sim.sweep_outputs`)
 A run killed midway and rerun with `resume=True` keeps every finished variant and computes only
 the others; rerunning into a directory that holds another sweep is a `SpecError`.
 
@@ -31,21 +33,22 @@ Rows: `variant`, `index`, one column per axis, `perturbation`, `status` (ok / in
 min_ttc_s, reactor_collided, ..., fidelity_* against the oracle), its arrival at the pair's
 conflict area (`reactor_entry_s`, `influencer_entry_s`, seconds after now), and the oracle
 reactor's own scores prefixed `oracle_`.
+
+This module runs the sweep (grid, variants, chunks, backends, resume); `sim.sweep_outputs` writes
+its outputs. The names of both are importable from here.
 """
 
 from __future__ import annotations
 
 import contextlib
-import csv
 import dataclasses
 import enum
 import hashlib
-import io
 import itertools
 import json
 import math
 import multiprocessing
-import pickle
+import os
 import re
 import sys
 import time
@@ -57,7 +60,7 @@ from typing import Any
 
 import numpy as np
 
-from m2i_sim.atomic_write import write_atomically, write_json_atomically
+from m2i_sim.atomic_write import write_json_atomically
 from m2i_sim.errors import FormatError, SpecError
 from m2i_sim.policies.learned import LearnedPolicyConfig
 from m2i_sim.policies.perturbations import (
@@ -75,12 +78,42 @@ from m2i_sim.policies.perturbations import (
 )
 from m2i_sim.policies.plan import Plan
 from m2i_sim.sim.rollout import rollout, rollout_batched
+from m2i_sim.sim.rollout_io import save_rollouts
 from m2i_sim.sim.scene import REACTOR_POLICIES, PolicyKind, SimScene
 from m2i_sim.sim.scene_policies import make_policies
-from m2i_sim.sim.scoring import _path_ahead, scene_drivable_area, score_rollout
+from m2i_sim.sim.scoring import path_ahead, scene_drivable_area, score_rollout
 from m2i_sim.sim.spec import load_spec, perturbation_context
 from m2i_sim.sim.suite import LEARNED
+from m2i_sim.sim.sweep_outputs import (
+    MAX_PLOT_SERIES,
+    ORACLE_REPORT_COLUMNS,
+    PLOT_METRICS,
+    REPORT_COLUMNS,
+    STATUSES,
+    AxisValue,
+    SweepLayout,
+    SweptAxis,
+    csv_text,
+    parquet_bytes,
+    plot_sweep,
+    report_markdown,
+    summarise,
+    table_columns,
+    write_outputs,
+    write_sweep_recording,
+)
 from m2i_sim.sim.types import Rollout, RolloutConfig
+
+# The public names of the sweep, both halves (the outputs' are defined in sim.sweep_outputs).
+__all__ = [
+    "AXES", "BACKENDS", "COMPOSE_ORDER", "MAX_AXIS_VALUES", "MAX_PLOT_SERIES", "MAX_VARIANTS",
+    "ORACLE_REPORT_COLUMNS", "PLOT_METRICS", "REPORT_COLUMNS", "STATUSES", "SWEEP_FORMAT", "SWEEP_VERSION",
+    "TIMING_KEYS", "VARIANT_FILE_RE", "AxisKind", "AxisValue", "Backend", "ChunkTask", "GridAxis", "SweepConfig",
+    "SweepLayout", "SweepResult", "SweptAxis", "Variant", "VariantOutcome", "check_axes_fit_scene",
+    "chunk_variants", "csv_text", "definition_hash", "grid_variants", "outcome_of", "parquet_bytes", "parse_grid",
+    "parse_grids", "plot_sweep", "report_markdown", "run_chunk", "run_sweep", "summarise", "sweep_definition",
+    "table_columns", "variant_perturbation", "variant_plan", "write_outputs", "write_sweep_recording",
+]
 
 SWEEP_FORMAT = "m2i-sim-sweep"
 SWEEP_VERSION = 1
@@ -89,7 +122,6 @@ MAX_VARIANTS = 100_000
 VARIANT_FILE_RE = re.compile(r"v(\d{4,})\.json")
 # Columns that measure the machine, not the simulation: they differ between identical runs.
 TIMING_KEYS = ("wall_time_s", "real_time_factor", "oracle_wall_time_s", "oracle_real_time_factor")
-STATUSES = ("ok", "infeasible", "error")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -136,8 +168,6 @@ AXES: dict[str, AxisKind] = {a.name: a for a in (
 COMPOSE_ORDER: tuple[type[Perturbation], ...] = (GapAcceptance, AlternateRoute, TimeShift, SpeedScale, StopAndWait,
                                                  HardBrake, LateralOffset)
 
-AxisValue = float | str
-
 
 @dataclasses.dataclass(frozen=True)
 class GridAxis:
@@ -149,6 +179,14 @@ class GridAxis:
     @property
     def kind(self) -> AxisKind:
         return AXES[self.name]
+
+    @property
+    def label(self) -> str:
+        return self.kind.label
+
+    @property
+    def categorical(self) -> bool:
+        return self.kind.categorical
 
     def as_dict(self) -> dict[str, Any]:
         return {"name": self.name, "values": list(self.values)}
@@ -482,8 +520,8 @@ def _conflict_entry_s(scene: SimScene, result: Rollout) -> tuple[float, float]:
     xy, heading, valid = result.xy_m[:, ci:], result.heading_rad[:, ci:], result.valid[:, ci:]
     pet = post_encroachment(xy[a], heading[a], float(result.length_m[a]), float(result.width_m[a]), valid[a],
                             xy[b], heading[b], float(result.length_m[b]), float(result.width_m[b]), valid[b],
-                            float(result.t_s[1] - result.t_s[0]), path_a_xy_m=_path_ahead(scene, a, result),
-                            path_b_xy_m=_path_ahead(scene, b, result))
+                            float(result.t_s[1] - result.t_s[0]), path_a_xy_m=path_ahead(scene, a, result),
+                            path_b_xy_m=path_ahead(scene, b, result))
     return pet.entry_a_s, pet.entry_b_s
 
 
@@ -658,13 +696,18 @@ def _run_local(tasks: Sequence[ChunkTask], workers: int) -> Iterator[list[Varian
 
 
 def _run_ray(tasks: Sequence[ChunkTask], workers: int) -> Iterator[list[VariantOutcome]]:
+    """Chunks as Ray tasks. A local Ray instance with `workers` CPUs is started, unless Ray is already
+    initialised or `RAY_ADDRESS` names a cluster to join (then the cluster's CPUs are used)."""
     try:
         import ray
     except ImportError:
         raise SpecError("backend ray: ray is not installed (pip install 'm2i-sim[ray]')") from None
     started = not ray.is_initialized()
     if started:
-        ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False, configure_logging=False)
+        if os.environ.get("RAY_ADDRESS"):
+            ray.init(address=os.environ["RAY_ADDRESS"], log_to_driver=False, configure_logging=False)
+        else:
+            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False, configure_logging=False)
     try:
         remote = ray.remote(num_cpus=1, max_retries=0)(run_chunk)
         pending = [remote.remote(task) for task in tasks]
@@ -682,35 +725,7 @@ BACKENDS: dict[Backend, Callable[[Sequence[ChunkTask], int], Iterator[list[Varia
 
 
 # ----------------------------------------------------------------------------------------------
-# The output directory
-
-
-@dataclasses.dataclass(frozen=True)
-class SweepLayout:
-    """Where a sweep's files live under `root`."""
-
-    root: Path
-
-    @property
-    def definition(self) -> Path:
-        return self.root / "sweep.json"
-
-    @property
-    def variants(self) -> Path:
-        return self.root / "variants"
-
-    @property
-    def plots(self) -> Path:
-        return self.root / "plots"
-
-    def row(self, variant_id: str) -> Path:
-        return self.variants / f"{variant_id}.json"
-
-    def rollouts(self, variant_id: str) -> Path:
-        return self.variants / f"{variant_id}.rollouts.pkl"
-
-    def file(self, name: str) -> Path:
-        return self.root / name
+# The output directory: checking it, finding finished variants, writing one
 
 
 def _read_json(path: Path) -> Any:
@@ -794,221 +809,8 @@ def _write_outcome(layout: SweepLayout, outcome: VariantOutcome, sweep_hash: str
     """A finished variant: its rollouts first, then its row (whose presence marks it done)."""
     variant_id = outcome.row["variant"]
     if outcome.rollouts:
-        data = pickle.dumps(outcome.rollouts, protocol=pickle.HIGHEST_PROTOCOL)
-        write_atomically(layout.rollouts(variant_id), lambda handle: handle.write(data))
+        save_rollouts(layout.rollouts(variant_id), outcome.rollouts)
     write_json_atomically(layout.row(variant_id), {"sweep": sweep_hash, "row": outcome.row})
-
-
-# ----------------------------------------------------------------------------------------------
-# Tables, summary, report, plots, recording
-
-
-def table_columns(rows: Sequence[Mapping[str, Any]], axes: Sequence[GridAxis]) -> list[str]:
-    """Every column of the rows: identity, axes, status, then metrics in first-seen order."""
-    lead = ["variant", "index", *[a.name for a in axes], "perturbation", "status", "outcome", "error", "policy"]
-    seen = dict.fromkeys(lead)
-    for row in rows:
-        for key in row:
-            seen.setdefault(key)
-    return list(seen)
-
-
-def csv_text(rows: Sequence[Mapping[str, Any]], columns: Sequence[str]) -> str:
-    buffer = io.StringIO()
-    writer = csv.writer(buffer, lineterminator="\n")
-    writer.writerow(columns)
-    for row in rows:
-        writer.writerow(["" if row.get(c) is None else row.get(c) for c in columns])
-    return buffer.getvalue()
-
-
-def parquet_bytes(rows: Sequence[Mapping[str, Any]], columns: Sequence[str]) -> bytes:
-    """The rows as a Parquet file (pyarrow, which rerun-sdk depends on)."""
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    table = pa.table({c: pa.array([row.get(c) for row in rows]) for c in columns})
-    sink = pa.BufferOutputStream()
-    pq.write_table(table, sink)
-    return sink.getvalue().to_pybytes()
-
-
-def _mean(rows: Sequence[Mapping[str, Any]], key: str) -> float | None:
-    values = [float(r[key]) for r in rows if isinstance(r.get(key), int | float)]
-    return float(np.mean(values)) if values else None
-
-
-def _policy_summary(rows: Sequence[Mapping[str, Any]], prefix: str = "") -> dict[str, Any]:
-    ok = [r for r in rows if r.get("status") == "ok"]
-    return {
-        "num_variants": len(ok),
-        "collision_rate": _mean(ok, f"{prefix}reactor_collided"),
-        "reactor_first_rate": (float(np.mean([r.get(f"{prefix}passed_first") == "reactor" for r in ok]))
-                               if ok else None),
-        "mean_pet_s": _mean(ok, f"{prefix}pet_s"),
-        "mean_min_gap_m": _mean(ok, f"{prefix}min_gap_m"),
-        "mean_min_ttc_s": _mean(ok, f"{prefix}min_ttc_s"),
-        "mean_reactor_entry_s": _mean(ok, f"{prefix}reactor_entry_s"),
-    }
-
-
-def summarise(rows: Sequence[Mapping[str, Any]], definition: Mapping[str, Any]) -> dict[str, Any]:
-    """Counts by status and outcome, the reactor's (and the oracle's) mean scores, the fidelity."""
-    counts = {s: sum(r.get("status") == s for r in rows) for s in STATUSES}
-    outcomes: dict[str, int] = {}
-    for r in rows:
-        outcomes[str(r.get("outcome"))] = outcomes.get(str(r.get("outcome")), 0) + 1
-    out: dict[str, Any] = {
-        "scene": definition["spec"]["name"], "policy": definition["policy"], "oracle": definition["oracle"],
-        "axes": {a["name"]: a["values"] for a in definition["axes"]},
-        "num_variants": len(rows), "status_counts": counts, "outcome_counts": outcomes,
-        "reactor": _policy_summary(rows),
-    }
-    if definition["oracle"]:
-        ok = [r for r in rows if r.get("status") == "ok"]
-        out["oracle_reactor"] = _policy_summary(rows, "oracle_")
-        out["fidelity"] = {"order_agreement": _mean(ok, "order_agrees"), "mean_ade_m": _mean(ok, "fidelity_ade_m"),
-                           "mean_fde_m": _mean(ok, "fidelity_fde_m"),
-                           "mean_pet_abs_difference_s": _mean(ok, "pet_abs_difference_s")}
-    return out
-
-
-PLOT_METRICS = (("pet_s", "PET (s)"), ("reactor_entry_s", "reactor arrival at the conflict (s)"),
-                ("min_gap_m", "minimum gap (m)"))
-MAX_PLOT_SERIES = 5
-
-
-def _value_text(value: AxisValue) -> str:
-    return value if isinstance(value, str) else f"{value:g}"
-
-
-def plot_sweep(rows: Sequence[Mapping[str, Any]], axes: Sequence[GridAxis], policy: str, oracle: bool,
-               directory: Path) -> list[Path]:
-    """PNG plots of the reactor's response against each swept axis (with more than one value): one
-    per (axis, metric of `PLOT_METRICS`), one line per combination of the other axes (their mean
-    when there are more than `MAX_PLOT_SERIES`), the oracle reactor dashed beside it."""
-    from m2i_sim.viz.plots import PALETTE_BGR, Series, line_plot, write_png
-
-    ok = [r for r in rows if r.get("status") == "ok"]
-    written = []
-    for axis in axes:
-        if len(axis.values) < 2:
-            continue
-        others = [a for a in axes if a is not axis and len(a.values) > 1]
-        combos = list(itertools.product(*(a.values for a in others)))
-        aggregate = len(combos) > MAX_PLOT_SERIES
-        groups = [()] if aggregate else combos
-        position = {v: float(k) for k, v in enumerate(axis.values)} if axis.kind.categorical else None
-        x_ticks = [(float(k), str(v)) for k, v in enumerate(axis.values)] if position else None
-        note = f"mean over {', '.join(a.name for a in others)}" if aggregate else ""
-        for metric, metric_label in PLOT_METRICS:
-            series = []
-            for g, combo in enumerate(groups):
-                members = [r for r in ok if all(r.get(a.name) == v for a, v in zip(others, combo))]
-                suffix = " ".join(f"{a.name}={_value_text(v)}" for a, v in zip(others, combo))
-                colour = PALETTE_BGR[g % len(PALETTE_BGR)]
-                for prefix, name, dashed in (("", policy, False), ("oracle_", "oracle", True)):
-                    if dashed and not oracle:
-                        continue
-                    xs, ys = [], []
-                    for value in axis.values:
-                        at = [r for r in members if r.get(axis.name) == value]
-                        mean = _mean(at, prefix + metric)
-                        xs.append(position[value] if position else float(value))  # type: ignore[arg-type]
-                        ys.append(np.nan if mean is None else mean)
-                    series.append(Series(f"{name} {suffix}".strip(), np.array(xs), np.array(ys), colour, dashed))
-            image = line_plot(series, title=f"{metric_label} against {axis.kind.label}", x_label=axis.kind.label,
-                              y_label=metric_label, x_ticks=x_ticks, note=note)
-            written.append(write_png(directory / f"{metric}_vs_{axis.name}.png", image))
-    return written
-
-
-REPORT_COLUMNS = (("status", "status"), ("outcome", "outcome"), ("passed_first", "first"), ("pet_s", "PET s"),
-                  ("min_gap_m", "min gap m"), ("min_ttc_s", "min TTC s"), ("reactor_collided", "collision"),
-                  ("reactor_entry_s", "arrival s"))
-ORACLE_REPORT_COLUMNS = (("oracle_passed_first", "oracle first"), ("oracle_pet_s", "oracle PET s"),
-                         ("oracle_reactor_entry_s", "oracle arrival s"), ("fidelity_ade_m", "ADE vs oracle m"),
-                         ("order_agrees", "order = oracle"))
-
-
-def _md_cell(value: Any) -> str:
-    if value is None:
-        return "-"
-    if isinstance(value, bool):
-        return "yes" if value else "no"
-    if isinstance(value, float):
-        return f"{value:.3f}" if abs(value) < 100 else f"{value:.1f}"
-    return str(value).replace("|", "\\|").replace("\n", " ")
-
-
-def report_markdown(rows: Sequence[Mapping[str, Any]], axes: Sequence[GridAxis], summary: Mapping[str, Any],
-                    plots: Sequence[Path], root: Path) -> str:
-    """report.md: what was swept, the counts, one table row per variant, the plots."""
-    oracle = bool(summary["oracle"])
-    columns = [("variant", "variant"), *[(a.name, a.name) for a in axes], *REPORT_COLUMNS,
-               *(ORACLE_REPORT_COLUMNS if oracle else ()), ("error", "error")]
-    counts = summary["status_counts"]
-    lines = [f"# Sweep: {summary['scene']}, {summary['policy']} reactor", ""]
-    lines += ["- axes: " + "; ".join(f"{a.name} = {', '.join(_value_text(v) for v in a.values)}" for a in axes),
-              (f"- variants: {summary['num_variants']} ({counts['ok']} ok, {counts['infeasible']} infeasible, "
-              f"{counts['error']} error)"),
-              "- outcomes: " + ", ".join(f"{k} {v}" for k, v in sorted(summary["outcome_counts"].items())),
-              (f"- reactor collision rate: {_md_cell(summary['reactor']['collision_rate'])}, mean PET "
-              f"{_md_cell(summary['reactor']['mean_pet_s'])} s")]
-    if oracle:
-        f = summary["fidelity"]
-        lines.append(f"- against the oracle reactor: order agreement {_md_cell(f['order_agreement'])}, mean ADE "
-                     f"{_md_cell(f['mean_ade_m'])} m, mean |dPET| {_md_cell(f['mean_pet_abs_difference_s'])} s")
-    lines += ["", ("Times in seconds after now; first: who entered the pair's conflict area first; arrival: when "
-              "the reactor entered it; '-': not defined (e.g. a PET whose second agent never arrived)."), ""]
-    lines += ["| " + " | ".join(h for _, h in columns) + " |", "|" + "---|" * len(columns)]
-    axis_names = {a.name for a in axes}
-    for row in rows:
-        cells = [_value_text(row[k]) if k in axis_names and row.get(k) is not None else _md_cell(row.get(k))
-                 for k, _ in columns]
-        lines.append("| " + " | ".join(cells) + " |")
-    if "sweep.rrd" in summary.get("files", ()):
-        lines += ["", ("Every variant's rollouts (and the oracle's, labelled `vNNNN-oracle`) are in `sweep.rrd` "
-                  "(open it with `m2i-sim view sweep.rrd`).")]
-    if plots:
-        lines += ["", "## Plots", ""]
-        lines += [f"![{p.stem}]({p.relative_to(root).as_posix()})" for p in plots]
-    return "\n".join(lines) + "\n"
-
-
-def _read_rollouts(layout: SweepLayout, row: Mapping[str, Any]) -> dict[str, Rollout] | None:
-    path = layout.rollouts(row["variant"])
-    if not path.is_file():
-        return None
-    try:
-        with open(path, "rb") as handle:
-            data = pickle.load(handle)  # our own file, written by this sweep
-    except Exception as err:  # noqa: BLE001 - the recording leaves the variant out and says so
-        print(f"m2i-sim: {path}: unreadable ({err}); sweep.rrd leaves {row['variant']} out", file=sys.stderr)
-        return None
-    return data if isinstance(data, dict) else None
-
-
-def write_sweep_recording(layout: SweepLayout, scene: SimScene, rows: Sequence[Mapping[str, Any]]) -> tuple[Path | None,
-                                                                                                            list[str]]:
-    """sweep.rrd with every ok variant's rollouts; returns the path (None: nothing to record) and the
-    variants whose rollouts could not be read."""
-    from m2i_sim.viz.recording import write_recording
-
-    runs: dict[str, Rollout] = {}
-    missing = []
-    for row in rows:
-        if row.get("status") != "ok":
-            continue
-        rollouts = _read_rollouts(layout, row)
-        if rollouts is None:
-            missing.append(row["variant"])
-            continue
-        runs.update(rollouts)
-    if not runs:
-        return None, missing
-    return write_recording(layout.file("sweep.rrd"), scene.context.road, runs), missing
-
 
 # ----------------------------------------------------------------------------------------------
 # The sweep
@@ -1059,7 +861,7 @@ def run_sweep(spec_path: str | Path, grids: Sequence[str | GridAxis], config: Sw
             bar.update(len(outcomes))
     simulate_s = time.perf_counter() - simulate_started
     rows = tuple(done[v.index] for v in variants)
-    summary = _write_outputs(layout, scene, axes, rows, definition, config)
+    summary = write_outputs(layout, scene, axes, rows, definition, config.recording)
     summary["run"] = {"computed": len(computed), "reused": len(variants) - len(computed),
                       "simulate_s": simulate_s, "wall_s": time.perf_counter() - started,
                       "variants_per_s": len(computed) / simulate_s if computed and simulate_s > 0 else None,
@@ -1068,26 +870,3 @@ def run_sweep(spec_path: str | Path, grids: Sequence[str | GridAxis], config: Sw
     write_json_atomically(layout.file("summary.json"), _json_value(summary))
     return SweepResult(layout.root, rows, summary, tuple(sorted(computed)),
                        tuple(v.id for v in variants if v.id not in set(computed)))
-
-
-def _write_outputs(layout: SweepLayout, scene: SimScene, axes: Sequence[GridAxis], rows: Sequence[dict[str, Any]],
-                   definition: Mapping[str, Any], config: SweepConfig) -> dict[str, Any]:
-    """results.csv / .parquet, plots, sweep.rrd, report.md from all rows; returns the summary."""
-    columns = table_columns(rows, axes)
-    text = csv_text(rows, columns)
-    write_atomically(layout.file("results.csv"), lambda handle: handle.write(text), mode="w")
-    data = parquet_bytes(rows, columns)
-    write_atomically(layout.file("results.parquet"), lambda handle: handle.write(data))
-    summary = summarise(rows, definition)
-    plots = plot_sweep(rows, axes, config.policy.value, config.oracle, layout.plots)
-    files = ["results.csv", "results.parquet", "summary.json", "report.md",
-             *[p.relative_to(layout.root).as_posix() for p in plots]]
-    if config.recording:
-        recording, missing = write_sweep_recording(layout, scene, rows)
-        if recording is not None:
-            files.append("sweep.rrd")
-        summary["recording_missing"] = missing
-    summary["files"] = files
-    report = report_markdown(rows, axes, summary, plots, layout.root)
-    write_atomically(layout.file("report.md"), lambda handle: handle.write(report), mode="w")
-    return summary
