@@ -16,7 +16,8 @@ SUITE_COLUMNS = (("num_rollouts", "rollouts"), ("collision_rate", "collision rat
                  ("min_gap_m", "min gap m"), ("offroad_rate", "off-road"), ("feasible_rate", "feasible"))
 
 
-def _cell(value: Any) -> str:
+def cell_text(value: Any) -> str:
+    """How a table shows a value: '-' for missing, yes / no, 3 decimals (1 from 100 on)."""
     if value is None:
         return "-"
     if isinstance(value, bool):
@@ -28,7 +29,7 @@ def _cell(value: Any) -> str:
 
 def table(rows: Sequence[Mapping[str, Any]], columns: Sequence[tuple[str, str]]) -> str:
     """Aligned columns (key, header) over dict rows; missing values print as '-'."""
-    cells = [[header for _, header in columns]] + [[_cell(row.get(key)) for key, _ in columns] for row in rows]
+    cells = [[header for _, header in columns]] + [[cell_text(row.get(key)) for key, _ in columns] for row in rows]
     widths = [max(len(r[i]) for r in cells) for i in range(len(columns))]
     lines = ["  ".join(c.rjust(w) if k else c.ljust(w) for k, (c, w) in enumerate(zip(r, widths))) for r in cells]
     lines.insert(1, "  ".join("-" * w for w in widths))

@@ -30,6 +30,7 @@ import numpy as np
 
 from m2i_sim.atomic_write import write_atomically
 from m2i_sim.errors import FormatError
+from m2i_sim.sim.report import cell_text
 from m2i_sim.sim.rollout_io import load_rollouts
 from m2i_sim.sim.scene import SimScene
 from m2i_sim.sim.types import Rollout
@@ -221,13 +222,7 @@ ORACLE_REPORT_COLUMNS = (("oracle_passed_first", "oracle first"), ("oracle_pet_s
 
 
 def _md_cell(value: Any) -> str:
-    if value is None:
-        return "-"
-    if isinstance(value, bool):
-        return "yes" if value else "no"
-    if isinstance(value, float):
-        return f"{value:.3f}" if abs(value) < 100 else f"{value:.1f}"
-    return str(value).replace("|", "\\|").replace("\n", " ")
+    return cell_text(value).replace("|", "\\|").replace("\n", " ")
 
 
 def report_markdown(rows: Sequence[Mapping[str, Any]], axes: Sequence[SweptAxis], summary: Mapping[str, Any],
