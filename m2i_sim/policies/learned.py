@@ -1,17 +1,18 @@
 """The learned policies: the M2I reactor (conditional predictor) and the marginal predictor.
 
 At each replan the policy turns the live history into the same 11-step `Scenario` window the
-training data uses (`features.window_from_states`), asks the model for N future samples, takes the
-most likely one (or samples one, seeded) and returns it as a `Plan`.
+training data uses (`features.window_from_states`), asks the model for N future samples, picks one
+(`ModeChoice`: by default the most likely one whose footprint stays clear of the influencer's plan;
+or simply the most likely; or one sampled, seeded) and returns it as a `Plan`.
 
 The `m2i` reactor conditions on its influencer's current plan: the 80 future positions the plan
-says the influencer will take from now. Optionally the relation predictor runs first and decides
+says the influencer will take from now. By default the relation predictor runs first and decides
 whether to condition at all (if it calls the pair NONE, or names this agent the influencer, the
-reactor falls back to its marginal prediction).
+reactor falls back to its marginal prediction, as M2I does for a NONE or swapped relation).
 
-Model calls are split in two (`query`, then `finish` with the prediction) so that a simulator can
-gather the queries of many agents, or of many what-if variants, into one batched forward pass:
-`act_batched` does that; `act` is the one-agent case.
+Model calls are split up (`relation_item`, then `query`, then `finish` with the prediction) so that
+a simulator can gather the queries of many agents, or of many what-if variants, into one batched
+forward pass per model: `act_batched` does that; `act` is the one-agent case.
 """
 
 from __future__ import annotations
