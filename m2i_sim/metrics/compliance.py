@@ -635,8 +635,9 @@ class ComplianceSummary:
     (nan if none); pair_collision: the reactor overlaps the influencer at some step;
     num_colliding_pairs: pairs of any agents that overlap at some step.
     min_gap_m, min_ttc_s: of the pair over all steps (0 once they overlap; inf: never valid together /
-    never on a collision course within the TTC horizon). pet_s, passed_first: `post_encroachment` with a = influencer,
-    b = reactor, so passed_first is 0 for the influencer, 1 for the reactor, -1 for no conflict.
+    never on a collision course within the TTC horizon). pet: `post_encroachment` with a = influencer,
+    b = reactor; pet_s and passed_first (0 for the influencer, 1 for the reactor, -1 for no conflict)
+    are read off it.
     reactor_off_road_steps: None without a drivable area. reactor_*: `feasibility` of the reactor.
     """
 
@@ -648,8 +649,7 @@ class ComplianceSummary:
     num_colliding_pairs: int
     min_gap_m: float
     min_ttc_s: float
-    pet_s: float
-    passed_first: int
+    pet: PetResult
     reactor_off_road_steps: int | None
     reactor_max_accel_mps2: float
     reactor_max_abs_lon_accel_mps2: float
@@ -658,9 +658,19 @@ class ComplianceSummary:
     reactor_accel_ok: bool
     reactor_curvature_ok: bool
 
+    @property
+    def pet_s(self) -> float:
+        return self.pet.pet_s
+
+    @property
+    def passed_first(self) -> int:
+        return self.pet.first
+
     def as_dict(self) -> dict[str, object]:
-        """JSON-ready fields (inf / nan -> None)."""
-        return dataclass_json(self)
+        """JSON-ready fields (inf / nan -> None), with the PET as `pet_s` and `passed_first`."""
+        out = {f.name: _json_value(getattr(self, f.name)) for f in dataclasses.fields(self) if f.name != "pet"}
+        out["pet_s"], out["passed_first"] = _json_value(self.pet_s), _json_value(self.passed_first)
+        return out
 
 
 def compliance_summary(xy_m: np.ndarray, heading_rad: np.ndarray, velocity_mps: np.ndarray, length_m: np.ndarray,
@@ -707,7 +717,7 @@ def compliance_summary(xy_m: np.ndarray, heading_rad: np.ndarray, velocity_mps: 
         pair_collision=bool(hits[inf_i, rea].any()),
         num_colliding_pairs=int(np.triu(hits.any(axis=2), 1).sum()),
         min_gap_m=float(gap[0, 1]), min_ttc_s=float(ttc[0, 1].min(initial=np.inf)),
-        pet_s=pet.pet_s, passed_first=pet.first,
+        pet=pet,
         reactor_off_road_steps=off_road_steps,
         reactor_max_accel_mps2=float(feas.max_accel_mps2[0]),
         reactor_max_abs_lon_accel_mps2=float(feas.max_abs_lon_accel_mps2[0]),

@@ -111,11 +111,8 @@ def score_rollout(scene: SimScene, rollout: Rollout, reference: Rollout | None =
                                     rheading[pair[1]], float(reference.length_m[pair[1]]),
                                     float(reference.width_m[pair[1]]), rvalid[pair[1]], dt,
                                     path_a_xy_m=paths[0], path_b_xy_m=paths[1])
-        pet = post_encroachment(xy[pair[0]], heading[pair[0]], float(rollout.length_m[pair[0]]),
-                                float(rollout.width_m[pair[0]]), valid[pair[0]], xy[pair[1]], heading[pair[1]],
-                                float(rollout.length_m[pair[1]]), float(rollout.width_m[pair[1]]), valid[pair[1]], dt,
-                                path_a_xy_m=paths[0], path_b_xy_m=paths[1])
-        fidelity = counterfactual_comparison(xy[pair[1]], valid[pair[1]], rxy[pair[1]], rvalid[pair[1]], pet, ref_pet)
+        fidelity = counterfactual_comparison(xy[pair[1]], valid[pair[1]], rxy[pair[1]], rvalid[pair[1]],
+                                             compliance.pet, ref_pet)
     collided = bool(compliance.collided)
     errors = rollout.tracking_error_m[rollout.reactor]
     tracking = float(np.nanmean(errors)) if np.isfinite(errors).any() else float("nan")
