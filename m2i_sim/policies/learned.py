@@ -204,7 +204,8 @@ class MarginalPolicy(LearnedPolicy):
         """No relation to ask the relation model about."""
         del obs
 
-    def query(self, obs: Observation, relation_log_probs: np.ndarray | None = None) -> tuple[MarginalQuery, dict]:
+    def query(self, obs: Observation, relation_log_probs: np.ndarray | None = None,
+              window: Scenario | None = None) -> tuple[MarginalQuery, dict]:
         other = self._other(obs)
         return MarginalQuery(self.window(obs, other), self.agent, other), {"conditioned_on": None}
 
@@ -230,14 +231,15 @@ class M2IReactorPolicy(LearnedPolicy):
         return self.window(obs, influencer), (self.agent, influencer)
 
     def query(self, obs: Observation, relation_log_probs: np.ndarray | None = None,
-              ) -> tuple[ConditionalQuery | MarginalQuery, dict]:
+              window: Scenario | None = None) -> tuple[ConditionalQuery | MarginalQuery, dict]:
         """The model query for this replan; with the gate on, `relation_log_probs` ((3,), the relation
-        model's answer to `relation_item`) decides whether to condition (computed here if not given)."""
+        model's answer to `relation_item`, whose `window` is reused) decides whether to condition
+        (computed here if not given)."""
         influencer = self._conditioning(obs)
         if influencer is None:
             other = self._other(obs)
             return MarginalQuery(self.window(obs, other), self.agent, other), {"conditioned_on": None}
-        scene = self.window(obs, influencer)
+        scene = window if window is not None else self.window(obs, influencer)
         debug: dict = {"conditioned_on": influencer}
         if self.config.gate_by_relation:
             if relation_log_probs is None:
@@ -270,7 +272,7 @@ def act_batched(items: Sequence[tuple[LearnedPolicy, Observation]]) -> list[Poli
     relation_lp: list[np.ndarray | None] = [None] * len(items)
     for i, lp in zip(gated, predictor.relation_log_probs([asks[i] for i in gated])):
         relation_lp[i] = lp
-    queries = [policy.query(obs, relation_lp[i])  # type: ignore[attr-defined]
+    queries = [policy.query(obs, relation_lp[i], asks[i][0] if asks[i] is not None else None)  # type: ignore[attr-defined]
                for i, (policy, obs) in enumerate(items)]
     conditional = [i for i, (q, _) in enumerate(queries) if isinstance(q, ConditionalQuery)]
     marginal = [i for i, (q, _) in enumerate(queries) if isinstance(q, MarginalQuery)]
