@@ -51,11 +51,11 @@ from m2i_sim.errors import SpecError
 from m2i_sim.policies.perturbations import PerturbationContext
 from m2i_sim.policies.plan import Plan
 from m2i_sim.policies.types import SceneContext, SyntheticRoutes
-from m2i_sim.scenario.synthetic.generator import SceneSetup, Simulation, simulate
+from m2i_sim.scenario.synthetic.generator import SceneSetup, Simulation, simulate, tracks_from_simulation
 from m2i_sim.scenario.synthetic.layouts import Family, layout_for
 from m2i_sim.scenario.synthetic.oracle import BehaviourSpec, DriverParams
 from m2i_sim.scenario.synthetic.routes import RouteTables, route_tables
-from m2i_sim.scenario.types import CURRENT_INDEX, DT_S, AgentType, Relation, Tracks
+from m2i_sim.scenario.types import CURRENT_INDEX, DT_S, AgentType, Relation
 from m2i_sim.sim.scene import PolicyKind, SimScene
 from m2i_sim.sim.womd_scene import (
     DEFAULT_HORIZON_S,
@@ -184,19 +184,6 @@ def _history(agents: list[AgentSpec], tables: RouteTables) -> Simulation:
     v0 = np.array([a.speed_mps for a in agents])
     s = np.maximum(s0[None, :] + v0[None, :] * t[:, None], 0.0)
     return Simulation(s, np.repeat(v0[None, :], len(t), axis=0))
-
-
-def _tracks(s_m: np.ndarray, v_mps: np.ndarray, route_index: np.ndarray, tables: RouteTables,
-            length_m: np.ndarray, width_m: np.ndarray) -> Tracks:
-    """World-frame tracks from (T, A) arc lengths and speeds."""
-    s, v = s_m.T, v_mps.T  # (A, T)
-    x, y, heading = np.zeros_like(s), np.zeros_like(s), np.zeros_like(s)
-    for a, r in enumerate(route_index):
-        x[a], y[a], heading[a] = tables.routes[r].pose_at(s[a])
-    num = len(route_index)
-    return Tracks(x_m=x, y_m=y, heading_rad=heading, vx_mps=v * np.cos(heading), vy_mps=v * np.sin(heading),
-                  valid=np.ones(s.shape, bool), length_m=length_m, width_m=width_m,
-                  agent_type=np.full(num, int(AgentType.VEHICLE), np.int8), track_id=np.arange(num, dtype=np.int64))
 
 
 def route_plan(tables: RouteTables, route: int, t_s: np.ndarray, s_m: np.ndarray, v_mps: np.ndarray) -> Plan:
@@ -395,7 +382,7 @@ def scene_from_spec(data: Mapping[str, Any], where: str = "spec") -> SimScene:
                            agent_type=np.full(len(agents), int(AgentType.VEHICLE), np.int8), routes=routes,
                            dt_s=DT_S, current_index=CURRENT_INDEX, synthetic=SyntheticRoutes(tables, setup, history))
     return SimScene(name=top.get("name", str, Path(where).stem), context=context, network=layout.network,
-                    history=_tracks(history.s_m, history.v_mps, route_index, tables, length, width),
+                    history=tracks_from_simulation(setup, tables, history, first_step=0, dtype=np.float64),
                     influencer=influencer, reactor=reactor, influencer_plan=plan, relations=tuple(relations),
                     policies=tuple(a.policy for a in agents), names=tuple(names), horizon_steps=horizon_steps,
                     source=where)

@@ -279,18 +279,20 @@ def physics_problem(tracks: Tracks) -> str | None:
     return None
 
 
-def tracks_from_simulation(setup: SceneSetup, tables: RouteTables, sim: Simulation, first_step: int = WARMUP_STEPS) -> Tracks:
-    """World-frame tracks of the recorded window of a simulation."""
+def tracks_from_simulation(setup: SceneSetup, tables: RouteTables, sim: Simulation, first_step: int = WARMUP_STEPS,
+                           dtype: type = np.float32) -> Tracks:
+    """World-frame tracks of the recorded window of a simulation (float32 as datasets store them;
+    the closed loop keeps float64)."""
     s, v = sim.s_m[first_step:].T, sim.v_mps[first_step:].T  # (A, T)
     x, y, heading = np.zeros_like(s), np.zeros_like(s), np.zeros_like(s)
     for a, r in enumerate(setup.route_index):
         x[a], y[a], heading[a] = tables.routes[r].pose_at(s[a])
     num = setup.num_agents
     return Tracks(
-        x_m=x.astype(np.float32), y_m=y.astype(np.float32), heading_rad=heading.astype(np.float32),
-        vx_mps=(v * np.cos(heading)).astype(np.float32), vy_mps=(v * np.sin(heading)).astype(np.float32),
-        valid=np.ones(s.shape, bool), length_m=setup.length_m.astype(np.float32),
-        width_m=setup.width_m.astype(np.float32), agent_type=np.full(num, int(AgentType.VEHICLE), np.int8),
+        x_m=x.astype(dtype), y_m=y.astype(dtype), heading_rad=heading.astype(dtype),
+        vx_mps=(v * np.cos(heading)).astype(dtype), vy_mps=(v * np.sin(heading)).astype(dtype),
+        valid=np.ones(s.shape, bool), length_m=setup.length_m.astype(dtype),
+        width_m=setup.width_m.astype(dtype), agent_type=np.full(num, int(AgentType.VEHICLE), np.int8),
         track_id=np.arange(num, dtype=np.int64),
     )
 
