@@ -40,6 +40,7 @@ from m2i_sim.sim.scene_policies import make_policies
 from m2i_sim.sim.scoring import scene_drivable_area, score_rollout
 from m2i_sim.sim.spec import load_spec
 from m2i_sim.sim.types import EventKind, Rollout, RolloutConfig
+from m2i_sim.sim.workers import load_predictor, one_torch_thread
 
 SUITE_POLICIES = (PolicyKind.M2I, PolicyKind.MARGINAL, PolicyKind.CV, PolicyKind.IDM, PolicyKind.ORACLE)
 LEARNED = (PolicyKind.M2I, PolicyKind.MARGINAL)
@@ -132,19 +133,13 @@ class _SpecTask:
     config: SuiteConfig
 
 
-def _load_predictor(checkpoints: Path | None):
-    from m2i_sim.predict.m2i import M2IPredictor
-
-    return M2IPredictor.from_checkpoints(checkpoints)
-
-
 def run_spec(task: _SpecTask, predictor: Any = None) -> tuple[list[dict[str, Any]], int]:
     """Every variant x policy rollout of one spec, scored (one row per rollout), and the number of
     perturbations redrawn because the oracle reactor collided under them."""
     config = task.config
     scene = load_spec(task.path)
     if predictor is None and any(p in LEARNED for p in config.policies):
-        predictor = _load_predictor(config.checkpoints)
+        predictor = load_predictor(config.checkpoints)
     drawn, unavoidable = variants(scene, config.variants_per_spec, config.seed, task.index, config.rollout)
     area = scene_drivable_area(scene)
     references = [reference for _, _, reference in drawn]
@@ -165,23 +160,16 @@ def run_spec(task: _SpecTask, predictor: Any = None) -> tuple[list[dict[str, Any
     return rows, unavoidable
 
 
-def _worker_init() -> None:
-    import torch
-
-    torch.set_num_threads(1)
-
-
 def run_suite(directory: Path, config: SuiteConfig,
               progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
     """Run every spec of `directory`; returns the JSON-ready results (summary per policy and rows)."""
     files = spec_files(directory)
-    for f in files:  # fail early, naming the file, before any work starts
-        load_spec(f)
+    names = [load_spec(f).name for f in files]  # fail early, naming the file, before any work starts
     tasks = [_SpecTask(str(f), i, config) for i, f in enumerate(files)]
     rows: list[dict[str, Any]] = []
     done = unavoidable = 0
     if config.workers == 1:
-        predictor = _load_predictor(config.checkpoints) if any(p in LEARNED for p in config.policies) else None
+        predictor = load_predictor(config.checkpoints) if any(p in LEARNED for p in config.policies) else None
         for task in tasks:
             spec_rows, spec_unavoidable = run_spec(task, predictor)
             rows.extend(spec_rows)
@@ -192,7 +180,7 @@ def run_suite(directory: Path, config: SuiteConfig,
     else:
         ctx = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(min(config.workers, len(tasks), os.cpu_count() or 1), mp_context=ctx,
-                                 initializer=_worker_init) as pool:
+                                 initializer=one_torch_thread) as pool:
             for spec_rows, spec_unavoidable in pool.map(run_spec, tasks):
                 rows.extend(spec_rows)
                 unavoidable += spec_unavoidable
@@ -200,7 +188,7 @@ def run_suite(directory: Path, config: SuiteConfig,
                 if progress:
                     progress(done, len(tasks))
     return {"seed": config.seed, "variants_per_spec": config.variants_per_spec,
-            "specs": [load_spec(f).name for f in files], "num_rollouts": len(rows),
+            "specs": names, "num_rollouts": len(rows),
             "redrawn_unavoidable_collisions": unavoidable,
             "policies": summarise(rows, config.policies), "rollouts": rows}
 

@@ -103,6 +103,7 @@ from m2i_sim.sim.sweep_outputs import (
     write_sweep_recording,
 )
 from m2i_sim.sim.types import Rollout, RolloutConfig
+from m2i_sim.sim.workers import load_predictor, one_torch_thread
 
 # The public names of the sweep, both halves (the outputs' are defined in sim.sweep_outputs).
 __all__ = [
@@ -582,11 +583,7 @@ def _one_torch_thread() -> Iterator[None]:
 
 
 def _load_predictor(config: SweepConfig) -> Any:
-    if not config.learned_policy:
-        return None
-    from m2i_sim.predict.m2i import M2IPredictor
-
-    return M2IPredictor.from_checkpoints(config.checkpoints)
+    return load_predictor(config.checkpoints) if config.learned_policy else None
 
 
 def run_chunk(task: ChunkTask) -> list[VariantOutcome]:
@@ -671,19 +668,13 @@ def chunk_variants(variants: Sequence[Variant], batch_size: int) -> list[tuple[V
 # Backends: each yields the outcomes of chunks as they finish
 
 
-def _worker_init() -> None:
-    import torch
-
-    torch.set_num_threads(1)
-
-
 def _run_local(tasks: Sequence[ChunkTask], workers: int) -> Iterator[list[VariantOutcome]]:
     if workers == 1 or len(tasks) <= 1:
         for task in tasks:
             yield run_chunk(task)
         return
     ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(min(workers, len(tasks)), mp_context=ctx, initializer=_worker_init) as pool:
+    with ProcessPoolExecutor(min(workers, len(tasks)), mp_context=ctx, initializer=one_torch_thread) as pool:
         pending = {pool.submit(run_chunk, task) for task in tasks}
         try:
             while pending:
