@@ -27,7 +27,7 @@ from m2i_sim.policies.external import ExternalPolicy
 from m2i_sim.policies.learned import LearnedPolicy, act_batched
 from m2i_sim.policies.plan import Plan
 from m2i_sim.policies.route_tracking import RouteLanes, RouteProgress
-from m2i_sim.policies.scripted import ScriptedPolicy
+from m2i_sim.policies.scripted import LogPolicy, ScriptedPolicy
 from m2i_sim.policies.types import Observation, Policy, PolicyOutput
 from m2i_sim.scenario.geometry import boxes_overlap
 from m2i_sim.scenario.relation_labels import RelationGraph, graph_from_edges
@@ -139,6 +139,16 @@ def _closed_loop(scene: SimScene, policies: Mapping[int, Policy], config: Rollou
     road = MeasuredRoad(network=scene.network, vehicles=[], np_random=np.random.RandomState(0),
                         record_history=False)
     context = scene.context
+    # Arc lengths along the routes (NaN without one), tracked once (through the history, then by the
+    # plan-following vehicles) and shared with the policies.
+    arc_length = np.full((num, total), np.nan)
+    route_progress: dict[int, RouteProgress] = {}
+    for agent, route in enumerate(context.routes):
+        if route is not None:
+            progress = RouteProgress(route, float(route.project(np.array([x[agent, 0], y[agent, 0]]))[0]))
+            arc_length[agent, :ci + 1] = [progress.update(float(x[agent, k]), float(y[agent, k]))[0]
+                                          for k in range(ci + 1)]
+            route_progress[agent] = progress
     vehicles = []
     for agent in range(num):
         policy = policies[agent]
@@ -151,9 +161,8 @@ def _closed_loop(scene: SimScene, policies: Mapping[int, Policy], config: Rollou
             vehicle.check_collisions = vehicle.collidable = False
         else:
             route = context.routes[agent]
-            progress = lanes = None
+            progress, lanes = route_progress.get(agent), None
             if route is not None:
-                progress = RouteProgress(route, float(route.project(position)[0]))
                 lanes = RouteLanes(route, scene.network)
             external = policy if isinstance(policy, ExternalPolicy) else None
             exact = external is None and (bool(getattr(policy, "follows_exactly", False))
@@ -169,13 +178,6 @@ def _closed_loop(scene: SimScene, policies: Mapping[int, Policy], config: Rollou
     parents = _parents(graph, num)
     levels = _levels(graph, parents)
     learned = [a for a in range(num) if isinstance(policies[a], LearnedPolicy)]
-    # Arc lengths along the routes (NaN without one), tracked once here and shared with the policies.
-    arc_length = np.full((num, total), np.nan)
-    for agent, route in enumerate(context.routes):
-        if route is not None:
-            progress = RouteProgress(route, float(route.project(np.array([x[agent, 0], y[agent, 0]]))[0]))
-            arc_length[agent, :ci + 1] = [progress.update(float(x[agent, k]), float(y[agent, k]))[0]
-                                          for k in range(ci + 1)]
     plans: dict[int, Plan] = {}
     replans: list[Replan] = []
     events: list[Event] = []
@@ -183,7 +185,7 @@ def _closed_loop(scene: SimScene, policies: Mapping[int, Policy], config: Rollou
     # appear, disappear and skip gaps as in the log (the plan interpolates across a gap unseen).
     log_valid: dict[int, np.ndarray] = {}
     for a in range(num):
-        if getattr(policies[a], "name", "") == "log":
+        if isinstance(policies[a], LogPolicy):
             logged = np.rint(policies[a].plan.t_s / dt).astype(np.int64) + ci
             log_valid[a] = np.zeros(total, bool)
             log_valid[a][logged[(logged >= 0) & (logged < total)]] = True
