@@ -20,7 +20,7 @@ from m2i_sim.errors import SpecError
 from m2i_sim.policies.external import ExternalPolicy
 from m2i_sim.policies.plan import Plan
 from m2i_sim.policies.route_tracking import RouteLanes, RouteProgress
-from m2i_sim.sim.controller import Control, ControllerConfig, track
+from m2i_sim.sim.controller import ControllerConfig, track
 
 
 class PlanVehicle(Vehicle):
@@ -43,7 +43,6 @@ class PlanVehicle(Vehicle):
         self.clock_s, self.dt_s = clock_s, dt_s
         self.external = external
         self.plan: Plan | None = None
-        self.last_control: Control | None = None
 
     def set_plan(self, plan: Plan) -> None:
         self.plan = plan
@@ -62,7 +61,6 @@ class PlanVehicle(Vehicle):
         control = track(self.plan, self.clock_s, float(self.position[0]), float(self.position[1]),
                         float(self.heading), float(self.speed), self.LENGTH, self.controller)
         accel = max(control.acceleration_mps2, -self.speed / self.dt_s)  # brake to a stop, never reverse
-        self.last_control = control
         self.action = {"acceleration": accel, "steering": control.steering_rad}
 
     def step(self, dt: float) -> None:
