@@ -35,7 +35,7 @@ from m2i_sim.sim.rollout import rollout
 from m2i_sim.sim.scene import PolicyKind
 from m2i_sim.sim.scene_policies import make_policies
 from m2i_sim.sim.spec import load_spec
-from m2i_sim.sim.sweep import (
+from m2i_sim.studies.sweep import (
     ChunkTask,
     GridAxis,
     SweepConfig,

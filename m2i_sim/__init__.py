@@ -1,7 +1,7 @@
 """m2i_sim: closed-loop, counterfactual driving simulation with learned M2I interactive predictors.
 
 Top-level entry points are imported lazily so that `import m2i_sim` stays cheap. Importing the
-package registers the gymnasium environment `"m2i_sim/Counterfactual-v0"` (`sim.env`; the entry
+package registers the gymnasium environment `"m2i_sim/Counterfactual-v0"` (`gym.env`; the entry
 point is a string, so nothing heavy is imported until `gymnasium.make`).
 """
 
@@ -20,7 +20,7 @@ __version__ = "0.1.0"
 ENV_ID = "m2i_sim/Counterfactual-v0"
 
 if ENV_ID not in gymnasium.registry:  # re-imports (importlib.reload) must not re-register
-    gymnasium.register(id=ENV_ID, entry_point="m2i_sim.sim.env:CounterfactualEnv")
+    gymnasium.register(id=ENV_ID, entry_point="m2i_sim.gym.env:CounterfactualEnv")
 
 
 def load_dataset(path: str | Path, split: str | None = None) -> Iterator[Scenario]:

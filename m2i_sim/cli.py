@@ -55,7 +55,7 @@ def _describe(args: argparse.Namespace) -> int:
 
 
 def _evaluate(args: argparse.Namespace) -> int:
-    from m2i_sim.predict.evaluation import evaluate, format_tables, write_json_atomic
+    from m2i_sim.studies.evaluation import evaluate, format_tables, write_json_atomic
 
     result = evaluate(args.data, None if args.split == "all" else args.split, checkpoints=args.checkpoints, limit=args.limit, progress=not args.quiet)
     print(format_tables(result))
@@ -81,13 +81,14 @@ def _add_learned_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _rollout(args: argparse.Namespace) -> int:
     from m2i_sim.atomic_write import write_json_atomically
-    from m2i_sim.sim.report import ROLLOUT_COLUMNS, table
     from m2i_sim.sim.rollout import rollout
     from m2i_sim.sim.scene import PolicyKind
     from m2i_sim.sim.scene_policies import make_policies
-    from m2i_sim.sim.scoring import scene_drivable_area, score_rollout
     from m2i_sim.sim.spec import load_spec
     from m2i_sim.sim.types import RolloutConfig, Tracking
+    from m2i_sim.studies.drivable_area import scene_drivable_area
+    from m2i_sim.studies.report import ROLLOUT_COLUMNS, table
+    from m2i_sim.studies.scoring import score_rollout
 
     scene = load_spec(args.spec)
     kind = PolicyKind.parse(args.policy)
@@ -139,9 +140,9 @@ def _suite(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from m2i_sim.atomic_write import write_json_atomically
-    from m2i_sim.sim.report import suite_table
     from m2i_sim.sim.scene import PolicyKind
-    from m2i_sim.sim.suite import SuiteConfig, default_scenarios_dir, run_suite
+    from m2i_sim.studies.report import suite_table
+    from m2i_sim.studies.suite import SuiteConfig, default_scenarios_dir, run_suite
 
     directory = Path(args.scenarios) if args.scenarios else default_scenarios_dir()
     policies = tuple(PolicyKind.parse(p) for p in args.policies)
@@ -163,7 +164,7 @@ def _suite(args: argparse.Namespace) -> int:
 
 def _sweep(args: argparse.Namespace) -> int:
     from m2i_sim.sim.scene import PolicyKind
-    from m2i_sim.sim.sweep import Backend, SweepConfig, run_sweep
+    from m2i_sim.studies.sweep import Backend, SweepConfig, run_sweep
 
     config = SweepConfig(policy=PolicyKind.parse(args.policy), oracle=args.oracle,
                          learned=_learned_config(args),
@@ -192,8 +193,8 @@ DEMO_COLUMNS = (("delay", "delay s"), ("speed", "speed x"), ("status", "status")
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from m2i_sim.sim import demo
-    from m2i_sim.sim.report import table
+    from m2i_sim.studies import demo
+    from m2i_sim.studies.report import table
 
     spec = demo.demo_spec()
     print(f"m2i-sim demo: {spec.name}, the oncoming car's plan swept over {' x '.join(demo.DEMO_GRID)}; the M2I reactor "

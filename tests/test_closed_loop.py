@@ -21,9 +21,9 @@ from m2i_sim.scenario.types import CURRENT_INDEX
 from m2i_sim.sim.rollout import rollout, rollout_batched
 from m2i_sim.sim.scene import PolicyKind
 from m2i_sim.sim.scene_policies import make_policies
-from m2i_sim.sim.scoring import score_rollout
 from m2i_sim.sim.spec import load_spec, oracle_simulation, scene_from_spec
 from m2i_sim.sim.types import EventKind, RelationSource, RolloutConfig, Tracking
+from m2i_sim.studies.scoring import score_rollout
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
 

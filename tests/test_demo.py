@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from m2i_sim.cli import main
-from m2i_sim.sim import demo
+from m2i_sim.studies import demo
 
 
 @pytest.mark.slow

@@ -13,10 +13,10 @@ from gymnasium.utils.env_checker import check_env
 
 import m2i_sim
 from m2i_sim.errors import SpecError
+from m2i_sim.gym.env import CounterfactualEnv
 from m2i_sim.policies.external import ExternalPolicy
 from m2i_sim.policies.plan import Plan
 from m2i_sim.predict.m2i import M2IPredictor
-from m2i_sim.sim.env import CounterfactualEnv
 from m2i_sim.sim.rollout import rollout
 from m2i_sim.sim.scene import PolicyKind
 from m2i_sim.sim.scene_policies import make_policies

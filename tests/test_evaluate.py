@@ -1,4 +1,4 @@
-"""predict/evaluation.py and `m2i-sim evaluate`: every key on a tiny generated dataset, clean errors."""
+"""studies/evaluation.py and `m2i-sim evaluate`: every key on a tiny generated dataset, clean errors."""
 
 from __future__ import annotations
 
@@ -16,11 +16,11 @@ from m2i_sim.features import FeatureConfig
 from m2i_sim.features.vectors import NUM_CHANNELS
 from m2i_sim.metrics.motion import MotionMetricsAccumulator
 from m2i_sim.models import ModelConfig, build_model, save_checkpoint
-from m2i_sim.predict import M2IPredictor, evaluate, format_tables
+from m2i_sim.predict import M2IPredictor
 from m2i_sim.predict import checkpoints as checkpoints_module
-from m2i_sim.predict.evaluation import motion_scene
 from m2i_sim.scenario.dataset import generate_dataset
 from m2i_sim.scenario.synthetic.generator import GENERATOR_VERSION, SyntheticEpisodes
+from m2i_sim.studies.evaluation import evaluate, format_tables, motion_scene
 
 torch.set_num_threads(1)
 NUM_SCENES = 12

@@ -12,14 +12,14 @@ import numpy as np
 import pytest
 
 import m2i_sim.sim.rollout as rollout_module
-import m2i_sim.sim.sweep as sweep_module
+import m2i_sim.studies.sweep as sweep_module
 from m2i_sim.cli import main
 from m2i_sim.errors import SpecError
 from m2i_sim.policies.perturbations import Compose, SpeedScale, StopAndWait, TimeShift
 from m2i_sim.sim.rollout_io import load_rollouts
 from m2i_sim.sim.scene import PolicyKind
 from m2i_sim.sim.spec import load_spec
-from m2i_sim.sim.sweep import (
+from m2i_sim.studies.sweep import (
     TIMING_KEYS,
     Backend,
     GridAxis,

@@ -21,16 +21,16 @@ from m2i_sim.scenario.types import AgentType, RoadType
 from m2i_sim.sim.rollout import rollout
 from m2i_sim.sim.scene import PolicyKind
 from m2i_sim.sim.scene_policies import make_policies
-from m2i_sim.sim.scoring import scene_drivable_area, score_rollout
 from m2i_sim.sim.spec import load_spec
 from m2i_sim.sim.types import RolloutConfig
 from m2i_sim.sim.womd_scene import (
     LANE_WIDTH_M,
     build_road,
     scene_from_womd,
-    womd_drivable_area,
     womd_scenario,
 )
+from m2i_sim.studies.drivable_area import scene_drivable_area, womd_drivable_area
+from m2i_sim.studies.scoring import score_rollout
 
 WOMD_DIR = Path(__file__).resolve().parents[2] / "shared" / "data" / "womd"
 SCENARIO_FILE = WOMD_DIR / "womd_scenario_input.tfrecord"

@@ -2,7 +2,7 @@
 
 Its control is not a plan: the caller sets an (acceleration, front-wheel steering) pair with
 `set_action` before each simulation step, and the simulator's `PlanVehicle` applies it to the
-bicycle model instead of running the tracking controller (`sim.env.CounterfactualEnv` does this).
+bicycle model instead of running the tracking controller (`gym.env.CounterfactualEnv` does this).
 `act` only reports a constant-velocity plan from the agent's current state, for logging and for the
 reactors that condition on this agent's plan (what they would assume without knowing the caller).
 

@@ -10,7 +10,7 @@ and resumes with their outputs. `rollout` serves one scene; `rollout_batched` dr
 (what-if variants) in lockstep and answers all their pending model queries with one batched
 forward pass per round. Given a `LoopView`, the generator also pauses once per simulated step
 (yielding an empty list, which no learned round ever is) so that a caller can set an externally
-driven agent's action and read the state step by step (`sim.env`).
+driven agent's action and read the state step by step (`gym.env`).
 """
 
 from __future__ import annotations

@@ -24,8 +24,7 @@ The scene (`scene_from_womd`):
 - routes: None for everyone (the m2i reactor follows its raw predicted positions); names
   "<type>-<track id>" (e.g. "vehicle-625").
 
-The drivable area for off-road (`womd_drivable_area`): the lanes widened to `LANE_WIDTH_M`, cut back
-at the road edges and widened up to them; see its docstring.
+The drivable area of such a scene (for the off-road check) is `studies.drivable_area.womd_drivable_area`.
 """
 
 from __future__ import annotations
@@ -35,12 +34,10 @@ from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
-import shapely
 from highway_env.road.lane import PolyLaneFixedWidth
 from highway_env.road.road import RoadNetwork
 
 from m2i_sim.errors import SpecError
-from m2i_sim.metrics.compliance import drivable_area
 from m2i_sim.policies.plan import Plan
 from m2i_sim.policies.types import SceneContext
 from m2i_sim.scenario.relation_labels import label_pair
@@ -58,8 +55,6 @@ from m2i_sim.sim.scene import REACTOR_POLICIES, PolicyKind, SimScene
 LANE_WIDTH_M = 4.0
 MIN_LANE_LENGTH_M = 1.0  # highway-env's LinearSpline2D samples every 1 m and needs two samples
 DUPLICATE_POINT_M = 1e-3  # consecutive vertices closer than this are one vertex
-EDGE_STRIP_M = LANE_WIDTH_M / 2  # how far either side of a road edge the edge decides (see womd_drivable_area)
-EDGE_ORIENT_RADIUS_M = 8.0  # lane points this close to an edge vote on which side of it the road is
 DEFAULT_HORIZON_S = 8.0
 
 LaneIndex = tuple[str, str, int]
@@ -84,7 +79,7 @@ class WomdRoad:
     skipped: tuple[int, ...]
 
 
-def _clean_polyline(points: np.ndarray) -> np.ndarray | None:
+def clean_polyline(points: np.ndarray) -> np.ndarray | None:
     """The polyline without repeated consecutive vertices, or None when highway-env cannot build it."""
     pts = np.asarray(points, np.float64)
     if pts.shape[0] < 2:
@@ -178,7 +173,7 @@ def build_road(road: RoadMap, lane_width_m: float = LANE_WIDTH_M) -> WomdRoad:
     polylines: dict[int, np.ndarray] = {}
     skipped: list[int] = []
     for i in lanes:
-        pts = _clean_polyline(road.polyline(int(i)))
+        pts = clean_polyline(road.polyline(int(i)))
         if pts is None:
             skipped.append(int(road.polyline_id[i]))
         else:
@@ -200,76 +195,6 @@ def build_road(road: RoadMap, lane_width_m: float = LANE_WIDTH_M) -> WomdRoad:
 def road_network(road: RoadMap, lane_width_m: float = LANE_WIDTH_M) -> RoadNetwork:
     """The highway-env `RoadNetwork` of a map's lane centres (`build_road(road).network`)."""
     return build_road(road, lane_width_m).network
-
-
-# ----------------------------------------------------------------------------------------------
-# The drivable area
-
-
-def _oriented_edge(edge: np.ndarray, lane_points: shapely.STRtree, lane_xy: np.ndarray) -> np.ndarray:
-    """The edge with the road on its left: WOMD's convention, kept unless the lane points within
-    `EDGE_ORIENT_RADIUS_M` lie mostly on its right (then it is reversed)."""
-    line = shapely.linestrings(edge)
-    near = lane_points.query(line, predicate="dwithin", distance=EDGE_ORIENT_RADIUS_M)
-    if not len(near):
-        return edge
-    points = shapely.points(lane_xy[near])
-    s = shapely.line_locate_point(line, points)
-    ahead = shapely.get_coordinates(shapely.line_interpolate_point(line, s + 0.1))
-    behind = shapely.get_coordinates(shapely.line_interpolate_point(line, np.maximum(s - 0.1, 0.0)))
-    direction, offset = ahead - behind, lane_xy[near] - behind
-    cross = direction[:, 0] * offset[:, 1] - direction[:, 1] * offset[:, 0]
-    return edge[::-1] if (cross < 0).sum() > (cross > 0).sum() else edge
-
-
-def _edge_strips(edge: np.ndarray, width_m: float) -> tuple[shapely.Geometry, shapely.Geometry]:
-    """The `width_m` strips on the left (road) and the right (off-road) side of an edge.
-
-    A closed edge (an island, a median, a block's outline) is split into its inside and outside
-    bands instead (GEOS's single-sided buffer of a closed line covers both sides): counter-clockwise
-    rings have the road inside, clockwise ones outside.
-    """
-    line = shapely.linestrings(edge)
-    if len(edge) >= 4 and np.linalg.norm(edge[0] - edge[-1]) <= DUPLICATE_POINT_M:
-        band = shapely.buffer(line, width_m, cap_style="flat")
-        inside = shapely.make_valid(shapely.polygons(edge))
-        inner, outer = shapely.intersection(band, inside), shapely.difference(band, inside)
-        return (inner, outer) if shapely.is_ccw(shapely.linearrings(edge)) else (outer, inner)
-    return (shapely.buffer(line, width_m, single_sided=True), shapely.buffer(line, -width_m, single_sided=True))
-
-
-def womd_drivable_area(road: RoadMap, lane_width_m: float = LANE_WIDTH_M,
-                       edge_strip_m: float = EDGE_STRIP_M) -> shapely.Geometry:
-    """The drivable area of a real map, with its road edges as the limit:
-
-        area = (lanes - off_strips) | on_strips
-
-    lanes: every lane centre widened to `lane_width_m` (`metrics.compliance.drivable_area`);
-    on_strips / off_strips: the `edge_strip_m` wide strips on the road side and on the other side of
-    every road edge. WOMD orients road edges with the road on their left (port side), the convention
-    of its Sim Agents off-road metric; an edge whose nearby lane centres lie mostly on its right is
-    reversed first. So within a strip of an edge, the edge decides (a lane widened past a curb is cut
-    back there, the shoulder up to the curb is added); farther from every edge, the lanes decide;
-    where two strips overlap (a narrow median between two carriageways) the road side wins. The
-    strips end flat at the edge's end points, so a gap in the edges (a driveway, the map's crop)
-    leaves the lanes in charge there. A map without road edges is its lanes alone.
-    """
-    lanes = [pts for pts in (_clean_polyline(p) for p in road.polylines_of_type(RoadType.LANE_CENTER))
-             if pts is not None]
-    edges = [pts for pts in (_clean_polyline(p) for p in road.polylines_of_type(RoadType.ROAD_EDGE))
-             if pts is not None]
-    if not lanes:
-        raise SpecError("road: the map has no lane centre to drive on")
-    area = drivable_area(lanes, lane_width_m / 2)
-    if edges:
-        lane_xy = np.concatenate(lanes)
-        tree = shapely.STRtree(shapely.points(lane_xy))
-        strips = [_edge_strips(_oriented_edge(e, tree, lane_xy), edge_strip_m) for e in edges]
-        on = shapely.union_all([strip[0] for strip in strips])
-        off = shapely.union_all([strip[1] for strip in strips])
-        area = shapely.union(shapely.difference(area, off), on)
-    shapely.prepare(area)
-    return area
 
 
 # ----------------------------------------------------------------------------------------------

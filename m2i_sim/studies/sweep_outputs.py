@@ -30,10 +30,10 @@ import numpy as np
 
 from m2i_sim.atomic_write import write_atomically
 from m2i_sim.errors import FormatError
-from m2i_sim.sim.report import cell_text
 from m2i_sim.sim.rollout_io import load_rollouts
 from m2i_sim.sim.scene import SimScene
 from m2i_sim.sim.types import Rollout
+from m2i_sim.studies.report import cell_text
 
 STATUSES = ("ok", "infeasible", "error")
 

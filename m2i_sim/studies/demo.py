@@ -11,8 +11,8 @@ from __future__ import annotations
 from pathlib import Path
 
 from m2i_sim.errors import SpecError
-from m2i_sim.sim.suite import default_scenarios_dir
-from m2i_sim.sim.sweep import SweepConfig, SweepResult, run_sweep
+from m2i_sim.studies.suite import default_scenarios_dir
+from m2i_sim.studies.sweep import SweepConfig, SweepResult, run_sweep
 
 DEMO_SPEC = "unprotected_left.toml"
 DEMO_GRID = ("delay=-1.5:3:0.5", "speed=0.7,1.0,1.3")

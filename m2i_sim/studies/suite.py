@@ -37,10 +37,11 @@ from m2i_sim.policies.perturbations import (
 from m2i_sim.sim.rollout import rollout, rollout_batched
 from m2i_sim.sim.scene import PolicyKind, SimScene
 from m2i_sim.sim.scene_policies import make_policies
-from m2i_sim.sim.scoring import scene_drivable_area, score_rollout
 from m2i_sim.sim.spec import load_spec
 from m2i_sim.sim.types import EventKind, Rollout, RolloutConfig
 from m2i_sim.sim.workers import load_predictor, one_torch_thread
+from m2i_sim.studies.drivable_area import scene_drivable_area
+from m2i_sim.studies.scoring import score_rollout
 
 SUITE_POLICIES = (PolicyKind.M2I, PolicyKind.MARGINAL, PolicyKind.CV, PolicyKind.IDM, PolicyKind.ORACLE)
 LEARNED = (PolicyKind.M2I, PolicyKind.MARGINAL)

@@ -24,7 +24,7 @@ Output directory (`SweepLayout`):
                                before the row, in the `sim.rollout_io` format (plain arrays and
                                JSON; read back only to build sweep.rrd)
     results.csv, results.parquet, summary.json, report.md, plots/*.png, sweep.rrd
-                               rebuilt from all rows at the end of every run (`sim.sweep_outputs`)
+                               rebuilt from all rows at the end of every run (`studies.sweep_outputs`)
 A run killed midway and rerun with `resume=True` keeps every finished variant and computes only
 the others; rerunning into a directory that holds another sweep is a `SpecError`.
 
@@ -34,7 +34,7 @@ min_ttc_s, reactor_collided, ..., fidelity_* against the oracle), its arrival at
 conflict area (`reactor_entry_s`, `influencer_entry_s`, seconds after now), and the oracle
 reactor's own scores prefixed `oracle_`.
 
-This module runs the sweep (grid, variants, chunks, backends, resume); `sim.sweep_outputs` writes
+This module runs the sweep (grid, variants, chunks, backends, resume); `studies.sweep_outputs` writes
 its outputs. The names of both are importable from here.
 """
 
@@ -81,10 +81,13 @@ from m2i_sim.sim.rollout import rollout, rollout_batched
 from m2i_sim.sim.rollout_io import save_rollouts
 from m2i_sim.sim.scene import REACTOR_POLICIES, PolicyKind, SimScene
 from m2i_sim.sim.scene_policies import make_policies
-from m2i_sim.sim.scoring import path_ahead, scene_drivable_area, score_rollout
 from m2i_sim.sim.spec import load_spec, perturbation_context
-from m2i_sim.sim.suite import LEARNED
-from m2i_sim.sim.sweep_outputs import (
+from m2i_sim.sim.types import Rollout, RolloutConfig
+from m2i_sim.sim.workers import load_predictor, one_torch_thread
+from m2i_sim.studies.drivable_area import scene_drivable_area
+from m2i_sim.studies.scoring import path_ahead, score_rollout
+from m2i_sim.studies.suite import LEARNED
+from m2i_sim.studies.sweep_outputs import (
     MAX_PLOT_SERIES,
     ORACLE_REPORT_COLUMNS,
     PLOT_METRICS,
@@ -102,10 +105,8 @@ from m2i_sim.sim.sweep_outputs import (
     write_outputs,
     write_sweep_recording,
 )
-from m2i_sim.sim.types import Rollout, RolloutConfig
-from m2i_sim.sim.workers import load_predictor, one_torch_thread
 
-# The public names of the sweep, both halves (the outputs' are defined in sim.sweep_outputs).
+# The public names of the sweep, both halves (the outputs' are defined in studies.sweep_outputs).
 __all__ = [
     "AXES", "BACKENDS", "COMPOSE_ORDER", "MAX_AXIS_VALUES", "MAX_PLOT_SERIES", "MAX_VARIANTS",
     "ORACLE_REPORT_COLUMNS", "PLOT_METRICS", "REPORT_COLUMNS", "STATUSES", "SWEEP_FORMAT", "SWEEP_VERSION",

@@ -16,30 +16,16 @@ import shapely
 from m2i_sim.metrics.compliance import (
     ComplianceSummary,
     compliance_summary,
-    drivable_area,
     post_encroachment,
 )
 from m2i_sim.metrics.counterfactual import (
     CounterfactualComparison,
     counterfactual_comparison,
 )
-from m2i_sim.scenario.synthetic.layouts import LANE_WIDTH_M
-from m2i_sim.scenario.types import RoadType
 from m2i_sim.sim.scene import SimScene
 from m2i_sim.sim.types import Rollout
-from m2i_sim.sim.womd_scene import womd_drivable_area
 
 PATH_AHEAD_M = 150.0
-
-
-def scene_drivable_area(scene: SimScene) -> shapely.Geometry:
-    """The drivable area. Synthetic scenes: every lane centre of the map widened to a lane. Real scenes
-    (no synthetic routes): those lanes cut back at the road edges and widened up to them
-    (`sim.womd_scene.womd_drivable_area`; the lanes alone where the map has no road edge)."""
-    if scene.context.synthetic is None:
-        return womd_drivable_area(scene.context.road)
-    lanes = scene.context.road.polylines_of_type(RoadType.LANE_CENTER)
-    return drivable_area(lanes, LANE_WIDTH_M / 2)
 
 
 def path_ahead(scene: SimScene, agent: int, rollout: Rollout) -> np.ndarray | None:
