@@ -81,10 +81,9 @@ def track(plan: Plan, t_s: float, x_m: float, y_m: float, heading_rad: float, sp
     s_target = s_here + lookahead
     if s_target <= s_cum[-1]:
         target = np.array([np.interp(s_target, s_cum, xy[:, 0]), np.interp(s_target, s_cum, xy[:, 1])])
-    else:  # past the plan's end: extend its last direction
-        direction = xy[-1] - xy[-2]
-        direction = direction / max(float(np.linalg.norm(direction)), 1e-9)
-        target = xy[-1] + direction * (s_target - s_cum[-1])
+    else:  # past the plan's end: extend it along its final heading (its last steps may stand still)
+        end_heading = float(plan.heading_rad[start + len(xy) - 1])
+        target = xy[-1] + np.array([math.cos(end_heading), math.sin(end_heading)]) * (s_target - s_cum[-1])
     dx, dy = target[0] - x_m, target[1] - y_m
     alpha = math.atan2(dy, dx) - heading_rad
     alpha = math.atan2(math.sin(alpha), math.cos(alpha))
