@@ -2,8 +2,9 @@
 
 At each replan the policy turns the live history into the same 11-step `Scenario` window the
 training data uses (`features.window_from_states`), asks the model for N future samples, picks one
-(`ModeChoice`: by default the most likely one whose footprint stays clear of the influencer's plan;
-or simply the most likely; or one sampled, seeded) and returns it as a `Plan`.
+(`ModeChoice`: by default the most likely one whose footprint stays clear of the influencer's plan,
+and when none does, braking to a stop or holding the speed if that stays clear; or simply the most
+likely; or one sampled, seeded) and returns it as a `Plan`.
 
 The `m2i` reactor conditions on its influencer's current plan: the 80 future positions the plan
 says the influencer will take from now. By default the relation predictor runs first and decides
@@ -35,13 +36,16 @@ from m2i_sim.scenario.types import NUM_FUTURE_STEPS, Relation, RelationLabel, Sc
 
 MIN_REPLAN_HZ, MAX_REPLAN_HZ = 1.0, 10.0
 CLEARANCE_M = 0.5  # CLEAR_OF_PLANS: margin around the agent's box, metres
+FALLBACK_DECEL_MPS2 = 4.0  # CLEAR_OF_PLANS: the braking of the stop plan tried when no mode is clear
 
 
 class ModeChoice(enum.Enum):
     MOST_LIKELY = "most_likely"  # the highest-scoring sample
     SAMPLE = "sample"  # one sample drawn by the samples' probabilities, from the policy's seeded generator
-    # the highest-scoring sample whose footprint stays clear of the influencer's plan (the one plan the
-    # reactor is given); if none does, the one whose first conflict comes latest
+    # the highest-scoring sample whose footprint, with a margin, stays clear of the influencer's plan
+    # (the one plan the reactor is given); if none does, braking to a stop or holding the speed along
+    # the most likely path, if that stays clear; else the first candidate clear without the margin;
+    # else the one whose first contact comes latest
     CLEAR_OF_PLANS = "clear_of_plans"
 
 
@@ -140,36 +144,77 @@ class LearnedPolicy:
         path = np.concatenate([[[x, y]], future])  # (T_f + 1, 2)
         if self.route is None:
             return Plan.from_positions(t, path, heading0_rad=heading)
-        if self.progress is None:  # the first projection searches the whole route, later ones near the last
-            self.progress = RouteProgress(self.route, float(self.route.project(np.array([x, y]))[0]))
-        s_now = self.progress.s_m
         step_m = np.linalg.norm(np.diff(path, axis=0), axis=1)  # (T_f,) the model's progress per step
         # Sample noise of the predicted positions is not driving: smooth the speeds over 0.5 s.
         speed = np.convolve(np.pad(step_m / dt, (2, 2), mode="edge"), np.ones(5) / 5, mode="valid")
-        s = np.minimum(s_now + np.concatenate([[0.0], np.cumsum(speed * dt)]), self.route.length_m)  # (T_f + 1,)
-        px, py, ph = self.route.pose_at(s)
-        return Plan(t, px, py, ph, np.concatenate([speed[:1], speed]))
+        return self._route_plan(obs, t, speed)
 
-    def _first_conflict_s(self, obs: Observation, plan: Plan) -> float:
-        """When the plan's footprint (inflated by a margin) first overlaps the influencer's plan at the
-        same time; infinity when it stays clear (or there is no influencer plan to check)."""
+    def _route_plan(self, obs: Observation, t_s: np.ndarray, speed_mps: np.ndarray) -> Plan:
+        """The plan that drives the route from here at `speed_mps` ((T_f,), one per step after now)."""
+        assert self.route is not None
+        if self.progress is None:  # the first projection searches the whole route, later ones near the last
+            x, y, _, _ = obs.state(self.agent)
+            self.progress = RouteProgress(self.route, float(self.route.project(np.array([x, y]))[0]))
+        dt = float(t_s[1] - t_s[0])
+        s = np.minimum(self.progress.s_m + np.concatenate([[0.0], np.cumsum(speed_mps * dt)]),
+                       self.route.length_m)  # (T_f + 1,)
+        px, py, ph = self.route.pose_at(s)
+        return Plan(t_s, px, py, ph, np.concatenate([speed_mps[:1], speed_mps]))
+
+    def _fallback_plans(self, obs: Observation, along: Plan) -> list[tuple[str, Plan]]:
+        """What CLEAR_OF_PLANS tries when no predicted mode stays clear: braking to a stop at
+        FALLBACK_DECEL_MPS2 (yield), then holding the current speed (go), both along the route (or
+        the path of `along`, the most likely mode, where the agent has no route)."""
+        _, _, _, v0 = obs.state(self.agent)
+        times = along.t_s  # (T_f + 1,), now first
+        mid_s = 0.5 * (times[1:] + times[:-1]) - times[0]  # (T_f,) the middle of each step, from now
+        profiles = (("stop", np.maximum(v0 - FALLBACK_DECEL_MPS2 * mid_s, 0.0)),
+                    ("hold_speed", np.full_like(mid_s, v0)))  # speeds over each step (T_f,)
+        if self.route is not None:
+            return [(name, self._route_plan(obs, times, speed)) for name, speed in profiles]
+        arc_m = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(along.xy_m, axis=0), axis=1))])  # (T_f + 1,)
+        heading = np.unwrap(along.heading_rad)
+        plans = []
+        for name, speed in profiles:
+            s = np.minimum(np.concatenate([[0.0], np.cumsum(speed * np.diff(times))]), arc_m[-1])  # (T_f + 1,)
+            plans.append((name, Plan(times, np.interp(s, arc_m, along.xy_m[:, 0]), np.interp(s, arc_m, along.xy_m[:, 1]),
+                                     np.interp(s, arc_m, heading), np.concatenate([speed[:1], speed]))))
+        return plans
+
+    def _first_conflict_s(self, obs: Observation, plan: Plan, clearance_m: float = CLEARANCE_M) -> float:
+        """When the plan's footprint (its length grown by `clearance_m` at both ends, its width by
+        `clearance_m` in all) first overlaps the influencer's plan at the same time; infinity when it
+        stays clear (or there is no influencer plan to check)."""
         c = self.context
         assert c is not None
-        times = plan.t_s[1:]
-        xy = plan.xy_m[1:]
-        first = np.inf
         influencer = obs.influencer
         if influencer is None or influencer not in obs.plans or influencer == self.agent:
-            return first
+            return np.inf
+        times = plan.t_s[1:]
         other_plan = obs.plans[influencer]
         other_xy, covered = other_plan.positions_at(times)
         heading_o = np.interp(times, other_plan.t_s, other_plan.heading_rad)
-        hit = boxes_overlap(xy, plan.heading_rad[1:], c.length_m[self.agent] + 2 * CLEARANCE_M,
-                            c.width_m[self.agent] + CLEARANCE_M, other_xy, heading_o,
+        hit = boxes_overlap(plan.xy_m[1:], plan.heading_rad[1:], c.length_m[self.agent] + 2 * clearance_m,
+                            c.width_m[self.agent] + clearance_m, other_xy, heading_o,
                             c.length_m[influencer], c.width_m[influencer]) & covered
-        if hit.any():
-            first = float(times[int(np.argmax(hit))] - obs.t_s)
-        return first
+        return float(times[int(np.argmax(hit))] - obs.t_s) if hit.any() else np.inf
+
+    def _clear_of_plans(self, obs: Observation, prediction: MarginalPrediction,
+                        order: list[int]) -> tuple[int, str | None, Plan]:
+        """CLEAR_OF_PLANS: (mode, fallback name or None, plan). The first candidate in `order` (then
+        the fallbacks) that stays clear of the influencer's plan with the margin; else the first that
+        stays clear of it without the margin; else the one whose first contact comes latest."""
+        plans: list[tuple[int, str | None, Plan]] = []
+        for k in order:
+            plans.append((k, None, self._plan(obs, prediction.trajectories[k])))
+            if np.isinf(self._first_conflict_s(obs, plans[-1][2])):
+                return plans[-1]
+        for name, candidate in self._fallback_plans(obs, plans[0][2]):
+            plans.append((order[0], name, candidate))
+            if np.isinf(self._first_conflict_s(obs, candidate)):
+                return plans[-1]
+        contact_s = [self._first_conflict_s(obs, candidate, clearance_m=0.0) for _, _, candidate in plans]
+        return plans[int(np.argmax(contact_s))]  # the first of the latest (all clear: the first clear one)
 
     def finish(self, obs: Observation, prediction: MarginalPrediction, debug: dict) -> PolicyOutput:
         """The plan from the model's samples (scene frame, the 80 steps after now)."""
@@ -179,17 +224,12 @@ class LearnedPolicy:
                 self.progress = RouteProgress(self.route, float(self.route.project(np.array([x, y]))[0]))
             self.progress.update(x, y)
         order = self._order(prediction)
-        chosen, plan = order[0], self._plan(obs, prediction.trajectories[order[0]])
         if self.config.mode is ModeChoice.CLEAR_OF_PLANS and self.sees_plans:
-            latest = -1.0
-            for k in order:
-                candidate = self._plan(obs, prediction.trajectories[k])
-                conflict_s = self._first_conflict_s(obs, candidate)
-                if conflict_s > latest:
-                    chosen, plan, latest = k, candidate, conflict_s
-                if np.isinf(conflict_s):
-                    break
-        debug = dict(debug, chosen=chosen, modes_xy_m=prediction.trajectories, mode_log_probs=prediction.log_probs)
+            chosen, fallback, plan = self._clear_of_plans(obs, prediction, order)
+        else:
+            chosen, fallback, plan = order[0], None, self._plan(obs, prediction.trajectories[order[0]])
+        debug = dict(debug, chosen=chosen, fallback=fallback, modes_xy_m=prediction.trajectories,
+                     mode_log_probs=prediction.log_probs)
         return PolicyOutput(plan, debug)
 
 
