@@ -35,11 +35,11 @@ from m2i_sim.sim.rollout import rollout
 from m2i_sim.sim.scene import PolicyKind
 from m2i_sim.sim.scene_policies import make_policies
 from m2i_sim.sim.spec import load_spec
+from m2i_sim.sim.workers import one_torch_thread
 from m2i_sim.studies.sweep import (
     ChunkTask,
     GridAxis,
     SweepConfig,
-    _worker_init,
     chunk_variants,
     grid_variants,
     run_chunk,
@@ -103,7 +103,7 @@ def main() -> None:
     print(f"{len(DELAYS_S)} delays x {len(SPEED_FACTORS)} speeds = {len(DELAYS_S) * len(SPEED_FACTORS)} variants of "
           f"{SPEC.name}, m2i reactor, {args.workers} workers (one torch thread each), {os.cpu_count()} CPUs")
     rows = []
-    with ProcessPoolExecutor(args.workers, mp_context=ctx, initializer=_worker_init) as pool:
+    with ProcessPoolExecutor(args.workers, mp_context=ctx, initializer=one_torch_thread) as pool:
         warm = SweepConfig(batch_size=1)
         start = time.perf_counter()
         variants = grid_variants([GridAxis("delay", (0.0,))])
