@@ -10,7 +10,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from m2i_sim.policies.learned import FALLBACK_DECEL_MPS2, LearnedPolicyConfig, M2IReactorPolicy, ModeChoice
+from m2i_sim.policies.learned import (FALLBACK_DECEL_MPS2, HARD_BRAKE_MPS2, LearnedPolicyConfig, M2IReactorPolicy,
+                                      ModeChoice)
 from m2i_sim.policies.plan import Plan
 from m2i_sim.policies.types import Observation, SceneContext
 from m2i_sim.predict.m2i import M2IPredictor
@@ -90,6 +91,14 @@ def test_when_every_mode_crosses_the_plan_the_reactor_brakes_to_a_stop(predictor
     assert out.plan.x_m[-1] == pytest.approx(stop_m, abs=0.2)
     assert out.plan.speed_mps[-1] == 0.0
     assert np.all(np.diff(out.plan.speed_mps) <= 1e-9)
+
+
+def test_when_a_gentle_stop_is_too_long_the_reactor_brakes_hard(predictor):
+    policy = _policy(predictor)
+    # the crossing car covers x = 11..13 m at t = 3 s: a 4 m/s^2 stop ends at 12.5 m, a 7 m/s^2 one at 7.1 m
+    out = policy.finish(_observation(_crossing(12.0, 3.0)), _modes(4.0, 4.1, 3.9), {})
+    assert out.debug["fallback"] == "hard_stop"
+    assert out.plan.x_m[-1] == pytest.approx(SPEED_MPS**2 / (2 * HARD_BRAKE_MPS2), abs=0.2)
 
 
 def test_when_stopping_would_be_run_into_the_reactor_holds_its_speed(predictor):

@@ -36,16 +36,17 @@ from m2i_sim.scenario.types import NUM_FUTURE_STEPS, Relation, RelationLabel, Sc
 
 MIN_REPLAN_HZ, MAX_REPLAN_HZ = 1.0, 10.0
 CLEARANCE_M = 0.5  # CLEAR_OF_PLANS: margin around the agent's box, metres
-FALLBACK_DECEL_MPS2 = 4.0  # CLEAR_OF_PLANS: the braking of the stop plan tried when no mode is clear
+FALLBACK_DECEL_MPS2 = 4.0  # CLEAR_OF_PLANS: the braking of the stop plan tried when no mode is clear ...
+HARD_BRAKE_MPS2 = 7.0  # ... and, when that stop is not clear either, of a harder one (the controller brakes at up to 8)
 
 
 class ModeChoice(enum.Enum):
     MOST_LIKELY = "most_likely"  # the highest-scoring sample
     SAMPLE = "sample"  # one sample drawn by the samples' probabilities, from the policy's seeded generator
     # the highest-scoring sample whose footprint, with a margin, stays clear of the influencer's plan
-    # (the one plan the reactor is given); if none does, braking to a stop or holding the speed along
-    # the most likely path, if that stays clear; else the first candidate clear without the margin;
-    # else the one whose first contact comes latest
+    # (the one plan the reactor is given); if none does, braking to a stop (gently, then hard) or
+    # holding the speed along the most likely path, if that stays clear; else the first candidate
+    # clear without the margin; else the one whose first contact comes latest
     CLEAR_OF_PLANS = "clear_of_plans"
 
 
@@ -163,12 +164,14 @@ class LearnedPolicy:
 
     def _fallback_plans(self, obs: Observation, along: Plan) -> list[tuple[str, Plan]]:
         """What CLEAR_OF_PLANS tries when no predicted mode stays clear: braking to a stop at
-        FALLBACK_DECEL_MPS2 (yield), then holding the current speed (go), both along the route (or
-        the path of `along`, the most likely mode, where the agent has no route)."""
+        FALLBACK_DECEL_MPS2 (yield), then at HARD_BRAKE_MPS2, then holding the current speed (go),
+        all along the route (or the path of `along`, the most likely mode, where the agent has no
+        route)."""
         _, _, _, v0 = obs.state(self.agent)
         times = along.t_s  # (T_f + 1,), now first
         mid_s = 0.5 * (times[1:] + times[:-1]) - times[0]  # (T_f,) the middle of each step, from now
         profiles = (("stop", np.maximum(v0 - FALLBACK_DECEL_MPS2 * mid_s, 0.0)),
+                    ("hard_stop", np.maximum(v0 - HARD_BRAKE_MPS2 * mid_s, 0.0)),
                     ("hold_speed", np.full_like(mid_s, v0)))  # speeds over each step (T_f,)
         if self.route is not None:
             return [(name, self._route_plan(obs, times, speed)) for name, speed in profiles]
