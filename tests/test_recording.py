@@ -19,7 +19,7 @@ from m2i_sim.sim.scene_policies import make_policies
 from m2i_sim.sim.spec import load_spec
 from m2i_sim.sim.types import RolloutConfig
 from m2i_sim.viz import recording
-from m2i_sim.viz.recording import part, recording_content, write_recording, yield_events
+from m2i_sim.viz.recording import events_of, fallback_events, part, recording_content, write_recording, yield_events
 from m2i_sim.viz.viewer import BIND, viewer_command
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
@@ -145,6 +145,21 @@ def test_yield_and_resume_events(runs):
     far = dataclasses.replace(stopped, x_m=result.x_m + np.where(np.arange(result.num_agents) == r, 500.0, 0.0)[:, None])
     assert yield_events(far) == []  # stopping far from the influencer's path is not yielding
     assert yield_events(result) == []
+
+
+def test_fallback_events(m2i_run):
+    reactor_replans = [i for i, rp in enumerate(m2i_run.replans) if rp.agent == m2i_run.reactor]
+    assert len(reactor_replans) >= 3
+    assert fallback_events(m2i_run) == []  # every replan of this short run drives a predicted mode
+    marked = list(m2i_run.replans)
+    for i, fallback in zip(reactor_replans[1:3], ("stop", "stop")):
+        marked[i] = dataclasses.replace(marked[i], debug={**marked[i].debug, "fallback": fallback})
+    marked_run = dataclasses.replace(m2i_run, replans=tuple(marked))
+    events = fallback_events(marked_run)
+    steps = [m2i_run.replans[i].step for i in reactor_replans]
+    assert [(step, kind) for step, kind, _ in events] == [(steps[1], "fallback"), (steps[3], "learned")]
+    assert events[0][2] == "no predicted mode of left-turner stays clear of oncoming's plan: it brakes to a stop"
+    assert (steps[1], "fallback", events[0][2]) in events_of(marked_run)
 
 
 def test_odd_variant_labels_are_escaped(tmp_path, left_turn, runs):

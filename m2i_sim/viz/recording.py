@@ -21,7 +21,7 @@ escaped with `rr.escape_entity_path_part`):
     metrics/<variant>/ttc_s                 the pair's constant-velocity time to collision (steps where
                                             the boxes would meet within 5 s only)
     events/<variant>                        TextLog: collision, yield / resume, relation change,
-                                            influencer change
+                                            influencer change, the reactor's fallback plans
 
 Time: one timeline, `step` (a sequence at 10 Hz: the index into the Rollout's arrays, 0 at the
 scene's first history step, `current_index` at "now"). No wall-clock or log-tick timeline and no
@@ -312,6 +312,30 @@ def yield_events(result: Rollout) -> list[tuple[int, str, str]]:
     return out
 
 
+FALLBACK_WORDS = {"stop": "brakes to a stop", "hard_stop": "brakes hard to a stop", "hold_speed": "holds its speed"}
+
+
+def fallback_events(result: Rollout) -> list[tuple[int, str, str]]:
+    """(step, kind, text): each reactor replan where a learned reactor turns to a fallback plan
+    (`debug["fallback"]`: no predicted mode stayed clear of the influencer's plan), and where it
+    drives a predicted mode again ("learned")."""
+    out, last = [], None
+    for replan in result.replans:
+        if replan.agent != result.reactor:
+            continue
+        fallback = replan.debug.get("fallback")
+        if fallback != last:
+            me = result.names[replan.agent]
+            if fallback is None:
+                out.append((replan.step, "learned", f"{me} drives its predicted mode again"))
+            else:
+                other = result.names[replan.influencer] if replan.influencer is not None else "the influencer"
+                out.append((replan.step, "fallback", f"no predicted mode of {me} stays clear of {other}'s plan: "
+                                                     f"it {FALLBACK_WORDS.get(fallback, fallback)}"))
+            last = fallback
+    return out
+
+
 def relation_events(result: Rollout) -> list[tuple[int, str, str]]:
     """(step, kind, text): the reactor's relation at its first replan, then each change of it."""
     out, last = [], None
@@ -328,7 +352,8 @@ def relation_events(result: Rollout) -> list[tuple[int, str, str]]:
 
 LEVELS = {EventKind.COLLISION.value: rr.TextLogLevel.ERROR, EventKind.INFLUENCER_CHANGE.value: rr.TextLogLevel.WARN,
           "relation_change": rr.TextLogLevel.WARN, "yield": rr.TextLogLevel.INFO, "resume": rr.TextLogLevel.INFO,
-          "relation": rr.TextLogLevel.INFO, "scene": rr.TextLogLevel.INFO}
+          "relation": rr.TextLogLevel.INFO, "scene": rr.TextLogLevel.INFO, "fallback": rr.TextLogLevel.WARN,
+          "learned": rr.TextLogLevel.INFO}
 
 
 def events_of(result: Rollout) -> list[tuple[int, str, str]]:
@@ -338,7 +363,7 @@ def events_of(result: Rollout) -> list[tuple[int, str, str]]:
             f"-> {result.names[r]} (reactor, {result.policies[r]})")
     scene = (result.current_index, "scene", text)
     simulated = [(e.step, e.kind.value, e.text) for e in result.events]
-    derived = relation_events(result) + yield_events(result)
+    derived = relation_events(result) + fallback_events(result) + yield_events(result)
     return [scene] + sorted(simulated + derived, key=lambda e: e[0])  # stable: the simulator's first
 
 
