@@ -153,14 +153,20 @@ class LearnedPolicy:
     def _route_plan(self, obs: Observation, t_s: np.ndarray, speed_mps: np.ndarray) -> Plan:
         """The plan that drives the route from here at `speed_mps` ((T_f,), one per step after now)."""
         assert self.route is not None
-        if self.progress is None:  # the first projection searches the whole route, later ones near the last
-            x, y, _, _ = obs.state(self.agent)
-            self.progress = RouteProgress(self.route, float(self.route.project(np.array([x, y]))[0]))
         dt = float(t_s[1] - t_s[0])
-        s = np.minimum(self.progress.s_m + np.concatenate([[0.0], np.cumsum(speed_mps * dt)]),
+        s = np.minimum(self._route_progress(obs).s_m + np.concatenate([[0.0], np.cumsum(speed_mps * dt)]),
                        self.route.length_m)  # (T_f + 1,)
         px, py, ph = self.route.pose_at(s)
         return Plan(t_s, px, py, ph, np.concatenate([speed_mps[:1], speed_mps]))
+
+    def _route_progress(self, obs: Observation) -> RouteProgress:
+        """The agent's progress along its route (the first projection searches the whole route, later
+        ones near the last)."""
+        assert self.route is not None
+        if self.progress is None:
+            x, y, _, _ = obs.state(self.agent)
+            self.progress = RouteProgress(self.route, float(self.route.project(np.array([x, y]))[0]))
+        return self.progress
 
     def _fallback_plans(self, obs: Observation, along: Plan) -> list[tuple[str, Plan]]:
         """What CLEAR_OF_PLANS tries when no predicted mode stays clear: braking to a stop at
@@ -221,11 +227,9 @@ class LearnedPolicy:
 
     def finish(self, obs: Observation, prediction: MarginalPrediction, debug: dict) -> PolicyOutput:
         """The plan from the model's samples (scene frame, the 80 steps after now)."""
-        x, y, _, _ = obs.state(self.agent)
         if self.route is not None:
-            if self.progress is None:
-                self.progress = RouteProgress(self.route, float(self.route.project(np.array([x, y]))[0]))
-            self.progress.update(x, y)
+            x, y, _, _ = obs.state(self.agent)
+            self._route_progress(obs).update(x, y)
         order = self._order(prediction)
         if self.config.mode is ModeChoice.CLEAR_OF_PLANS and self.sees_plans:
             chosen, fallback, plan = self._clear_of_plans(obs, prediction, order)
