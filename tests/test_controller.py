@@ -1,11 +1,14 @@
-"""The tracking controller on plans that end standing still."""
+"""The tracking controller: plans that end standing still, and the steering rate bound."""
 
 from __future__ import annotations
 
 import numpy as np
+from highway_env.road.lane import StraightLane
+from highway_env.road.road import Road, RoadNetwork
 
 from m2i_sim.policies.plan import Plan
 from m2i_sim.sim.controller import ControllerConfig, track
+from m2i_sim.sim.vehicles import PlanVehicle
 
 
 def _stopping_plan(v0_mps: float, decel_mps2: float, dt_s: float = 0.1, horizon_s: float = 8.0) -> Plan:
@@ -32,3 +35,24 @@ def test_past_the_end_of_a_short_plan_the_target_extends_its_final_heading():
     for t_s in (0.0, 0.5, 1.0, 2.0):
         control = track(plan, t_s, 0.0, 0.1, 0.0, 2.4, 4.5, ControllerConfig())
         assert abs(control.steering_rad) < 0.15
+
+
+def test_the_steering_turns_at_a_bounded_rate():
+    config = ControllerConfig()
+    network = RoadNetwork()
+    network.add_lane("a", "b", StraightLane(np.array([0.0, 0.0]), np.array([100.0, 0.0])))
+    road = Road(network=network, np_random=np.random.default_rng(0))
+    vehicle = PlanVehicle(road, np.array([0.0, 0.0]), 0.0, 5.0, length_m=4.5, width_m=2.0, controller=config,
+                          exact=False, clock_s=0.0, dt_s=0.1)
+    # a plan that runs off to the left at 45 degrees: pure pursuit wants full lock at once
+    t = np.arange(0.0, 8.05, 0.1)
+    d = 5.0 * t
+    vehicle.set_plan(Plan(t, d / np.sqrt(2), d / np.sqrt(2) + 3.0, np.full_like(t, np.pi / 4), np.full_like(t, 5.0)))
+    steering = []
+    for _ in range(30):
+        vehicle.act()
+        steering.append(vehicle.action["steering"])
+        vehicle.step(0.1)
+    steps = np.abs(np.diff(steering))
+    assert steps.max() <= config.max_steering_rate_radps * 0.1 + 1e-12
+    assert max(steering) > 0.2  # it does turn, towards the plan

@@ -27,6 +27,9 @@ class ControllerConfig:
     speed_gain_1ps / position_gain_1ps2: feedback on speed error and along-plan position error.
     accel bounds: what the vehicle can do (braking at most 8 m/s^2, like the oracle's vehicles).
     max_curvature_1pm: steering bound as a path curvature (0.3 1/m, Waymax's feasibility limit).
+    max_steering_rate_radps: how fast the front wheels turn. highway-env's bicycle model turns the
+      velocity with the steering at once, so a steering jump is a kink in the path; bounded, a new
+      plan is taken up smoothly.
     """
 
     lookahead_min_m: float = 3.0
@@ -36,6 +39,7 @@ class ControllerConfig:
     max_accel_mps2: float = 4.0
     max_decel_mps2: float = 8.0
     max_curvature_1pm: float = 0.3
+    max_steering_rate_radps: float = 0.5
 
 
 @dataclasses.dataclass(frozen=True)

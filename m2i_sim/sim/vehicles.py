@@ -43,6 +43,7 @@ class PlanVehicle(Vehicle):
         self.clock_s, self.dt_s = clock_s, dt_s
         self.external = external
         self.plan: Plan | None = None
+        self.steering_rad: float | None = None  # the steering applied last (the rate bound starts from it)
 
     def set_plan(self, plan: Plan) -> None:
         self.plan = plan
@@ -61,7 +62,12 @@ class PlanVehicle(Vehicle):
         control = track(self.plan, self.clock_s, float(self.position[0]), float(self.position[1]),
                         float(self.heading), float(self.speed), self.LENGTH, self.controller)
         accel = max(control.acceleration_mps2, -self.speed / self.dt_s)  # brake to a stop, never reverse
-        self.action = {"acceleration": accel, "steering": control.steering_rad}
+        steering = control.steering_rad
+        if self.steering_rad is not None:
+            turn = self.controller.max_steering_rate_radps * self.dt_s
+            steering = min(max(steering, self.steering_rad - turn), self.steering_rad + turn)
+        self.steering_rad = steering
+        self.action = {"acceleration": accel, "steering": self.steering_rad}
 
     def step(self, dt: float) -> None:
         if self.exact and self.plan is not None:
