@@ -35,7 +35,7 @@ from m2i_sim.scenario.geometry import boxes_overlap
 from m2i_sim.scenario.types import NUM_FUTURE_STEPS, Relation, RelationLabel, Scenario
 
 MIN_REPLAN_HZ, MAX_REPLAN_HZ = 1.0, 10.0
-CLEARANCE_M = 0.5  # CLEAR_OF_PLANS: margin around the agent's box, metres
+CLEARANCE_M = 1.0  # CLEAR_OF_PLANS: margin around the agent's box, metres
 FALLBACK_DECEL_MPS2 = 4.0  # CLEAR_OF_PLANS: the braking of the stop plan tried when no mode is clear ...
 HARD_BRAKE_MPS2 = 7.0  # ... and, when that stop is not clear either, of a harder one (the controller brakes at up to 8)
 
