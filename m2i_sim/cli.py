@@ -116,9 +116,12 @@ def _rollout(args: argparse.Namespace) -> int:
               "reactor's logged track, the only reference a log gives")
     print(table([{"policy": kind.value, **score}], ROLLOUT_COLUMNS))
     # What log-replayed agents do among themselves is in the log, not the closed loop's doing.
+    from m2i_sim.viz.recording import fallback_events, yield_events
+
     shown = [event for event in result.events if any(result.policies[a] != "log" for a in event.agents)]
-    for event in shown:
-        print(f"  t = {result.t_s[event.step]:5.1f} s  {event.kind.value}: {event.text}")
+    lines = [(e.step, e.kind.value, e.text) for e in shown] + fallback_events(result) + yield_events(result)
+    for step, kind_name, text in sorted(lines, key=lambda line: line[0]):
+        print(f"  t = {result.t_s[step]:5.1f} s  {kind_name}: {text}")
     if len(shown) < len(result.events):
         print(f"  (+{len(result.events) - len(shown)} events among log-replayed agents only, as in the log; "
               f"all are in --json)")

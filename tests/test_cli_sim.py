@@ -32,6 +32,14 @@ def test_rollout_of_the_oracle_agrees_with_itself(tmp_path, capsys):
     assert metrics["reactor_collided"] is False
 
 
+def test_rollout_prints_the_reactors_fallbacks_and_yields(capsys):
+    # at the roundabout entry every predicted mode of the M2I reactor runs into the circulating car's plan
+    assert main(["rollout", str(SCENARIOS / "roundabout_entry.toml"), "--policy", "m2i"]) == 0
+    printed = capsys.readouterr().out
+    assert "fallback: no predicted mode of entering stays clear of circulating's plan" in printed
+    assert "yield: entering slows below" in printed
+
+
 def test_rollout_errors_name_the_problem(tmp_path, capsys):
     assert main(["rollout", str(tmp_path / "missing.toml")]) != 0
     assert "no such spec file" in capsys.readouterr().err
