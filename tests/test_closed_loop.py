@@ -222,3 +222,15 @@ def test_graph_from_edges_breaks_the_weakest_edge_of_a_cycle():
     assert graph.order.tolist() == [0, 1, 2]
     with pytest.raises(ScenarioError, match="edges"):
         graph_from_edges([0, 1], {(0, 3): 1.0})
+
+
+def test_the_score_counts_the_reactors_fallback_replans(predictor):
+    scene = load_spec(SCENARIOS / "roundabout_entry.toml")
+    result = rollout(scene, make_policies(scene, PolicyKind.M2I, predictor=predictor))
+    choices = [rp.debug["fallback"] for rp in result.replans if rp.agent == scene.reactor]
+    used = sum(choice is not None for choice in choices)
+    assert 0 < used < len(choices)  # at the entry every predicted mode runs into the circulating car
+    score = score_rollout(scene, result).as_dict()
+    assert score["reactor_fallback_share"] == pytest.approx(used / len(choices))
+    oracle = rollout(scene, make_policies(scene, PolicyKind.ORACLE))
+    assert score_rollout(scene, oracle).as_dict()["reactor_fallback_share"] is None

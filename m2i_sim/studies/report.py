@@ -13,7 +13,8 @@ ROLLOUT_COLUMNS = (("policy", "policy"), ("reactor_collided", "collided"), ("pas
 SUITE_COLUMNS = (("num_rollouts", "rollouts"), ("collision_rate", "collision rate"),
                  ("order_agreement", "order agreement"), ("fidelity_ade", "fidelity ADE m"),
                  ("fidelity_fde", "fidelity FDE m"), ("pet_abs_difference_s", "|dPET| s"),
-                 ("min_gap_m", "min gap m"), ("offroad_rate", "off-road"), ("feasible_rate", "feasible"))
+                 ("min_gap_m", "min gap m"), ("offroad_rate", "off-road"), ("feasible_rate", "feasible"),
+                 ("fallback_share", "fallback"))
 
 
 def cell_text(value: Any) -> str:

@@ -51,6 +51,7 @@ class RolloutScore:
     tracking_error_m: float
     wall_time_s: float
     real_time_factor: float
+    fallback_share: float | None = None  # share of a learned reactor's replans that took a fallback plan
 
     def as_dict(self) -> dict[str, object]:
         c = self.compliance.as_dict()
@@ -65,6 +66,7 @@ class RolloutScore:
             "reactor_max_abs_curvature_1pm": c["reactor_max_abs_curvature_1pm"],
             "tracking_error_m": None if math.isnan(self.tracking_error_m) else self.tracking_error_m,
             "wall_time_s": self.wall_time_s, "real_time_factor": self.real_time_factor,
+            "reactor_fallback_share": self.fallback_share,
         }
         if self.fidelity is not None:
             f = self.fidelity
@@ -104,4 +106,15 @@ def score_rollout(scene: SimScene, rollout: Rollout, reference: Rollout | None =
     tracking = float(np.nanmean(errors)) if np.isfinite(errors).any() else float("nan")
     horizon_s = float(rollout.t_s[-1] - rollout.t_s[rollout.current_index])
     return RolloutScore(compliance, fidelity, collided, tracking, rollout.wall_time_s,
-                        horizon_s / max(rollout.wall_time_s, 1e-9))
+                        horizon_s / max(rollout.wall_time_s, 1e-9), fallback_share(rollout))
+
+
+def fallback_share(rollout: Rollout) -> float | None:
+    """The share of the reactor's replans at which its policy drove a fallback plan instead of a
+    predicted mode (`debug["fallback"]`, learned policies' CLEAR_OF_PLANS); None for a reactor whose
+    policy makes no such choice."""
+    choices = [replan.debug["fallback"] for replan in rollout.replans
+               if replan.agent == rollout.reactor and "fallback" in replan.debug]
+    if not choices:
+        return None
+    return sum(choice is not None for choice in choices) / len(choices)

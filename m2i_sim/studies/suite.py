@@ -7,7 +7,9 @@ reactor (the reference: the true counterfactual response) and with every other p
 per policy:
   collision_rate   share of rollouts in which the reactor collides with anyone;
   order_agreement  share in which who passes the pair's conflict area first matches the oracle's;
-  fidelity_ade     mean distance (m) between the reactor's and the oracle reactor's trajectories.
+  fidelity_ade     mean distance (m) between the reactor's and the oracle reactor's trajectories;
+and more (min gap, off-road, feasibility), among them fallback_share: the mean share of a learned
+reactor's replans that drove a fallback plan (stop, hard stop, hold speed) instead of a predicted mode.
 The learned policies' rollouts of one spec run in lockstep, so each replan is one batched forward.
 """
 
@@ -216,6 +218,7 @@ def summarise(rows: Sequence[dict[str, Any]], policies: Sequence[PolicyKind]) ->
             "min_gap_m": mean(mine, "min_gap_m"),
             "offroad_rate": mean(mine, "reactor_offroad"),
             "feasible_rate": mean(mine, "reactor_feasible"),
+            "fallback_share": mean(mine, "reactor_fallback_share"),
             "tracking_error_m": mean(mine, "tracking_error_m"),
             "real_time_factor": mean(mine, "real_time_factor"),
         }
