@@ -116,7 +116,7 @@ def _rollout(args: argparse.Namespace) -> int:
               "reactor's logged track, the only reference a log gives")
     print(table([{"policy": kind.value, **score}], ROLLOUT_COLUMNS))
     # What log-replayed agents do among themselves is in the log, not the closed loop's doing.
-    from m2i_sim.viz.recording import fallback_events, yield_events
+    from m2i_sim.metrics.rollout_events import fallback_events, yield_events
 
     shown = [event for event in result.events if any(result.policies[a] != "log" for a in event.agents)]
     lines = [(e.step, e.kind.value, e.text) for e in shown] + fallback_events(result) + yield_events(result)

@@ -19,7 +19,8 @@ from m2i_sim.sim.scene_policies import make_policies
 from m2i_sim.sim.spec import load_spec
 from m2i_sim.sim.types import RolloutConfig
 from m2i_sim.viz import recording
-from m2i_sim.viz.recording import events_of, fallback_events, part, recording_content, write_recording, yield_events
+from m2i_sim.metrics.rollout_events import fallback_events, yield_events
+from m2i_sim.viz.recording import events_of, part, recording_content, write_recording
 from m2i_sim.viz.viewer import BIND, viewer_command
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"

@@ -22,6 +22,7 @@ from m2i_sim.metrics.counterfactual import (
     CounterfactualComparison,
     counterfactual_comparison,
 )
+from m2i_sim.metrics.rollout_events import fallback_share
 from m2i_sim.sim.scene import SimScene
 from m2i_sim.sim.types import Rollout
 
@@ -108,13 +109,3 @@ def score_rollout(scene: SimScene, rollout: Rollout, reference: Rollout | None =
     return RolloutScore(compliance, fidelity, collided, tracking, rollout.wall_time_s,
                         horizon_s / max(rollout.wall_time_s, 1e-9), fallback_share(rollout))
 
-
-def fallback_share(rollout: Rollout) -> float | None:
-    """The share of the reactor's replans at which its policy drove a fallback plan instead of a
-    predicted mode (`debug["fallback"]`, learned policies' CLEAR_OF_PLANS); None for a reactor whose
-    policy makes no such choice."""
-    choices = [replan.debug["fallback"] for replan in rollout.replans
-               if replan.agent == rollout.reactor and "fallback" in replan.debug]
-    if not choices:
-        return None
-    return sum(choice is not None for choice in choices) / len(choices)

@@ -27,9 +27,8 @@ Time: one timeline, `step` (a sequence at 10 Hz: the index into the Rollout's ar
 scene's first history step, `current_index` at "now"). No wall-clock or log-tick timeline and no
 automatic recording properties, so the same rollouts give the same data.
 
-Yield (an event kind of this module, not of the simulator): after "now", the reactor yields from
-the first step its speed drops below `YIELD_SPEED_MPS` while its centre is within `YIELD_RADIUS_M`
-of the influencer's scripted path, until its speed is back above `RESUME_SPEED_MPS` ("resume").
+Yields, resumes and the reactor's fallback plans are events derived from the rollout
+(`metrics.rollout_events`), not the simulator's; relation changes are derived here.
 
 Determinism: rerun 0.41 cannot write byte-identical files for the same data: row and chunk ids are
 TUIDs (nanoseconds since the epoch plus a random per-thread counter), the SetStoreInfo message
@@ -59,6 +58,7 @@ import rerun.blueprint as rrb
 import shapely
 
 from m2i_sim.metrics.compliance import time_to_collision_s
+from m2i_sim.metrics.rollout_events import fallback_events, yield_events
 from m2i_sim.scenario.geometry import box_corners
 from m2i_sim.scenario.types import RelationLabel, RoadMap, RoadType
 from m2i_sim.sim.types import EventKind, Replan, Rollout
@@ -66,9 +66,6 @@ from m2i_sim.sim.types import EventKind, Replan, Rollout
 APPLICATION_ID = "m2i_sim"
 TIMELINE = "step"
 METRICS = {"reactor_speed_mps": "speed m/s", "gap_m": "gap m", "ttc_s": "TTC s"}  # entity name: view title
-YIELD_SPEED_MPS = 1.0  # the reactor yields below this speed ...
-RESUME_SPEED_MPS = 2.0  # ... and resumes above this one (hysteresis, so a crawl is one yield)
-YIELD_RADIUS_M = 15.0  # ... while within this distance of the influencer's scripted path
 TTC_HORIZON_S = 5.0
 
 INFLUENCER_COLOUR = (230, 120, 30)
@@ -290,52 +287,6 @@ def log_metrics(rec: rr.RecordingStream, result: Rollout, variant: str) -> None:
 
 
 # ------------------------------------------------------------------------------------------ events
-def yield_events(result: Rollout) -> list[tuple[int, str, str]]:
-    """(step, kind, text) for each yield and resume of the reactor (see the module docstring)."""
-    r = result.reactor
-    path = result.influencer_plan.xy_m
-    line = shapely.LineString(path) if len(path) >= 2 else shapely.Point(path[0])
-    distance = shapely.distance(shapely.points(result.xy_m[r]), line)  # (T,)
-    speed = np.hypot(result.vx_mps[r], result.vy_mps[r])
-    out, yielding = [], False
-    for step in range(result.current_index + 1, result.num_steps):
-        if not result.valid[r, step]:
-            continue
-        if not yielding and speed[step] < YIELD_SPEED_MPS and distance[step] <= YIELD_RADIUS_M:
-            yielding = True
-            text = (f"{result.names[r]} slows below {YIELD_SPEED_MPS:g} m/s, "
-                    f"{distance[step]:.1f} m from {result.names[result.influencer]}'s path")
-            out.append((step, "yield", text))
-        elif yielding and speed[step] > RESUME_SPEED_MPS:
-            yielding = False
-            out.append((step, "resume", f"{result.names[r]} moves on ({speed[step]:.1f} m/s)"))
-    return out
-
-
-FALLBACK_WORDS = {"stop": "brakes to a stop", "hard_stop": "brakes hard to a stop", "hold_speed": "holds its speed"}
-
-
-def fallback_events(result: Rollout) -> list[tuple[int, str, str]]:
-    """(step, kind, text): each reactor replan where a learned reactor turns to a fallback plan
-    (`debug["fallback"]`: no predicted mode stayed clear of the influencer's plan), and where it
-    drives a predicted mode again ("learned")."""
-    out, last = [], None
-    for replan in result.replans:
-        if replan.agent != result.reactor:
-            continue
-        fallback = replan.debug.get("fallback")
-        if fallback != last:
-            me = result.names[replan.agent]
-            if fallback is None:
-                out.append((replan.step, "learned", f"{me} drives its predicted mode again"))
-            else:
-                other = result.names[replan.influencer] if replan.influencer is not None else "the influencer"
-                out.append((replan.step, "fallback", f"no predicted mode of {me} stays clear of {other}'s plan: "
-                                                     f"it {FALLBACK_WORDS.get(fallback, fallback)}"))
-            last = fallback
-    return out
-
-
 def relation_events(result: Rollout) -> list[tuple[int, str, str]]:
     """(step, kind, text): the reactor's relation at its first replan, then each change of it."""
     out, last = [], None
