@@ -26,6 +26,7 @@ import numpy as np
 
 from m2i_sim.errors import SpecError
 from m2i_sim.features import window_from_states
+from m2i_sim.policies.perturbations import along_path
 from m2i_sim.policies.plan import Plan
 from m2i_sim.policies.route_tracking import RouteProgress
 from m2i_sim.policies.types import Observation, PolicyOutput, SceneContext
@@ -181,14 +182,8 @@ class LearnedPolicy:
                     ("hold_speed", np.full_like(mid_s, v0)))  # speeds over each step (T_f,)
         if self.route is not None:
             return [(name, self._route_plan(obs, times, speed)) for name, speed in profiles]
-        arc_m = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(along.xy_m, axis=0), axis=1))])  # (T_f + 1,)
-        heading = np.unwrap(along.heading_rad)
-        plans = []
-        for name, speed in profiles:
-            s = np.minimum(np.concatenate([[0.0], np.cumsum(speed * np.diff(times))]), arc_m[-1])  # (T_f + 1,)
-            plans.append((name, Plan(times, np.interp(s, arc_m, along.xy_m[:, 0]), np.interp(s, arc_m, along.xy_m[:, 1]),
-                                     np.interp(s, arc_m, heading), np.concatenate([speed[:1], speed]))))
-        return plans
+        return [(name, along_path(along, times, np.concatenate([[0.0], np.cumsum(speed * np.diff(times))]),
+                                  np.concatenate([speed[:1], speed]))) for name, speed in profiles]
 
     def _first_conflict_s(self, obs: Observation, plan: Plan, clearance_m: float = CLEARANCE_M) -> float:
         """When the plan's footprint (its length grown by `clearance_m` at both ends, its width by

@@ -58,11 +58,19 @@ def retime(plan: Plan, t_s: np.ndarray, s_m: np.ndarray, what: str) -> Plan:
         k = int(np.argmax(np.abs(accel)))
         raise InfeasiblePlanError(f"{what}: needs {worst:.1f} m/s^2 at t = {t_s[k]:.1f} s, above the "
                                   f"{ACCEL_LIMIT_MPS2} m/s^2 limit")
+    return along_path(plan, t_s, s, np.maximum(speed, 0.0))
+
+
+def along_path(plan: Plan, t_s: np.ndarray, s_m: np.ndarray, speed_mps: np.ndarray) -> Plan:
+    """The plan's path driven with arc lengths `s_m` (from its first point, clipped to its length)
+    and speeds `speed_mps` at times `t_s`, unchecked."""
+    path_s, _ = _path(plan)
+    s = np.clip(s_m, 0.0, path_s[-1])
     # np.interp needs increasing x; stationary stretches of the path repeat an arc length.
     keep = np.concatenate([[True], np.diff(path_s) > 1e-9])
     xs, ys, hs = plan.x_m[keep], plan.y_m[keep], plan.heading_rad[keep]
     ps = path_s[keep]
-    return Plan(t_s, np.interp(s, ps, xs), np.interp(s, ps, ys), np.interp(s, ps, hs), np.maximum(speed, 0.0))
+    return Plan(t_s, np.interp(s, ps, xs), np.interp(s, ps, ys), np.interp(s, ps, hs), speed_mps)
 
 
 def _grid(plan: Plan) -> np.ndarray:
