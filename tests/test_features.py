@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from m2i_sim.errors import ScenarioError, SpecError
-from m2i_sim.features import FeatureConfig, build_sample, collate, window_from_scenario, window_from_states
+from m2i_sim.features import (FeatureConfig, build_sample, collate, prepare_sample, window_from_scenario,
+                              window_from_states)
 from m2i_sim.features import raster as raster_lib
 from m2i_sim.features import vectors as vec
 from m2i_sim.features.builder import POLYLINE_INFLUENCER_FUTURE, POLYLINE_ROAD
@@ -212,6 +213,36 @@ def test_live_window_gives_identical_features(scenes):
     assert w.tracks.valid[0].tolist() == [False] * 7 + [True] * 4
     s = build_sample(w, 0, CPU)
     assert s.vector_mask[0].tolist()[:10] == [False] * 6 + [True] * 4  # vector 6 is a point at step 7
+
+
+def _assert_same_sample(a, b) -> None:
+    for name in ("vectors", "vector_mask", "polyline_agent", "raster", "goals_m", "future_m", "future_valid",
+                 "influencer_future_m"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    for name in ("speed_mps", "goal_target", "relation_label", "has_influencer", "agent", "other"):
+        assert getattr(a, name) == getattr(b, name), name
+
+
+def test_one_prepared_base_serves_the_relation_and_the_conditional_sample(related):
+    """The closed loop prepares a target's geometry once for both models: finishing it, conditioned or
+    not and in any order, gives what separate builds give, and leaves the base as it was."""
+    reactor, influencer = related.relation.reactor, related.relation.influencer
+    future, valid = ground_truth_future(related, influencer)
+    base = prepare_sample(related, reactor, CPU, other=influencer)
+    scene_raster = base.scene_raster.copy()
+    conditioned = base.sample(CPU_COND, influencer_future_xy_m=future, influencer_future_valid=valid)
+    plain = base.sample(CPU)
+    _assert_same_sample(conditioned, build_sample(related, reactor, CPU_COND, influencer_future_xy_m=future,
+                                                  influencer_future_valid=valid, other=influencer))
+    _assert_same_sample(plain, build_sample(related, reactor, CPU, other=influencer))
+    np.testing.assert_array_equal(base.scene_raster, scene_raster)
+    assert conditioned.polyline_agent[2] == POLYLINE_INFLUENCER_FUTURE  # the future is in, after the pair
+    assert conditioned.raster[len(plain.raster):].any() and plain.raster is not base.scene_raster
+    assert base.fits(CPU_COND) and not base.fits(dataclasses.replace(CPU, max_polylines=32))
+    with pytest.raises(SpecError, match="config: .*differs"):
+        base.sample(dataclasses.replace(CPU, max_polylines=32))
+    with pytest.raises(ScenarioError, match="influencer_future_xy_m: .*conditional"):
+        base.sample(CPU, influencer_future_xy_m=future)
 
 
 def test_bad_inputs_name_the_argument(related):

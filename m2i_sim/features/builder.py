@@ -2,7 +2,9 @@
 
 Two entry points share it: dataset scenes (`training.py` makes the relation / marginal / conditional
 samples) and the live simulator (`window.py` turns recent simulator states into the same Scenario window).
-`collate` pads samples into the `FeatureBatch` the models read.
+`collate` pads samples into the `FeatureBatch` the models read. `prepare_sample` builds everything but the
+influencer-future conditioning once (`SampleBase`), so that one target agent's relation sample and its
+conditional sample, which share it, cost one build of the geometry (`build_sample` is the two in a row).
 """
 
 from __future__ import annotations
@@ -125,6 +127,98 @@ def build_sample(scene: Scenario, agent: int, config: FeatureConfig, *,
       other: the other interacting agent (its role in vectors and raster, and the pair for relation_label);
         with an influencer future, it is taken to be the influencer (its size and type label the future).
     """
+    return prepare_sample(scene, agent, config, other=other).sample(
+        config, influencer_future_xy_m=influencer_future_xy_m, influencer_future_valid=influencer_future_valid)
+
+
+def _unconditional(config: FeatureConfig) -> FeatureConfig:
+    return config if not config.conditional else dataclasses.replace(config, conditional=False)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class SampleBase:
+    """Everything of an `AgentSample` of (scene, agent, other) but the influencer-future conditioning.
+
+    `prepare_sample` makes it; `sample` finishes it, for its own config or for the same config with
+    `conditional` set (the relation and the conditional model of M2I read the same target agent of the
+    same window, so a closed-loop replan builds the geometry once for both). Arrays are read, never
+    written, by `sample`.
+    """
+
+    config: FeatureConfig  # unconditional: `sample` accepts it, or it with conditional=True
+    scene: Scenario
+    agent: int
+    other: int | None
+    frame: AgentFrame
+    pair_vectors: np.ndarray  # (P_0, V, C): the target's history polyline, then the other agent's (if kept)
+    pair_mask: np.ndarray  # (P_0, V)
+    pair_owners: tuple[int, ...]  # (P_0,) agent indices
+    context_vectors: np.ndarray  # (A_c, V, C) context agents within the radius, nearest first (all of them)
+    context_mask: np.ndarray  # (A_c, V)
+    context_owners: np.ndarray  # (A_c,) agent indices
+    road_vectors: np.ndarray  # (L_r, V, C) road pieces, nearest first (all of them)
+    road_mask: np.ndarray  # (L_r, V)
+    scene_raster: np.ndarray  # (R_scene, H, W) uint8: road and history channels
+    goals_m: np.ndarray  # (G_s, 2)
+    future_m: np.ndarray  # (T_f, 2) float32
+    future_valid: np.ndarray  # (T_f,)
+    goal_target: int
+
+    def fits(self, config: FeatureConfig) -> bool:
+        """Whether `sample` can finish this base for `config` (the same sizes, conditional or not)."""
+        return _unconditional(config) == self.config
+
+    def sample(self, config: FeatureConfig, *, influencer_future_xy_m: np.ndarray | None = None,
+               influencer_future_valid: np.ndarray | None = None) -> AgentSample:
+        """The `AgentSample` for `config` (arguments as `build_sample`)."""
+        if not self.fits(config):
+            raise SpecError(f"config: this sample base was prepared for {self.config}, which differs from "
+                            f"{config} in more than `conditional`")
+        has_influencer = influencer_future_xy_m is not None
+        if has_influencer and not config.conditional:
+            raise ScenarioError("influencer_future_xy_m: given, but FeatureConfig.conditional is False")
+        if influencer_future_valid is not None and not has_influencer:
+            raise ScenarioError("influencer_future_valid: given without influencer_future_xy_m")
+        tracks, other = self.scene.tracks, self.other
+        # polylines in this order: target, other, influencer future, context agents (nearest first, at most
+        # half of what is left of P, so a crowded scene still leaves room for the road), road (nearest first)
+        vector_blocks, mask_blocks = [self.pair_vectors], [self.pair_mask]
+        owners = list(self.pair_owners)
+        influencer_local = np.zeros((NUM_FUTURE_STEPS, 2))
+        influencer_valid = None
+        if has_influencer:
+            future, influencer_valid = _check_influencer(influencer_future_xy_m, influencer_future_valid)
+            influencer_local = np.where(influencer_valid[:, None], self.frame.points_to_local(future), 0.0)  # (80, 2)
+            size = (float(tracks.length_m[other]), float(tracks.width_m[other])) if other is not None else (0.0, 0.0)
+            line = influencer_future_polyline(influencer_local, influencer_valid, config, float(self.scene.dt_s),
+                                              *size, agent_type=None if other is None else int(tracks.agent_type[other]))
+            if line is not None:
+                vector_blocks.append(line.vectors[None])
+                mask_blocks.append(line.mask[None])
+                owners.append(POLYLINE_INFLUENCER_FUTURE)
+        num_context = max((config.max_polylines - len(owners)) // 2, 0)
+        vector_blocks.append(self.context_vectors[:num_context])
+        mask_blocks.append(self.context_mask[:num_context])
+        owners += self.context_owners[:num_context].tolist()
+        num_road = max(config.max_polylines - len(owners), 0)
+        vectors = np.concatenate(vector_blocks + [self.road_vectors[:num_road]])[: config.max_polylines]  # (P_s, V, C)
+        vector_mask = np.concatenate(mask_blocks + [self.road_mask[:num_road]])[: config.max_polylines]  # (P_s, V)
+        owners = (owners + [POLYLINE_ROAD] * min(num_road, len(self.road_vectors)))[: config.max_polylines]
+        raster = raster_lib.with_influencer(
+            self.scene_raster, config, influencer_local if has_influencer else None, influencer_valid,
+            float(tracks.width_m[other]) if other is not None else 2.0)  # (R, H, W)
+        now = int(self.scene.current_index)
+        return AgentSample(
+            vectors=vectors, vector_mask=vector_mask, polyline_agent=np.asarray(owners, np.int64), raster=raster,
+            goals_m=self.goals_m, speed_mps=float(tracks.speed_mps[self.agent, now]), future_m=self.future_m,
+            future_valid=self.future_valid, goal_target=self.goal_target,
+            relation_label=_relation_label(self.scene, self.agent, other),
+            influencer_future_m=influencer_local.astype(np.float32), has_influencer=has_influencer, frame=self.frame,
+            scenario_id=self.scene.scenario_id, agent=self.agent, other=other)
+
+
+def prepare_sample(scene: Scenario, agent: int, config: FeatureConfig, *, other: int | None = None) -> SampleBase:
+    """The conditioning-free part of `build_sample(scene, agent, config, other=other)` (arguments as there)."""
     tracks = scene.tracks
     num_agents = tracks.num_agents
     agent = _check_index("agent", agent, num_agents)
@@ -132,11 +226,7 @@ def build_sample(scene: Scenario, agent: int, config: FeatureConfig, *,
         other = _check_index("other", other, num_agents)
         if other == agent:
             raise ScenarioError(f"other: must differ from agent, both are {agent}")
-    has_influencer = influencer_future_xy_m is not None
-    if has_influencer and not config.conditional:
-        raise ScenarioError("influencer_future_xy_m: given, but FeatureConfig.conditional is False")
-    if influencer_future_valid is not None and not has_influencer:
-        raise ScenarioError("influencer_future_valid: given without influencer_future_xy_m")
+    config = _unconditional(config)
     now = int(scene.current_index)
     if not tracks.valid[agent, now]:
         raise ScenarioError(f"agent: agent {agent} is not valid at the current step {now}")
@@ -145,8 +235,7 @@ def build_sample(scene: Scenario, agent: int, config: FeatureConfig, *,
     history = np.where(history >= 0, history, -1)
     dt_s = float(scene.dt_s)
 
-    # --- polylines in this order: target, other, influencer future, context agents (nearest first, at most
-    # half of what is left of P, so a crowded scene still leaves room for the road), road (nearest first)
+    # --- agent polylines: the pair first, then context agents within the radius, nearest first
     first = [agent] + ([other] if other is not None else [])
     candidates = np.array(first + [a for a in range(num_agents) if a not in first], np.int64)  # (A,)
     roles = np.full(num_agents, ROLE_CONTEXT, np.int64)
@@ -155,37 +244,17 @@ def build_sample(scene: Scenario, agent: int, config: FeatureConfig, *,
         tracks, candidates, history, frame, roles, config, dt_s)  # (A, V, C), (A, V), (A,), (A,); target has one
     keep = has_line & ((roles != ROLE_CONTEXT) | (agent_dist <= config.radius_m))  # (A,)
     rows = [i for i in range(len(first)) if keep[i]]
-    vector_blocks, mask_blocks = [agent_vectors[rows]], [agent_mask[rows]]
-    owners = candidates[rows].tolist()
-    influencer_local = np.zeros((NUM_FUTURE_STEPS, 2))
-    if has_influencer:
-        future, influencer_valid = _check_influencer(influencer_future_xy_m, influencer_future_valid)
-        influencer_local = np.where(influencer_valid[:, None], frame.points_to_local(future), 0.0)  # (80, 2)
-        size = (float(tracks.length_m[other]), float(tracks.width_m[other])) if other is not None else (0.0, 0.0)
-        line = influencer_future_polyline(influencer_local, influencer_valid, config, dt_s, *size,
-                                          agent_type=None if other is None else int(tracks.agent_type[other]))
-        if line is not None:
-            vector_blocks.append(line.vectors[None])
-            mask_blocks.append(line.mask[None])
-            owners.append(POLYLINE_INFLUENCER_FUTURE)
     context = np.flatnonzero(keep & (roles == ROLE_CONTEXT))
     context = context[np.lexsort((candidates[context], agent_dist[context]))]  # nearest first, then by index
-    context = context[: max((config.max_polylines - len(owners)) // 2, 0)]
-    vector_blocks.append(agent_vectors[context])
-    mask_blocks.append(agent_mask[context])
-    owners += candidates[context].tolist()
 
     # --- road
     raster_reach_m = config.raster_size_px * config.raster_resolution_m / np.sqrt(2.0)  # half diagonal
     road_points, road_types = _road_in_reach(scene, frame, raster_reach_m)  # for the raster only
     road_vectors, road_mask, road_dist = road_polylines(road_pieces(scene.road, config.road_vector_length_m),
                                                         frame, config)  # (L_r, V, C), (L_r, V), (L_r,)
-    order = np.argsort(road_dist, kind="stable")[: max(config.max_polylines - len(owners), 0)]
-    vectors = np.concatenate(vector_blocks + [road_vectors[order]])[: config.max_polylines]  # (P_s, V, C)
-    vector_mask = np.concatenate(mask_blocks + [road_mask[order]])[: config.max_polylines]  # (P_s, V)
-    owners = (owners + [POLYLINE_ROAD] * len(order))[: config.max_polylines]
+    order = np.argsort(road_dist, kind="stable")  # nearest first
 
-    # --- raster
+    # --- raster (road and history; the influencer channels are the sample's)
     steps = np.where(history >= 0, history, 0)
     exists = history >= 0
     xy_hist = frame.points_to_local(np.stack([tracks.x_m[:, steps], tracks.y_m[:, steps]], -1))  # (A, 11, 2)
@@ -193,10 +262,8 @@ def build_sample(scene: Scenario, agent: int, config: FeatureConfig, *,
     valid_hist = tracks.valid[:, steps] & exists[None]  # (A, 11)
     groups = raster_lib.agent_group_indices(tracks.agent_type, agent, other)  # (A,)
     sizes = np.stack([tracks.length_m, tracks.width_m], -1)  # (A, 2)
-    raster = raster_lib.rasterize(
-        config, road_points, road_types, xy_hist, heading_hist, valid_hist, sizes, groups,
-        influencer_local if has_influencer else None, influencer_valid if has_influencer else None,
-        float(tracks.width_m[other]) if other is not None else 2.0)  # (R, H, W)
+    scene_raster = raster_lib.scene_planes(config, road_points, road_types, xy_hist, heading_hist, valid_hist,
+                                           sizes, groups)  # (R_scene, H, W)
 
     # --- goals and ground truth
     goals = goal_candidates(scene.road, frame, config)  # (G_s, 2)
@@ -208,12 +275,12 @@ def build_sample(scene: Scenario, agent: int, config: FeatureConfig, *,
     future = np.where(future_valid[:, None], future, 0.0)
     goal_target = nearest_goal(goals, future[np.flatnonzero(future_valid)[-1]]) if future_valid.any() else -1
 
-    return AgentSample(
-        vectors=vectors, vector_mask=vector_mask, polyline_agent=np.asarray(owners, np.int64), raster=raster,
-        goals_m=goals, speed_mps=float(tracks.speed_mps[agent, now]), future_m=future.astype(np.float32),
-        future_valid=future_valid, goal_target=goal_target, relation_label=_relation_label(scene, agent, other),
-        influencer_future_m=influencer_local.astype(np.float32), has_influencer=has_influencer, frame=frame,
-        scenario_id=scene.scenario_id, agent=agent, other=other)
+    return SampleBase(
+        config=config, scene=scene, agent=agent, other=other, frame=frame,
+        pair_vectors=agent_vectors[rows], pair_mask=agent_mask[rows], pair_owners=tuple(candidates[rows].tolist()),
+        context_vectors=agent_vectors[context], context_mask=agent_mask[context], context_owners=candidates[context],
+        road_vectors=road_vectors[order], road_mask=road_mask[order], scene_raster=scene_raster,
+        goals_m=goals, future_m=future.astype(np.float32), future_valid=future_valid, goal_target=goal_target)
 
 
 def _relation_label(scene: Scenario, agent: int, other: int | None) -> int:

@@ -193,7 +193,7 @@ def rasterize(config: FeatureConfig, road_points_local: list[np.ndarray], road_t
               agent_size_m: np.ndarray, agent_groups: np.ndarray,
               influencer_future_m: np.ndarray | None = None, influencer_valid: np.ndarray | None = None,
               influencer_width_m: float = 2.0) -> np.ndarray:
-    """Draw one sample's raster.
+    """Draw one sample's raster: `scene_planes`, then (conditional) `draw_influencer`.
 
     Args (agent frame, N agents, 11 history slots):
       agent_xy_m: (N, 11, 2); agent_heading_rad: (N, 11); agent_valid: (N, 11) bool;
@@ -201,7 +201,23 @@ def rasterize(config: FeatureConfig, road_points_local: list[np.ndarray], road_t
       influencer_future_m: (T_f, 2) and influencer_valid (T_f,), only with a conditional config.
     Returns (R, H, W) uint8 in {0, 1} (4x smaller to keep; `collate` turns it into float32).
     """
-    planes = empty_planes(config)  # (R, H, W) uint8
+    scene = scene_planes(config, road_points_local, road_types, agent_xy_m, agent_heading_rad, agent_valid,
+                         agent_size_m, agent_groups)  # (R_scene, H, W)
+    return with_influencer(scene, config, influencer_future_m, influencer_valid, influencer_width_m)
+
+
+def scene_channels(config: FeatureConfig) -> int:
+    """R_scene: the road and history channels (every channel but the influencer's)."""
+    return len(ROAD_GROUPS) + config.raster_history_groups * len(AGENT_GROUPS)
+
+
+def scene_planes(config: FeatureConfig, road_points_local: list[np.ndarray], road_types: list[int],
+                 agent_xy_m: np.ndarray, agent_heading_rad: np.ndarray, agent_valid: np.ndarray,
+                 agent_size_m: np.ndarray, agent_groups: np.ndarray) -> np.ndarray:
+    """The road and history channels, (R_scene, H, W) uint8 (arguments as `rasterize`): what the
+    conditional and the unconditional raster of one target agent share."""
+    size = config.raster_size_px
+    planes = np.zeros((scene_channels(config), size, size), np.uint8)  # (R_scene, H, W)
     draw_road(planes, road_points_local, road_types, config)
     N = len(agent_groups)
     if N and agent_valid.any():
@@ -216,10 +232,22 @@ def rasterize(config: FeatureConfig, road_points_local: list[np.ndarray], road_t
         # the drawing order does not matter)
         for box, channel in zip(pixels[agent_index, slot], channels.tolist()):
             cv2.fillConvexPoly(planes[channel], box, 1, cv2.LINE_8, _SHIFT)
-    if config.conditional and influencer_future_m is not None:
+    return planes  # (R_scene, H, W) uint8
+
+
+def with_influencer(scene: np.ndarray, config: FeatureConfig, influencer_future_m: np.ndarray | None = None,
+                    influencer_valid: np.ndarray | None = None, influencer_width_m: float = 2.0) -> np.ndarray:
+    """The full (R, H, W) raster: a copy of `scene` ((R_scene, H, W), left as it is) with, when the config
+    is conditional, the influencer channels after it (discs at the future positions, if given)."""
+    if not config.conditional:
+        return scene.copy()
+    planes = empty_planes(config)  # (R, H, W) uint8
+    planes[:len(scene)] = scene
+    if influencer_future_m is not None:
         radius = _disc_radius(influencer_width_m / 2.0, config)
         pixels, inside = _disc_pixels(influencer_future_m, radius, config)  # (T_f, 2), (T_f,)
-        inside &= influencer_valid
+        if influencer_valid is not None:
+            inside &= influencer_valid
         for g, steps in enumerate(influencer_step_groups(config)):
             plane = planes[influencer_channel(config, g)]
             for p in pixels[steps[inside[steps]]].tolist():

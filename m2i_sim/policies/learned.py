@@ -25,7 +25,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from m2i_sim.errors import SpecError
-from m2i_sim.features import window_from_states
+from m2i_sim.features import SampleBase, prepare_sample, window_from_states
 from m2i_sim.policies.perturbations import along_path
 from m2i_sim.policies.plan import Plan
 from m2i_sim.policies.route_tracking import RouteProgress
@@ -247,7 +247,7 @@ class MarginalPolicy(LearnedPolicy):
         del obs
 
     def query(self, obs: Observation, relation_log_probs: np.ndarray | None = None,
-              window: Scenario | None = None) -> tuple[MarginalQuery, dict]:
+              window: Scenario | None = None, base: SampleBase | None = None) -> tuple[MarginalQuery, dict]:
         other = self._other(obs)
         return MarginalQuery(self.window(obs, other), self.agent, other), {"conditioned_on": None}
 
@@ -273,10 +273,11 @@ class M2IReactorPolicy(LearnedPolicy):
         return self.window(obs, influencer), (self.agent, influencer)
 
     def query(self, obs: Observation, relation_log_probs: np.ndarray | None = None,
-              window: Scenario | None = None) -> tuple[ConditionalQuery | MarginalQuery, dict]:
+              window: Scenario | None = None, base: SampleBase | None = None
+              ) -> tuple[ConditionalQuery | MarginalQuery, dict]:
         """The model query for this replan; with the gate on, `relation_log_probs` ((3,), the relation
-        model's answer to `relation_item`, whose `window` is reused) decides whether to condition
-        (computed here if not given)."""
+        model's answer to `relation_item`, whose `window` is reused, and `base`, its prepared features,
+        if given) decides whether to condition (computed here if not given)."""
         influencer = self._conditioning(obs)
         if influencer is None:
             other = self._other(obs)
@@ -291,11 +292,11 @@ class M2IReactorPolicy(LearnedPolicy):
             debug["relation_log_probs"] = relation_log_probs
             if relation.is_none or relation.reactor != self.agent:
                 debug["conditioned_on"] = None
-                return MarginalQuery(scene, self.agent, influencer), debug
+                return MarginalQuery(scene, self.agent, influencer, base), debug
         dt = self.context.dt_s if self.context else 0.1
         times = obs.t_s + dt * np.arange(1, NUM_FUTURE_STEPS + 1)
         future_xy, covered = obs.plans[influencer].positions_at(times)
-        return ConditionalQuery(scene, self.agent, influencer, future_xy, covered), debug
+        return ConditionalQuery(scene, self.agent, influencer, future_xy, covered, base), debug
 
     def act(self, observation: Observation) -> PolicyOutput:
         return act_batched([(self, observation)])[0]
@@ -311,11 +312,17 @@ def act_batched(items: Sequence[tuple[LearnedPolicy, Observation]]) -> list[Poli
         raise SpecError("act_batched: the policies must share one M2IPredictor")
     asks = [policy.relation_item(obs) for policy, obs in items]  # type: ignore[attr-defined]
     gated = [i for i, ask in enumerate(asks) if ask is not None]
+    # the relation sample and the trajectory sample of a gated reactor share one target and window:
+    # their geometry is prepared once
+    bases: list[SampleBase | None] = [None] * len(items)
+    for i in gated:
+        window, (agent, other) = asks[i]
+        bases[i] = prepare_sample(window, agent, predictor.relation_features, other=other)
     relation_lp: list[np.ndarray | None] = [None] * len(items)
-    for i, lp in zip(gated, predictor.relation_log_probs([asks[i] for i in gated])):
+    for i, lp in zip(gated, predictor.relation_log_probs([asks[i] for i in gated], [bases[i] for i in gated])):
         relation_lp[i] = lp
-    queries = [policy.query(obs, relation_lp[i], asks[i][0] if asks[i] is not None else None)  # type: ignore[attr-defined]
-               for i, (policy, obs) in enumerate(items)]
+    queries = [policy.query(obs, relation_lp[i], asks[i][0] if asks[i] is not None else None,  # type: ignore[attr-defined]
+                            bases[i]) for i, (policy, obs) in enumerate(items)]
     conditional = [i for i, (q, _) in enumerate(queries) if isinstance(q, ConditionalQuery)]
     marginal = [i for i, (q, _) in enumerate(queries) if isinstance(q, MarginalQuery)]
     predictions: list[MarginalPrediction | None] = [None] * len(items)

@@ -22,7 +22,7 @@ import torch
 from torch import nn
 
 from m2i_sim.errors import ScenarioError, SpecError
-from m2i_sim.features import AgentSample, FeatureConfig, build_sample, collate
+from m2i_sim.features import AgentSample, FeatureConfig, SampleBase, build_sample, collate
 from m2i_sim.models import ModelKind, RelationPredictor, TrajectoryPredictor
 from m2i_sim.predict.checkpoints import (CHECKPOINT_FILES, check_model_features, checkpoint_dir,
                                          load_model_and_features)
@@ -34,21 +34,36 @@ Pair = tuple[int, int]
 
 
 class MarginalQuery(NamedTuple):
-    """Predict `agent` of `scene` marginally; `other` is the other interacting agent (its role in the features)."""
+    """Predict `agent` of `scene` marginally; `other` is the other interacting agent (its role in the features).
+    `base`, optional: `prepare_sample(scene, agent, ..., other=other)` already made (see `sample_of`)."""
 
     scene: Scenario
     agent: int
     other: int | None
+    base: SampleBase | None = None
 
 
 class ConditionalQuery(NamedTuple):
-    """Predict `reactor` given `influencer` follows `influencer_future_xy_m` ((80, 2), scene frame)."""
+    """Predict `reactor` given `influencer` follows `influencer_future_xy_m` ((80, 2), scene frame).
+    `base`, optional: `prepare_sample(scene, reactor, ..., other=influencer)` already made."""
 
     scene: Scenario
     reactor: int
     influencer: int
     influencer_future_xy_m: np.ndarray
     influencer_future_valid: np.ndarray | None = None
+    base: SampleBase | None = None
+
+
+def sample_of(base: SampleBase | None, scene: Scenario, agent: int, config: FeatureConfig, other: int | None,
+              **conditioning: np.ndarray | None) -> AgentSample:
+    """`build_sample(scene, agent, config, other=other, **conditioning)`, finished from `base` when that was
+    prepared for this scene, agent, other and sizes (a closed-loop replan prepares one for the relation and
+    the trajectory model: the same output, the geometry built once)."""
+    if (base is not None and base.scene is scene and base.agent == agent and base.other == other
+            and base.fits(config)):
+        return base.sample(config, **conditioning)
+    return build_sample(scene, agent, config, other=other, **conditioning)
 
 
 def resolve_pair(scene: Scenario, pair: Sequence[int] | None) -> Pair:
@@ -111,7 +126,7 @@ def combine_conditional(pair: Pair, relation: Relation, influencer: MarginalPred
 def run_marginal_queries(model: TrajectoryPredictor, config: FeatureConfig, queries: Sequence[MarginalQuery],
                          max_batch: int) -> list[MarginalPrediction]:
     """N marginal samples per query, scene frame (one forward per `max_batch` queries)."""
-    samples = [build_sample(q.scene, q.agent, config, other=q.other) for q in queries]
+    samples = [sample_of(q.base, q.scene, q.agent, config, q.other) for q in queries]
     return run_trajectory_model(model, config, samples, max_batch)
 
 
@@ -172,11 +187,17 @@ class M2IPredictor:
 
     # ------------------------------------------------------------------ the steps, batched
     @torch.inference_mode()
-    def relation_log_probs(self, items: Sequence[tuple[Scenario, Pair]]) -> np.ndarray:
-        """(B, 3) log-probs over `RelationLabel` of each ordered pair (one relation forward per max_batch)."""
+    def relation_log_probs(self, items: Sequence[tuple[Scenario, Pair]],
+                           bases: Sequence[SampleBase | None] | None = None) -> np.ndarray:
+        """(B, 3) log-probs over `RelationLabel` of each ordered pair (one relation forward per max_batch);
+        `bases`, optional, one per item: `prepare_sample(scene, first, ..., other=second)` already made."""
         if not items:
             return np.zeros((0, 3))
-        samples = [build_sample(scene, first, self.relation_features, other=second) for scene, (first, second) in items]
+        bases = list(bases) if bases is not None else [None] * len(items)
+        if len(bases) != len(items):
+            raise SpecError(f"bases: expected {len(items)} entries (one per item), got {len(bases)}")
+        samples = [sample_of(base, scene, first, self.relation_features, second)
+                   for base, (scene, (first, second)) in zip(bases, items)]
         out = []
         for start in range(0, len(samples), self.max_batch):
             batch = collate(samples[start:start + self.max_batch], self.relation_features)
@@ -193,9 +214,9 @@ class M2IPredictor:
         """The reactor's samples given each query's influencer future (one conditional forward per max_batch)."""
         if not queries:
             return []
-        samples = [build_sample(q.scene, q.reactor, self.conditional_features,
-                                influencer_future_xy_m=np.asarray(q.influencer_future_xy_m, np.float64),
-                                influencer_future_valid=q.influencer_future_valid, other=q.influencer)
+        samples = [sample_of(q.base, q.scene, q.reactor, self.conditional_features, q.influencer,
+                             influencer_future_xy_m=np.asarray(q.influencer_future_xy_m, np.float64),
+                             influencer_future_valid=q.influencer_future_valid)
                    for q in queries]
         return run_trajectory_model(self.conditional_model, self.conditional_features, samples, self.max_batch)
 
