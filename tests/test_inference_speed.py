@@ -7,7 +7,7 @@ unfolded goal scorer `DenseTNTHead.goal_log_probs`, which training uses, and `se
 
 - features: all agents' history polylines in one set of array ops; the raster's road in one pixel
   conversion, its boxes and discs without per-group re-conversion; per-map arrays cached per map object;
-- model: trailing padding trimmed, real vectors only in the subgraph, the goal scorer's linear maps
+- model: the raster CNN's batch norms folded into its convs, trailing padding trimmed, real vectors only in the subgraph, the goal scorer's linear maps
   folded into per-sample matrices, NMS in numpy on CPU;
 - end to end: batch of three queries == each alone, and the shipped checkpoints' predictions equal the
   reference pipeline's (trajectories within 1e-3 m, identical log-prob ordering).
@@ -300,6 +300,30 @@ def test_trimmed_folded_model_equals_the_reference_on_random_batches():
             packed = model.encoder.vectornet.subgraph(t["vectors"], t["vector_mask"])
         padded = model.encoder.vectornet.subgraph(t["vectors"], t["vector_mask"]).detach()  # autograd: padded path
         torch.testing.assert_close(packed, padded, rtol=0, atol=1e-5)
+
+
+def test_folded_raster_cnn_equals_the_modules_and_follows_their_weights():
+    config = ModelConfig.cpu(vector_channels=8, raster_channels=3, hidden=32, raster_size_px=16, raster_widths=(8, 16))
+    torch.manual_seed(0)
+    cnn = TrajectoryPredictor(config).encoder.raster
+    raster = (torch.rand(4, 3, 16, 16) < 0.2).float()
+    cnn.train()(raster)  # one training pass: running statistics that are not the identity
+    cnn.eval()
+
+    def folded_and_modules() -> tuple[torch.Tensor, torch.Tensor]:
+        with torch.no_grad():
+            return cnn(raster), cnn.head(cnn.backbone(raster).mean(dim=(2, 3)))
+
+    fast, slow = folded_and_modules()
+    torch.testing.assert_close(fast, slow, rtol=0, atol=1e-5)
+    optimiser = torch.optim.SGD(cnn.parameters(), lr=0.5)  # changes every weight in place
+    cnn(raster).square().sum().backward()  # eval mode with autograd: the modules' path
+    optimiser.step()
+    with torch.no_grad():
+        cnn.backbone[1].running_var.mul_(3.0)  # and a buffer
+    fast_after, slow_after = folded_and_modules()
+    torch.testing.assert_close(fast_after, slow_after, rtol=0, atol=1e-5)
+    assert not torch.allclose(fast_after, fast, atol=1e-3)  # the folded weights did follow
 
 
 def test_shipped_models_equal_the_reference_pipeline(scenes, predictor):
