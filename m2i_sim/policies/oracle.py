@@ -9,6 +9,8 @@ agent's acceleration into a short plan along the route (integrated exactly as th
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from m2i_sim.errors import SpecError
@@ -33,8 +35,11 @@ class OracleTraffic:
                                    BehaviourSpec(), context.dt_s)
         self.routes = [tables.routes[r] for r in setup.route_index]
         self._progress: list[RouteProgress] | None = None
-        self._s_hist: list[np.ndarray] = []
-        self._v_hist: list[np.ndarray] = []
+        # (capacity, A) arc lengths and speeds of the steps seen so far (rows 0 .. _steps - 1), grown
+        # by doubling: the driver reads the whole history every step, without restacking it.
+        self._s_m = np.zeros((0, setup.num_agents))
+        self._v_mps = np.zeros((0, setup.num_agents))
+        self._steps = 0
         self._state: DriverState = self.driver.initial_state()
         self._pending_locks: np.ndarray | None = None
         self._accel_step = -1
@@ -46,23 +51,27 @@ class OracleTraffic:
         if self._progress is None:
             self._progress = [RouteProgress(route, float(route.project(np.array([obs.x_m[a, 0], obs.y_m[a, 0]]))[0]))
                               for a, route in enumerate(self.routes)]
-        for step in range(len(self._s_hist), obs.step + 1):
-            known = obs.arc_length_m[:, step] if obs.arc_length_m is not None else np.full(num, np.nan)
-            s = np.empty(num)
-            for a in range(num):
-                if np.isfinite(known[a]):  # the simulator tracks it already
-                    s[a] = self._progress[a].s_m = float(known[a])
+        first, last = self._steps, obs.step + 1
+        if last > len(self._s_m):
+            capacity = max(last, 2 * len(self._s_m))
+            self._s_m = np.concatenate([self._s_m[:first], np.zeros((capacity - first, num))])
+            self._v_mps = np.concatenate([self._v_mps[:first], np.zeros((capacity - first, num))])
+        for step in range(first, last):
+            known = obs.arc_length_m[:, step].tolist() if obs.arc_length_m is not None else [math.nan] * num
+            s = self._s_m[step]
+            for a, (progress, s_known) in enumerate(zip(self._progress, known)):
+                if math.isfinite(s_known):  # the simulator tracks it already
+                    s[a] = progress.s_m = s_known
                 else:
-                    s[a] = self._progress[a].update(float(obs.x_m[a, step]), float(obs.y_m[a, step]))[0]
-            v = np.hypot(obs.vx_mps[:, step], obs.vy_mps[:, step])
-            self._s_hist.append(s)
-            self._v_hist.append(v)
+                    s[a] = progress.update(float(obs.x_m[a, step]), float(obs.y_m[a, step]))[0]
+            self._v_mps[step] = np.hypot(obs.vx_mps[:, step], obs.vy_mps[:, step])
+        self._steps = max(self._steps, last)
 
     def arc_length_m(self, agent: int) -> float:
-        return float(self._s_hist[-1][agent])
+        return float(self._s_m[self._steps - 1, agent])
 
     def speed_mps(self, agent: int) -> float:
-        return float(self._v_hist[-1][agent])
+        return float(self._v_mps[self._steps - 1, agent])
 
     def accelerations(self, obs: Observation) -> np.ndarray:
         """(A,) the driver's accelerations at `obs.step` (computed once per step)."""
@@ -72,7 +81,7 @@ class OracleTraffic:
             raise SpecError(f"oracle: observations must move forward in time (step {obs.step} after "
                             f"{self._accel_step}); reset the policies for a new rollout")
         self._observe(obs)
-        s_hist, v_hist = np.stack(self._s_hist), np.stack(self._v_hist)  # (steps, A)
+        s_hist, v_hist = self._s_m[:self._steps], self._v_mps[:self._steps]  # (steps, A)
         if self._pending_locks is not None:
             self._state = self.driver.advance(self._state, self._pending_locks, s_hist[-1], v_hist[-1])
         self._accel, self._pending_locks = self.driver.accelerations(obs.step, s_hist, v_hist, self._state)
@@ -107,12 +116,12 @@ class OraclePolicy:
         s, v = traffic.arc_length_m(self.agent), traffic.speed_mps(self.agent)
         dt = traffic.context.dt_s
         steps = round(PLAN_HORIZON_S / dt)
-        s_plan, v_plan = np.empty(steps + 1), np.empty(steps + 1)
-        s_plan[0], v_plan[0] = s, v
-        for k in range(steps):  # the generator's integration: speed clamped at 0, trapezoidal position
-            v_plan[k + 1] = max(v_plan[k] + accel * dt, 0.0)
-            s_plan[k + 1] = s_plan[k] + 0.5 * (v_plan[k] + v_plan[k + 1]) * dt
+        s_plan, v_plan = [s], [v]
+        for _ in range(steps):  # the generator's integration: speed clamped at 0, trapezoidal position
+            v_next = max(v_plan[-1] + accel * dt, 0.0)
+            s_plan.append(s_plan[-1] + 0.5 * (v_plan[-1] + v_next) * dt)
+            v_plan.append(v_next)
         route = traffic.routes[self.agent]
-        x, y, heading = route.pose_at(s_plan)
+        x, y, heading = route.pose_at(np.array(s_plan))
         t = observation.t_s + dt * np.arange(steps + 1)
-        return PolicyOutput(Plan(t, x, y, heading, v_plan), {"acceleration_mps2": accel, "arc_length_m": s})
+        return PolicyOutput(Plan(t, x, y, heading, np.array(v_plan)), {"acceleration_mps2": accel, "arc_length_m": s})

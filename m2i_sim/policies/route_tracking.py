@@ -6,6 +6,9 @@ point over the whole route is ambiguous; searching a window around the last arc 
 
 from __future__ import annotations
 
+import bisect
+import math
+
 import numpy as np
 
 from m2i_sim.scenario.synthetic.routes import ROUTE_STEP_M, Route
@@ -19,6 +22,9 @@ class RouteProgress:
 
     `update(x, y)` projects a position onto the route's segments within a window around the last
     arc length and returns (s_m, lateral_m): the arc length and the signed lateral offset (left > 0).
+    The window holds about twenty segments: the projection is scalar arithmetic on the route's
+    points as Python floats (every simulated vehicle calls it every step; numpy calls on arrays this
+    small cost more than the arithmetic).
     """
 
     def __init__(self, route: Route, s0_m: float) -> None:
@@ -26,22 +32,33 @@ class RouteProgress:
         self.s_m = float(s0_m)
 
     def project(self, x_m: float, y_m: float) -> tuple[float, float]:
-        xy = self.route.xy_m
+        line = self.route.polyline
         lo = max(int((self.s_m - BACK_WINDOW_M) / ROUTE_STEP_M), 0)
-        hi = min(int((self.s_m + AHEAD_WINDOW_M) / ROUTE_STEP_M) + 2, len(xy))
+        hi = min(int((self.s_m + AHEAD_WINDOW_M) / ROUTE_STEP_M) + 2, len(line.x_m))
         if hi - lo < 2:
             lo = max(hi - 2, 0)
-        a, b = xy[lo:hi - 1], xy[lo + 1:hi]  # (K, 2) segments
-        seg = b - a
-        seg_len2 = np.maximum((seg**2).sum(axis=1), 1e-12)
-        p = np.array([x_m, y_m])
-        u = np.clip(((p - a) * seg).sum(axis=1) / seg_len2, 0.0, 1.0)
-        foot = a + u[:, None] * seg
-        d2 = ((p - foot) ** 2).sum(axis=1)
-        k = int(np.argmin(d2))
-        s = (lo + k + u[k]) * ROUTE_STEP_M
-        cross = seg[k, 0] * (p[1] - a[k, 1]) - seg[k, 1] * (p[0] - a[k, 0])
-        return float(s), float(np.sign(cross) * np.sqrt(d2[k]))
+        # The nearest point on the segments lo .. hi - 2 (the first of equally near ones, as numpy's argmin).
+        best_k, best_u, best_d2 = lo, 0.0, math.inf
+        k = lo
+        for ax, ay, sx, sy, len2 in zip(line.x_m[lo:hi - 1], line.y_m[lo:hi - 1], line.seg_x_m[lo:hi - 1],
+                                        line.seg_y_m[lo:hi - 1], line.seg_len2_m2[lo:hi - 1]):
+            u = ((x_m - ax) * sx + (y_m - ay) * sy) / len2
+            if u < 0.0:
+                u = 0.0
+            elif u > 1.0:
+                u = 1.0
+            ex, ey = x_m - (ax + u * sx), y_m - (ay + u * sy)
+            d2 = ex * ex + ey * ey
+            if not d2 >= best_d2:  # nearer, or NaN (which numpy's argmin takes, the first one)
+                best_k, best_u, best_d2 = k, u, d2
+                if math.isnan(d2):
+                    break
+            k += 1
+        k = best_k
+        cross = line.seg_x_m[k] * (y_m - line.y_m[k]) - line.seg_y_m[k] * (x_m - line.x_m[k])
+        distance = math.sqrt(best_d2)
+        lateral = distance if cross > 0.0 else -distance if cross < 0.0 else cross * distance  # np.sign(cross) * d
+        return (k + best_u) * ROUTE_STEP_M, lateral
 
     def update(self, x_m: float, y_m: float) -> tuple[float, float]:
         s, lateral = self.project(x_m, y_m)
@@ -58,7 +75,8 @@ class RouteLanes:
         # The route was resampled from the concatenated lanes: scale the lane ends to its length.
         ends = np.cumsum(lengths)
         self.ends_m = ends * (route.length_m / ends[-1])
+        self._ends_m: list[float] = self.ends_m.tolist()
 
     def lane_at(self, s_m: float) -> tuple[str, str, int]:
-        k = min(int(np.searchsorted(self.ends_m, s_m, side="right")), len(self.lanes) - 1)
+        k = min(bisect.bisect_right(self._ends_m, s_m), len(self.lanes) - 1)
         return self.lanes[k]

@@ -107,8 +107,9 @@ def time_to_cover(distance_m: np.ndarray, speed_mps: np.ndarray, accel_mps2: np.
     v = np.maximum(speed_mps, 0.0)
     top = np.maximum(np.maximum(top_speed_mps, v), MIN_SPEED_FOR_ETA_MPS)
     d = np.maximum(distance_m, 0.0)
-    d_acc = (top**2 - v**2) / (2 * accel_mps2)
-    t_partial = (np.sqrt(v**2 + 2 * accel_mps2 * d) - v) / accel_mps2
+    v2, twice_accel = v**2, 2 * accel_mps2
+    d_acc = (top**2 - v2) / twice_accel
+    t_partial = (np.sqrt(v2 + twice_accel * d) - v) / accel_mps2
     t_full = (top - v) / accel_mps2 + (d - d_acc) / top
     return np.where(d <= d_acc, t_partial, t_full)
 
@@ -151,13 +152,55 @@ class OracleDriver:
         i_minor = tables.zone_a_minor[route_index[zi], route_index[zj], zz]
         j_minor = tables.zone_a_minor[route_index[zj], route_index[zi], zz]
         m = np.nonzero(self.is_merge)[0]  # the merge triples, sliced once (`_merge_leaders` runs every step)
-        self.merge = dict(i=zi[m], j=zj[m], i_merge_m=self.i_merge_m[m], j_merge_m=self.j_merge_m[m],
-                          i_minor=i_minor[m], j_minor=j_minor[m], half_m=0.5 * (length_m[zi] + length_m[zj])[m])
+        self.merge = {"i": zi[m], "j": zj[m], "i_merge_m": self.i_merge_m[m], "j_merge_m": self.j_merge_m[m],
+                      "i_minor": i_minor[m], "j_minor": j_minor[m], "half_m": 0.5 * (length_m[zi] + length_m[zj])[m]}
         # The reverse triple (j, i, z) of each triple, for resolving mutual yields.
         index_of = {(int(i), int(j), int(z)): n for n, (i, j, z) in enumerate(zip(zi, zj, zz))}
         self.zone_reverse = np.array([index_of[(int(j), int(i), int(z))] for i, j, z in zip(zi, zj, zz)], np.int64)
         self.zone_priority = tables.priority[route_index[zi]]
         self.behaviour_zone = self._behaviour_zone()
+        self._precompute_step_constants()
+
+    def _precompute_step_constants(self) -> None:
+        """What `accelerations` would otherwise gather or derive anew every step from the fixed
+        setup: index arrays into the flattened tables and per-pair / per-triple constants. The
+        driver runs every step on arrays of a few dozen entries, where each numpy call costs more
+        than its arithmetic; each constant is the same expression the step computed, so the results
+        are bitwise the same."""
+        tables, route_index, num = self.tables, self.route_index, len(self.route_index)
+        p = self.params
+        n_max = tables.heading_rad.shape[1]
+        self._flat_speed_cap = tables.speed_cap_mps.reshape(-1)
+        self._cap_base = route_index * n_max  # (A,) row offsets into the flat speed caps
+        self._neg_comfort_decel = -p.comfort_decel_mps2
+        self._max_reaction_steps = int(p.reaction_steps.max(initial=0))
+        self._reaction_s = (p.reaction_steps * self.dt_s)[:, None]  # (A, 1) each driver's delay
+        # Ordered pairs (i, j): car following.
+        i, j = self.pair_i, self.pair_j
+        ri, rj = route_index[i], route_index[j]
+        self._pair_flat = i * num + j  # into flattened (A, A) arrays
+        self._pair_proj_base = (ri * len(tables.routes) + rj) * n_max  # into the flat projection tables
+        self._flat_proj_index = tables.proj_index.reshape(-1)
+        self._flat_proj_dist = tables.proj_dist_m.reshape(-1)
+        self._flat_heading = tables.heading_rad.reshape(-1)
+        self._pair_heading_i_base, self._pair_heading_j_base = ri * n_max, rj * n_max
+        self._pair_last_j = self.last_sample[j]
+        self._pair_width_j, self._pair_length_j = self.width_m[j], self.length_m[j]
+        self._pair_half_width_i, self._pair_half_length_i = 0.5 * self.width_m[i], 0.5 * self.length_m[i]
+        # Conflict triples (i, j, z): gap acceptance.
+        zi, zj, rev = self.zone_i, self.zone_j, self.zone_reverse
+        self._zone_flat = zi * num + zj
+        self._zone_not_merge = ~self.is_merge
+        self._zone_length_m = self.i_exit_m - self.i_enter_m
+        self._zone_stop_decel = 2 * 1.5 * p.comfort_decel_mps2[zi]
+        self._zone_brake_decel = 2 * p.comfort_decel_mps2[zi]
+        pr_i, pr_j = self.zone_priority, self.zone_priority[rev]
+        self._zone_priority_higher, self._zone_priority_equal = pr_i > pr_j, pr_i == pr_j
+        self._zone_i_lower, self._zone_i_higher = zi < zj, zi > zj
+        # Merge triples.
+        mg = self.merge
+        mg["flat"] = mg["i"] * num + mg["j"]
+        mg["min_gap_m"] = p.min_gap_m[mg["i"]]
 
     def _behaviour_zone(self) -> int:
         """The first conflict zone of the behaving agent against its partner, or -1."""
@@ -167,11 +210,13 @@ class OracleDriver:
 
     def _perceived(self, step: int, s_hist: np.ndarray, v_hist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(A, A) arc length and speed of agent j as perceived by driver i (delayed, extrapolated)."""
-        lag = np.minimum(self.params.reaction_steps, step)  # (A,)
-        rows = step - lag
-        s_seen = s_hist[rows[:, None], np.arange(s_hist.shape[1])[None, :]]  # (A, A)
-        v_seen = v_hist[rows[:, None], np.arange(s_hist.shape[1])[None, :]]
-        return s_seen + v_seen * (lag * self.dt_s)[:, None], v_seen
+        if step >= self._max_reaction_steps:  # every driver's full delay fits in the history (all but the start)
+            rows, lag_s = step - self.params.reaction_steps, self._reaction_s
+        else:
+            lag = np.minimum(self.params.reaction_steps, step)  # (A,)
+            rows, lag_s = step - lag, (lag * self.dt_s)[:, None]
+        s_seen, v_seen = s_hist[rows], v_hist[rows]  # (A, A): row i is what driver i saw
+        return s_seen + v_seen * lag_s, v_seen
 
     def initial_state(self) -> DriverState:
         return DriverState(go_locked=np.zeros(len(self.zone_i), bool))
@@ -185,21 +230,22 @@ class OracleDriver:
         s_seen, v_seen = self._perceived(step, s_hist, v_hist)
         time_s = step * self.dt_s
 
-        desired = p.desired_speed_mps.copy()
-        max_accel = p.max_accel_mps2.copy()
-        critical_gap = p.critical_gap_s.copy()
+        # The parameters as the behaviour changes them now (copied only then: they are read-only below).
+        desired, max_accel, critical_gap = p.desired_speed_mps, p.max_accel_mps2, p.critical_gap_s
         if b.kind == Behaviour.HESITATE and b.start_s <= time_s < b.start_s + b.duration_s:
+            desired = desired.copy()
             desired[b.agent] *= b.factor
         if b.kind == Behaviour.SPEED_UP and time_s >= b.start_s:
+            desired, max_accel, critical_gap = desired.copy(), max_accel.copy(), critical_gap.copy()
             desired[b.agent] *= b.factor
             max_accel[b.agent] *= 1.3
             critical_gap[b.agent] *= 0.4
         # (np.minimum/np.maximum rather than np.clip: this runs ~100 times per scene on tiny arrays)
         k = np.minimum(np.maximum(s / ROUTE_STEP_M, 0).astype(np.int64), self.last_sample)
-        cap = self.tables.speed_cap_mps[self.route_index, k]
+        cap = self._flat_speed_cap[self._cap_base + k]  # speed_cap_mps[route_index, k]
         desired = np.maximum(np.minimum(desired, cap), 0.1)
         free = max_accel * (1.0 - (v / desired) ** IDM_EXPONENT)
-        free = np.maximum(free, -p.comfort_decel_mps2)
+        free = np.maximum(free, self._neg_comfort_decel)
 
         # Obstacles: (agent, gap_m, speed of the obstacle along the agent's path).
         obst_agent, obst_gap, obst_speed = self._leaders(s, v, s_seen, v_seen)
@@ -213,51 +259,55 @@ class OracleDriver:
         if len(obst_agent):
             va = v[obst_agent]
             dv = va - obst_speed
+            accel_o, comfort_o = max_accel[obst_agent], p.comfort_decel_mps2[obst_agent]
             s_star = p.min_gap_m[obst_agent] + np.maximum(
-                0.0, va * p.headway_s[obst_agent]
-                + va * dv / (2 * np.sqrt(max_accel[obst_agent] * p.comfort_decel_mps2[obst_agent])))
-            idm = free[obst_agent] - max_accel[obst_agent] * (s_star / np.maximum(obst_gap, 0.1)) ** 2
+                0.0, va * p.headway_s[obst_agent] + va * dv / (2 * np.sqrt(accel_o * comfort_o)))
+            idm = free[obst_agent] - accel_o * (s_star / np.maximum(obst_gap, 0.1)) ** 2
             # IDM over-brakes when an obstacle is close but slow to close in; brake no harder than
             # comfort or what stopping short of it takes, whichever is more (kinematic need).
             need = np.maximum(dv, 0.0) ** 2 / (2 * np.maximum(obst_gap - 0.5, 0.1))
             need[len(need) - len(merge_need):] = merge_need
-            idm = np.maximum(idm, -np.maximum(p.comfort_decel_mps2[obst_agent], need))
+            idm = np.maximum(idm, -np.maximum(comfort_o, need))
             np.minimum.at(accel, obst_agent, idm)
         accel = self._late_brake(accel, s, v, state)
         return np.minimum(np.maximum(accel, -MAX_DECEL_MPS2), max_accel), go_locked
 
     def _leaders(self, s: np.ndarray, v: np.ndarray, s_seen: np.ndarray, v_seen: np.ndarray):
         """Agents occupying each driver's path ahead: (driver, gap_m, speed along the driver's path)."""
-        i, j = self.pair_i, self.pair_j
-        ri, rj = self.route_index[i], self.route_index[j]
-        k_j = np.minimum(np.maximum(np.rint(s_seen[i, j] / ROUTE_STEP_M), 0).astype(np.int64), self.last_sample[j])
-        near = self.tables.proj_index[ri, rj, k_j]
-        lateral = self.tables.proj_dist_m[ri, rj, k_j]
-        heading_i = self.tables.heading_rad[ri, near]
-        heading_j = self.tables.heading_rad[rj, k_j]
-        cos, sin = np.abs(np.cos(heading_j - heading_i)), np.abs(np.sin(heading_j - heading_i))
-        across_j = 0.5 * (cos * self.width_m[j] + sin * self.length_m[j])
-        along_j = 0.5 * (cos * self.length_m[j] + sin * self.width_m[j])
+        i = self.pair_i
+        s_ij, v_ij = s_seen.take(self._pair_flat), v_seen.take(self._pair_flat)  # s_seen[i, j], v_seen[i, j]
+        k_j = np.minimum(np.maximum(np.rint(s_ij / ROUTE_STEP_M), 0).astype(np.int64), self._pair_last_j)
+        cell = self._pair_proj_base + k_j
+        near = self._flat_proj_index[cell]  # proj_index[ri, rj, k_j]
+        lateral = self._flat_proj_dist[cell]
+        heading_i = self._flat_heading[self._pair_heading_i_base + near]  # heading_rad[ri, near]
+        heading_j = self._flat_heading[self._pair_heading_j_base + k_j]
+        relative = heading_j - heading_i
+        cos_signed = np.cos(relative)
+        cos, sin = np.abs(cos_signed), np.abs(np.sin(relative))
+        width_j, length_j = self._pair_width_j, self._pair_length_j
+        across_j = 0.5 * (cos * width_j + sin * length_j)
+        along_j = 0.5 * (cos * length_j + sin * width_j)
         ahead_m = near * ROUTE_STEP_M - s[i]
-        occupies = lateral < 0.5 * self.width_m[i] + across_j + LATERAL_CLEARANCE_M
-        gap = ahead_m - 0.5 * self.length_m[i] - along_j
+        occupies = lateral < self._pair_half_width_i + across_j + LATERAL_CLEARANCE_M
+        gap = ahead_m - self._pair_half_length_i - along_j
         keep = occupies & (ahead_m > 0) & (gap < LOOKAHEAD_M)
-        speed_along = np.maximum(v_seen[i, j] * np.cos(heading_j - heading_i), 0.0)
+        speed_along = np.maximum(v_ij * cos_signed, 0.0)
         return i[keep], gap[keep], speed_along[keep]
 
     def _yields(self, s, v, s_seen, v_seen, desired, max_accel, critical_gap, state: DriverState):
         """Stop lines of the drivers that must yield at a conflict zone: (driver, gap_m to the line)."""
-        i, j = self.zone_i, self.zone_j
+        i = self.zone_i
         if not len(i):
             return i, np.zeros(0), np.zeros(0, bool)
-        p = self.params
         s_i, v_i = s[i], v[i]
-        s_j, v_j = s_seen[i, j], v_seen[i, j]
-        active = (s_i < self.i_exit_m) & (s_j < self.j_exit_m) & (self.i_enter_m - s_i < LOOKAHEAD_M)
+        s_j, v_j = s_seen.take(self._zone_flat), v_seen.take(self._zone_flat)  # s_seen[i, j], v_seen[i, j]
+        to_line = self.i_enter_m - s_i
+        active = (s_i < self.i_exit_m) & (s_j < self.j_exit_m) & (to_line < LOOKAHEAD_M)
         i_inside = s_i >= self.i_enter_m
         j_inside = s_j >= self.j_enter_m
-        to_line = self.i_enter_m - s_i
-        stopping = v_i**2 / (2 * 1.5 * p.comfort_decel_mps2[i])
+        v_i2 = v_i**2
+        stopping = v_i2 / self._zone_stop_decel
         # Too close to stop comfortably: keep going, unless the other is already in the zone.
         committed = i_inside | ((stopping > to_line) & ~j_inside)
         t_i_clear = time_to_cover(self.i_exit_m - s_i, v_i, max_accel[i], desired[i])
@@ -265,24 +315,26 @@ class OracleDriver:
         speed_j = np.maximum(v_j, MIN_SPEED_FOR_ETA_MPS)
         t_j_arrive = np.where(j_inside, 0.0, np.maximum(self.j_enter_m - s_j, 0.0) / speed_j)
         t_j_clear = (self.j_exit_m - s_j) / speed_j
-        i_first = t_i_clear + critical_gap[i] < t_j_arrive
-        j_first = t_j_clear + critical_gap[i] < t_i_arrive  # it will be through before we get there
+        gap_i = critical_gap[i]
+        i_first = t_i_clear + gap_i < t_j_arrive
+        j_first = t_j_clear + gap_i < t_i_arrive  # it will be through before we get there
         # Merges are not gap-accepted at a stop line: the driver falls in behind whoever is nearer
         # the merge point (`_merge_leaders`), like zip merging.
-        wants_yield = active & ~committed & ~i_first & ~j_first & ~self.is_merge
+        wants_yield = active & ~committed & ~i_first & ~j_first & self._zone_not_merge
         # Both would yield: the one with right of way, then the earlier arrival, then the lower index goes.
         rev = self.zone_reverse
         mutual = wants_yield & wants_yield[rev]
-        pr_i, pr_j = self.zone_priority, self.zone_priority[rev]
         arrive_i = t_i_arrive
         arrive_j = t_i_arrive[rev]
-        wins = (pr_i > pr_j) | ((pr_i == pr_j) & ((arrive_i < arrive_j) | ((arrive_i == arrive_j) & (i < j))))
+        wins = self._zone_priority_higher | (self._zone_priority_equal & (
+            (arrive_i < arrive_j) | ((arrive_i == arrive_j) & self._zone_i_lower)))
         yields = wants_yield & ~(mutual & wins) & ~(state.go_locked & active)
         # Both already in the zone (one stalled there): the one further through goes, the other stops.
-        progress = (s_i - self.i_enter_m) / (self.i_exit_m - self.i_enter_m)
-        behind = (progress < progress[rev]) | ((progress == progress[rev]) & (i > j))
-        yields |= active & i_inside & j_inside & behind & ~self.is_merge
-        near = to_line < v_i**2 / (2 * p.comfort_decel_mps2[i]) + 2.0 * v_i + 2.0
+        progress = (s_i - self.i_enter_m) / self._zone_length_m
+        progress_j = progress[rev]
+        behind = (progress < progress_j) | ((progress == progress_j) & self._zone_i_higher)
+        yields |= active & i_inside & j_inside & behind & self._zone_not_merge
+        near = to_line < v_i2 / self._zone_brake_decel + 2.0 * v_i + 2.0
         # Only a choice to pass first is kept; "it will be through before I get there" is re-checked
         # every step, since the other may stall in the zone.
         go_locked = active & ~yields & ((near & i_first) | state.go_locked)
@@ -306,27 +358,30 @@ class OracleDriver:
         the deceleration the situation justifies).
         """
         mg = self.merge
-        i, j = mg["i"], mg["j"]
+        i = mg["i"]
         if not len(i):
             return i, np.zeros(0), np.zeros(0), np.zeros(0)
+        v_i = v[i]
+        s_j, v_j = s_seen.take(mg["flat"]), v_seen.take(mg["flat"])  # s_seen[i, j], v_seen[i, j]
         to_merge_i = mg["i_merge_m"] - s[i]
-        to_merge_j = mg["j_merge_m"] - s_seen[i, j]
+        to_merge_j = mg["j_merge_m"] - s_j
         ahead_by = to_merge_i - to_merge_j  # > 0: the other is nearer the merge point
         half = mg["half_m"]
         # Arrival order at the merge point (a vehicle stopped far from it is not in the way).
-        t_i = to_merge_i / np.maximum(v[i], 1.0)
-        t_j = np.maximum(to_merge_j, 0.0) / np.maximum(v_seen[i, j], MIN_SPEED_FOR_ETA_MPS)
+        t_i = to_merge_i / np.maximum(v_i, 1.0)
+        to_merge_j_ahead = np.maximum(to_merge_j, 0.0)
+        t_j = to_merge_j_ahead / np.maximum(v_j, MIN_SPEED_FOR_ETA_MPS)
         i_goes_first = np.where(mg["i_minor"], t_i + 0.5 * critical_gap[i] < t_j,
                                 np.where(mg["j_minor"], ~((t_j + 0.5 < t_i) & (ahead_by > half)), t_i < t_j))
         keep = ((to_merge_i > 0) & (to_merge_i < LOOKAHEAD_M) & (to_merge_j > -LOOKAHEAD_M)
                 & (t_j < MERGE_HORIZON_S) & ~i_goes_first)
         gap = ahead_by - half
         # Falling back behind the leader only has to be done by the time the merge point is reached.
-        time_left = np.maximum(to_merge_i / np.maximum(v[i], 1.0), 0.5)
-        deficit = np.maximum(self.params.min_gap_m[i] - gap, 0.0)
-        closing = np.maximum(v[i] - v_seen[i, j], 0.0)
-        need = 2 * deficit / time_left**2 + closing**2 / (2 * np.maximum(gap + to_merge_j.clip(min=0), 1.0))
-        return i[keep], gap[keep], v_seen[i, j][keep], need[keep]
+        time_left = np.maximum(t_i, 0.5)
+        deficit = np.maximum(mg["min_gap_m"] - gap, 0.0)
+        closing = np.maximum(v_i - v_j, 0.0)
+        need = 2 * deficit / time_left**2 + closing**2 / (2 * np.maximum(gap + to_merge_j_ahead, 1.0))
+        return i[keep], gap[keep], v_j[keep], need[keep]
 
     def _late_brake(self, accel: np.ndarray, s: np.ndarray, v: np.ndarray, state: DriverState) -> np.ndarray:
         b = self.behaviour

@@ -37,6 +37,22 @@ class ZoneKind(enum.IntEnum):
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
+class RoutePolyline:
+    """A route's centre line as Python floats, for per-step scalar projections (`RouteProgress`):
+    indexing lists of floats is fast where indexing numpy arrays element by element is not.
+
+    x_m, y_m: (n,) the points; seg_x_m, seg_y_m: (n - 1,) each segment (next point minus this one);
+    seg_len2_m2: (n - 1,) its squared length, at least 1e-12.
+    """
+
+    x_m: list[float]
+    y_m: list[float]
+    seg_x_m: list[float]
+    seg_y_m: list[float]
+    seg_len2_m2: list[float]
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
 class Route:
     """A route resampled at `ROUTE_STEP_M`.
 
@@ -59,14 +75,28 @@ class Route:
     def length_m(self) -> float:
         return (len(self.xy_m) - 1) * ROUTE_STEP_M
 
+    @functools.cached_property
+    def polyline(self) -> RoutePolyline:
+        """The centre line and its segments as Python floats (made on first use)."""
+        seg = np.diff(self.xy_m, axis=0)  # (n - 1, 2)
+        len2 = np.maximum((seg**2).sum(axis=1), 1e-12)
+        return RoutePolyline(self.xy_m[:, 0].tolist(), self.xy_m[:, 1].tolist(), seg[:, 0].tolist(),
+                             seg[:, 1].tolist(), len2.tolist())
+
     def pose_at(self, s_m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Position and heading at arc lengths `s_m` (any shape), linearly interpolated."""
-        u = np.clip(np.asarray(s_m) / ROUTE_STEP_M, 0.0, len(self.xy_m) - 1.000001)
+        # (the ndarray method: np.clip's Python wrapper costs more than the clip on a dozen samples)
+        u = (np.asarray(s_m) / ROUTE_STEP_M).clip(0.0, len(self.xy_m) - 1.000001)
         k = u.astype(np.int64)
         w = u - k
-        xy = self.xy_m[k] * (1 - w)[..., None] + self.xy_m[k + 1] * w[..., None]
-        dh = np.angle(np.exp(1j * (self.heading_rad[k + 1] - self.heading_rad[k])))
-        return xy[..., 0], xy[..., 1], self.heading_rad[k] + w * dh
+        x, y, rest = self.xy_m[:, 0], self.xy_m[:, 1], 1 - w
+        heading = self.heading_rad[k] + w * self._heading_step_rad[k]
+        return x[k] * rest + x[k + 1] * w, y[k] * rest + y[k + 1] * w, heading
+
+    @functools.cached_property
+    def _heading_step_rad(self) -> np.ndarray:
+        """(n - 1,) the heading change from each sample to the next, wrapped to (-pi, pi]."""
+        return np.angle(np.exp(1j * np.diff(self.heading_rad)))
 
     def speed_cap_at(self, s_m: np.ndarray) -> np.ndarray:
         k = np.clip((np.asarray(s_m) / ROUTE_STEP_M).astype(np.int64), 0, len(self.xy_m) - 1)
@@ -74,7 +104,9 @@ class Route:
 
     def project(self, xy_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Arc length of the nearest route point and distance to it, for points (..., 2)."""
-        d = np.linalg.norm(np.asarray(xy_m)[..., None, :] - self.xy_m, axis=-1)  # (..., n)
+        p = np.asarray(xy_m, dtype=np.float64)
+        dx, dy = p[..., 0, None] - self.xy_m[:, 0], p[..., 1, None] - self.xy_m[:, 1]  # (..., n)
+        d = np.sqrt(dx * dx + dy * dy)  # (np.linalg.norm's arithmetic, without its overhead)
         k = d.argmin(axis=-1)
         return k * ROUTE_STEP_M, np.take_along_axis(d, k[..., None], axis=-1)[..., 0]
 
