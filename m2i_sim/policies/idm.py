@@ -9,9 +9,12 @@ crossing traffic: that blindness is what the baseline is there to show.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from highway_env.road.road import Road
 from highway_env.vehicle.behavior import IDMVehicle
+from highway_env.vehicle.kinematics import Vehicle
 
 from m2i_sim.errors import SpecError
 from m2i_sim.policies.plan import Plan
@@ -23,12 +26,28 @@ LANE_SWITCH_AHEAD_M = 1.0  # target the route's next lane this far before the cu
 INTENT_HORIZON_S = 3.0
 
 
+def bicycle_step(vehicle: Vehicle, dt: float) -> None:
+    """highway-env's `Vehicle.step` (its kinematic bicycle model) for a vehicle that is not crashed and
+    has no pending impact: the same arithmetic in the same order on Python floats, so the same state
+    bitwise (highway-env 1.12, tests/test_loop_speed.py checks it), without numpy's scalar calls and
+    the velocity array it makes each step, which cost more than the model."""
+    vehicle.clip_actions()
+    beta = math.atan(1 / 2 * math.tan(vehicle.action["steering"]))
+    speed, course = vehicle.speed, vehicle.heading + beta
+    position = vehicle.position
+    position[0] += speed * math.cos(course) * dt
+    position[1] += speed * math.sin(course) * dt
+    vehicle.heading += speed * math.sin(beta) / (vehicle.LENGTH / 2) * dt
+    vehicle.speed += vehicle.action["acceleration"] * dt
+    vehicle.on_state_update()
+
+
 class RouteIDMVehicle(IDMVehicle):
     """highway-env's IDM vehicle on a fixed route, with cheap lane bookkeeping.
 
     Stock highway-env finds a vehicle's lane by searching every lane of the network each step
     (~1-2 ms on our roads); this one reads it off its route. Lane changes (MOBIL) are off: the
-    route says which lanes it drives.
+    route says which lanes it drives. Its `step` is `bicycle_step` (the same state bitwise).
     """
 
     def __init__(self, road: Road, position: np.ndarray, heading: float, speed: float, route: Route,
@@ -48,6 +67,14 @@ class RouteIDMVehicle(IDMVehicle):
         self.progress.update(float(self.position[0]), float(self.position[1]))
         self.lane_index = self.route_lanes.lane_at(self.progress.s_m)
         self.lane = self.road.network.get_lane(self.lane_index)
+
+    def step(self, dt: float) -> None:
+        """`IDMVehicle.step`: the decision timer, then the bicycle model."""
+        if self.crashed or self.impact is not None:  # never with collisions off; highway-env's own handling
+            super().step(dt)
+            return
+        self.timer += dt
+        bicycle_step(self, dt)
 
 
 class IdmPolicy:

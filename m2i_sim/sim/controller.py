@@ -9,8 +9,11 @@ vehicle lags (or leads) where the plan says it should be now. Both inputs are bo
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
+import itertools
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -50,45 +53,156 @@ class Control:
     cross_error_m: float  # distance from the plan's path
 
 
-def _nearest_on_path(xy: np.ndarray, p: np.ndarray) -> tuple[int, float, float]:
-    """Segment index, fraction along it and distance of the path point nearest to p."""
-    a, b = xy[:-1], xy[1:]
-    seg = b - a
-    len2 = np.maximum((seg**2).sum(axis=1), 1e-12)
-    u = np.clip(((p - a) * seg).sum(axis=1) / len2, 0.0, 1.0)
-    d2 = ((a + u[:, None] * seg - p) ** 2).sum(axis=1)
-    k = int(np.argmin(d2))
-    return k, float(u[k]), math.sqrt(float(d2[k]))
+def interp(x: float, xp: Sequence[float], fp: Sequence[float]) -> float:
+    """`np.interp(x, xp, fp)` for one x, with the same arithmetic (bitwise the same result).
+
+    xp: non-decreasing sample points (a list: indexing numpy arrays element by element is slow);
+    fp: the values there. Outside [xp[0], xp[-1]] it holds the end values. One numpy call on a
+    handful of numbers costs several microseconds, and the closed loop makes thousands of them.
+    """
+    if math.isnan(x):
+        return fp[0] if len(xp) == 1 else x  # (numpy answers a single sample's value for any x)
+    return _interp_at(x, _bracket(x, xp), xp, fp)
 
 
-def track(plan: Plan, t_s: float, x_m: float, y_m: float, heading_rad: float, speed_mps: float,
+def _bracket(x: float, xp: Sequence[float]) -> int:
+    """Which sample numpy's interpolation of `x` (not NaN) starts from: -1 before xp[0], len(xp) - 1
+    at or after xp[-1], else the j with xp[j] <= x < xp[j + 1] (found once for several fp)."""
+    n = len(xp)
+    if x >= xp[n - 1]:
+        return n - 1
+    if x < xp[0]:
+        return -1
+    return bisect.bisect_right(xp, x) - 1
+
+
+def _interp_at(x: float, j: int, xp: Sequence[float], fp: Sequence[float]) -> float:
+    """`np.interp`'s value at x from its bracket j (`_bracket`)."""
+    if j < 0:
+        return fp[0]
+    if j == len(xp) - 1 or xp[j] == x:
+        return fp[j]
+    slope = (fp[j + 1] - fp[j]) / (xp[j + 1] - xp[j])
+    value = slope * (x - xp[j]) + fp[j]
+    if math.isnan(value):  # numpy's fallbacks for a NaN result (infinite samples)
+        value = slope * (x - xp[j + 1]) + fp[j + 1]
+        if math.isnan(value) and fp[j] == fp[j + 1]:
+            value = fp[j]
+    return value
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class PlanSamples:
+    """A plan's samples as Python floats, made once per plan for the simulator's per-step math.
+
+    The controller works on a window of about twenty points a step and the simulator reads one
+    state a step; on lists of floats that is plain arithmetic, where numpy would spend most of its
+    time making tiny arrays. The queries give bitwise what the `Plan` methods of the same names do.
+    step_m: (T - 1,) the distances between consecutive points.
+    """
+
+    plan: Plan
+    t_s: list[float]
+    x_m: list[float]
+    y_m: list[float]
+    heading_rad: list[float]
+    speed_mps: list[float]
+    step_m: list[float]
+
+    @staticmethod
+    def of(plan: Plan) -> PlanSamples:
+        x, y = plan.x_m, plan.y_m
+        dx, dy = x[1:] - x[:-1], y[1:] - y[:-1]
+        return PlanSamples(plan, plan.t_s.tolist(), x.tolist(), y.tolist(), plan.heading_rad.tolist(),
+                           plan.speed_mps.tolist(), np.sqrt(dx * dx + dy * dy).tolist())
+
+    def acceleration_at(self, t_s: float, window_s: float = 0.5) -> float:
+        """`Plan.acceleration_at`: the speed profile's mean acceleration over [t, t + window_s]."""
+        t = self.t_s
+        if t_s < t[0] or t_s >= t[-1]:
+            return 0.0
+        end = min(t_s + window_s, t[-1])
+        if end - t_s < 1e-6:
+            return 0.0
+        return (interp(end, t, self.speed_mps) - interp(t_s, t, self.speed_mps)) / (end - t_s)
+
+    def covers(self, t_s: float) -> bool:
+        """Whether the plan covers scene time `t_s` (`Plan.positions_at`'s second output)."""
+        return self.t_s[0] - 1e-9 <= t_s <= self.t_s[-1] + 1e-9
+
+    def position_at(self, t_s: float) -> tuple[float, float]:
+        """(x_m, y_m) at one time (`Plan.positions_at` for one time)."""
+        if math.isnan(t_s):
+            return t_s, t_s
+        j = _bracket(t_s, self.t_s)
+        return _interp_at(t_s, j, self.t_s, self.x_m), _interp_at(t_s, j, self.t_s, self.y_m)
+
+    def state_at(self, t_s: float) -> tuple[float, float, float, float]:
+        """(x_m, y_m, heading_rad, speed_mps) at one time; speed 0 after the plan's end (`Plan.state_at`)."""
+        t = self.t_s
+        if math.isnan(t_s):
+            return t_s, t_s, t_s, 0.0
+        j = _bracket(t_s, t)
+        speed = _interp_at(t_s, j, t, self.speed_mps) if t_s <= t[-1] + 1e-9 else 0.0
+        return (_interp_at(t_s, j, t, self.x_m), _interp_at(t_s, j, t, self.y_m),
+                _interp_at(t_s, j, t, self.heading_rad), speed)
+
+
+def _nearest_on_path(xs: Sequence[float], ys: Sequence[float], px: float, py: float) -> tuple[int, float, float]:
+    """Segment index, fraction along it and distance of the point on the path (xs, ys) nearest to
+    (px, py); the first of equally near segments."""
+    best_k, best_u, best_d2 = 0, 0.0, math.inf
+    for k in range(len(xs) - 1):
+        ax, ay = xs[k], ys[k]
+        sx, sy = xs[k + 1] - ax, ys[k + 1] - ay
+        len2 = max(sx * sx + sy * sy, 1e-12)
+        u = ((px - ax) * sx + (py - ay) * sy) / len2
+        if u < 0.0:
+            u = 0.0
+        elif u > 1.0:
+            u = 1.0
+        ex, ey = ax + u * sx - px, ay + u * sy - py
+        d2 = ex * ex + ey * ey
+        if not d2 >= best_d2:  # nearer, or NaN (which numpy's argmin takes, the first one)
+            best_k, best_u, best_d2 = k, u, d2
+            if math.isnan(d2):
+                break
+    return best_k, best_u, math.sqrt(best_d2)
+
+
+def track(plan: Plan | PlanSamples, t_s: float, x_m: float, y_m: float, heading_rad: float, speed_mps: float,
           length_m: float, config: ControllerConfig) -> Control:
-    """The inputs that follow `plan` from the vehicle state at scene time `t_s`."""
+    """The inputs that follow `plan` from the vehicle state at scene time `t_s` (pass `PlanSamples`
+    when tracking the same plan over several steps: they are then made once)."""
+    samples = plan if isinstance(plan, PlanSamples) else PlanSamples.of(plan)
+    plan = samples.plan
+    t = samples.t_s
     # Only the part of the plan from shortly before now to past the look-ahead matters.
-    start = max(int(np.searchsorted(plan.t_s, t_s)) - 2, 0)
+    start = max(bisect.bisect_left(t, t_s) - 2, 0)
     reach_s = t_s + WINDOW_S + config.lookahead_min_m / max(speed_mps, 1.0)
-    stop = max(int(np.searchsorted(plan.t_s, reach_s)) + 1, start + 2)
-    xy = np.stack([plan.x_m[start:stop], plan.y_m[start:stop]], axis=-1)
-    s_cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
-    p = np.array([x_m, y_m])
-    if len(xy) < 2 or s_cum[-1] < 1e-3:  # a standing plan: stop where it stands
+    stop = min(max(bisect.bisect_left(t, reach_s) + 1, start + 2), len(t))
+    xs, ys = samples.x_m[start:stop], samples.y_m[start:stop]
+    s_cum = [0.0, *itertools.accumulate(samples.step_m[start:stop - 1])]  # arc length along the window
+    if len(xs) < 2 or s_cum[-1] < 1e-3:  # a standing plan: stop where it stands
         ref_x, ref_y, _, _ = plan.state_at(t_s)
         along = float(np.dot([ref_x - x_m, ref_y - y_m], [math.cos(heading_rad), math.sin(heading_rad)]))
         accel = config.position_gain_1ps2 * along - config.speed_gain_1ps * speed_mps
         accel = min(max(accel, -config.max_decel_mps2), config.max_accel_mps2)
         return Control(accel, 0.0, along, 0.0)
-    k, u, cross = _nearest_on_path(xy, p)
+    k, u, cross = _nearest_on_path(xs, ys, x_m, y_m)
     s_here = s_cum[k] + u * (s_cum[k + 1] - s_cum[k])
 
     # Steering: pure pursuit on the look-ahead point.
     lookahead = max(config.lookahead_min_m, speed_mps * config.lookahead_time_s)
     s_target = s_here + lookahead
     if s_target <= s_cum[-1]:
-        target = np.array([np.interp(s_target, s_cum, xy[:, 0]), np.interp(s_target, s_cum, xy[:, 1])])
+        j = _bracket(s_target, s_cum)
+        target_x, target_y = _interp_at(s_target, j, s_cum, xs), _interp_at(s_target, j, s_cum, ys)
     else:  # past the plan's end: extend it along its final heading (its last steps may stand still)
-        end_heading = float(plan.heading_rad[start + len(xy) - 1])
-        target = xy[-1] + np.array([math.cos(end_heading), math.sin(end_heading)]) * (s_target - s_cum[-1])
-    dx, dy = target[0] - x_m, target[1] - y_m
+        end_heading = float(plan.heading_rad[stop - 1])
+        beyond_m = s_target - s_cum[-1]
+        target_x, target_y = xs[-1] + math.cos(end_heading) * beyond_m, ys[-1] + math.sin(end_heading) * beyond_m
+    dx, dy = target_x - x_m, target_y - y_m
     alpha = math.atan2(dy, dx) - heading_rad
     alpha = math.atan2(math.sin(alpha), math.cos(alpha))
     distance = max(math.hypot(dx, dy), 1e-3)
@@ -99,10 +213,10 @@ def track(plan: Plan, t_s: float, x_m: float, y_m: float, heading_rad: float, sp
 
     # Speed: feed-forward + feedback on where and how fast the plan says to be one step on.
     # The plan's points are timed: where it should be now is its arc length at time t.
-    s_ref = float(np.interp(t_s, plan.t_s[start:stop], s_cum))
-    ref_speed = float(np.interp(t_s, plan.t_s, plan.speed_mps)) if t_s <= plan.end_s else 0.0
+    s_ref = interp(t_s, t[start:stop], s_cum)
+    ref_speed = interp(t_s, t, samples.speed_mps) if t_s <= plan.end_s else 0.0
     along_error = s_ref - s_here
-    accel = (plan.acceleration_at(t_s) + config.speed_gain_1ps * (ref_speed - speed_mps)
+    accel = (samples.acceleration_at(t_s) + config.speed_gain_1ps * (ref_speed - speed_mps)
              + config.position_gain_1ps2 * along_error)
     accel = min(max(accel, -config.max_decel_mps2), config.max_accel_mps2)
     return Control(accel, steering, along_error, cross)

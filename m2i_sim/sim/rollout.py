@@ -16,11 +16,13 @@ driven agent's action and read the state step by step (`gym.env`).
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from collections.abc import Generator, Mapping, Sequence
 
 import numpy as np
 from highway_env.road.road import Road
+from highway_env.vehicle.kinematics import Vehicle
 
 from m2i_sim.errors import SpecError
 from m2i_sim.policies.external import ExternalPolicy
@@ -45,6 +47,7 @@ from m2i_sim.sim.types import (
 from m2i_sim.sim.vehicles import PlanVehicle
 
 Requests = list[tuple[LearnedPolicy, Observation]]
+COLLISION_MARGIN_M = 0.1  # slack of the collision test's broad phase (far above rounding)
 
 
 @dataclasses.dataclass(eq=False)
@@ -189,6 +192,10 @@ def _closed_loop(scene: SimScene, policies: Mapping[int, Policy], config: Rollou
             logged = np.rint(policies[a].plan.t_s / dt).astype(np.int64) + ci
             log_valid[a] = np.zeros(total, bool)
             log_valid[a][logged[(logged >= 0) & (logged < total)]] = True
+    # Per vehicle, fixed for the rollout: the plan-tracking ones (their tracking error is measured)
+    # and the route progress trackers (their arc lengths are recorded).
+    tracked = [isinstance(v, PlanVehicle) and not v.exact and v.external is None for v in vehicles]
+    progresses: list[RouteProgress | None] = [getattr(v, "progress", None) for v in vehicles]
     if view is not None:
         view.t_s, view.x_m, view.y_m, view.heading_rad, view.vx_mps, view.vy_mps, view.valid = (
             t_s, x, y, heading, vx, vy, valid)
@@ -234,22 +241,10 @@ def _closed_loop(scene: SimScene, policies: Mapping[int, Policy], config: Rollou
             yield []
         road.act()
         road.step(dt)
-        k = step + 1
-        for agent, vehicle in enumerate(vehicles):
-            x[agent, k], y[agent, k] = vehicle.position
-            heading[agent, k] = vehicle.heading
-            speed = float(vehicle.speed)
-            vx[agent, k], vy[agent, k] = speed * np.cos(vehicle.heading), speed * np.sin(vehicle.heading)
-            valid[agent, k] = True
-            progress = getattr(vehicle, "progress", None)
-            if progress is not None:
-                arc_length[agent, k] = progress.s_m
-            if agent in log_valid:
-                valid[agent, k] = log_valid[agent][k]
-            if isinstance(vehicle, PlanVehicle) and not vehicle.exact and vehicle.external is None:
-                ref, covered = plans[agent].positions_at(np.array([t_s[k]]))
-                if covered[0]:
-                    tracking_error[agent, k] = float(np.hypot(*(ref[0] - vehicle.position)))
+        _record(step + 1, float(t_s[step + 1]), vehicles, tracked, progresses, x, y, heading, vx, vy, valid,
+                arc_length, tracking_error)
+        for agent, logged in log_valid.items():
+            valid[agent, step + 1] = logged[step + 1]
     if view is not None:
         view.step = total - 1
     heading = np.unwrap(heading, axis=1)
@@ -262,6 +257,33 @@ def _closed_loop(scene: SimScene, policies: Mapping[int, Policy], config: Rollou
         current_index=ci, influencer=scene.influencer, reactor=scene.reactor,
         influencer_plan=scene.influencer_plan, tracking_error_m=tracking_error, replans=tuple(replans),
         events=tuple(events), wall_time_s=time.perf_counter() - started)
+
+
+def _record(k: int, t_s: float, vehicles: Sequence[Vehicle], tracked: Sequence[bool],
+            progresses: Sequence[RouteProgress | None], x, y, heading, vx, vy, valid, arc_length,
+            tracking_error) -> None:
+    """Write the vehicles' states after a step into column `k` of the (A, T) buffers (every agent
+    valid; the caller marks replayed agents' gaps), and each tracked vehicle's distance from where
+    its plan puts it at `t_s`. One numpy write per buffer: the per-agent work is on Python floats."""
+    num = len(vehicles)
+    xs, ys, headings, vxs, vys = ([0.0] * num for _ in range(5))
+    for agent, vehicle in enumerate(vehicles):
+        px, py = vehicle.position.tolist()
+        h = vehicle.heading
+        speed = float(vehicle.speed)
+        xs[agent], ys[agent], headings[agent] = px, py, h
+        vxs[agent], vys[agent] = speed * math.cos(h), speed * math.sin(h)
+        progress = progresses[agent]
+        if progress is not None:
+            arc_length[agent, k] = progress.s_m
+        if tracked[agent]:
+            samples = vehicle.plan_samples
+            if samples.covers(t_s):
+                ref_x, ref_y = samples.position_at(t_s)
+                # (np.hypot: math.hypot rounds differently)
+                tracking_error[agent, k] = float(np.hypot(ref_x - px, ref_y - py))
+    x[:, k], y[:, k], heading[:, k], vx[:, k], vy[:, k] = xs, ys, headings, vxs, vys
+    valid[:, k] = True
 
 
 def _name(scene: SimScene, agent: int | None) -> str:
@@ -281,11 +303,20 @@ def _collision_events(scene: SimScene, x, y, heading, valid, ci: int) -> list[Ev
     ii, jj = np.triu_indices(num, 1)
     if not len(ii):
         return []
-    xy = np.stack([x, y], axis=-1)[:, ci:]
-    both = valid[ii, ci:] & valid[jj, ci:]
     length, width = scene.context.length_m, scene.context.width_m
-    hit = boxes_overlap(xy[ii], heading[ii, ci:], length[ii, None], width[ii, None],
-                        xy[jj], heading[jj, ci:], length[jj, None], width[jj, None]) & both  # (P, T')
+    both = valid[ii, ci:] & valid[jj, ci:]  # (P, T')
+    # Broad phase: boxes that overlap have centres closer than the sums of their half lengths and
+    # half widths (each box lies within that of its centre), so only the pairs and steps within it
+    # (plus a margin for rounding; NaN distances included) need the exact test, which with the 250
+    # agents of a real scene is otherwise a few million box tests.
+    reach = 0.5 * (length.astype(np.float64) + width.astype(np.float64))  # (A,)
+    limit2 = ((reach[ii] + reach[jj] + COLLISION_MARGIN_M) ** 2)[:, None]  # (P, 1)
+    dx, dy = x[ii, ci:] - x[jj, ci:], y[ii, ci:] - y[jj, ci:]
+    p_near, t_near = np.nonzero(~(dx * dx + dy * dy >= limit2) & both)
+    a, b, t = ii[p_near], jj[p_near], ci + t_near
+    hit = np.zeros(both.shape, bool)
+    hit[p_near, t_near] = boxes_overlap(np.stack([x[a, t], y[a, t]], axis=-1), heading[a, t], length[a], width[a],
+                                        np.stack([x[b, t], y[b, t]], axis=-1), heading[b, t], length[b], width[b])
     events = []
     for p, t in zip(*np.nonzero(hit & ~np.pad(hit, ((0, 0), (1, 0)))[:, :-1])):
         a, b = int(ii[p]), int(jj[p])

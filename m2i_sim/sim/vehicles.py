@@ -18,9 +18,10 @@ from highway_env.vehicle.kinematics import Vehicle
 
 from m2i_sim.errors import SpecError
 from m2i_sim.policies.external import ExternalPolicy
+from m2i_sim.policies.idm import bicycle_step
 from m2i_sim.policies.plan import Plan
 from m2i_sim.policies.route_tracking import RouteLanes, RouteProgress
-from m2i_sim.sim.controller import ControllerConfig, track
+from m2i_sim.sim.controller import ControllerConfig, PlanSamples, track
 
 
 class PlanVehicle(Vehicle):
@@ -34,7 +35,16 @@ class PlanVehicle(Vehicle):
         if external is not None and exact:
             raise SpecError("PlanVehicle: an externally driven vehicle cannot be placed on its plan (exact)")
         self.progress, self.route_lanes = progress, lanes
-        super().__init__(road, position, heading, speed)
+        if progress is not None and lanes is not None:
+            # On a route its lane is read off the route, from the start: skip highway-env's search
+            # over every lane of the network (up to 2 ms on our roads; on_state_update replaces its
+            # answer at the first step anyway).
+            super().__init__(None, position, heading, speed)
+            self.road = road
+            self.lane_index = lanes.lane_at(progress.s_m)
+            self.lane = road.network.get_lane(self.lane_index)
+        else:
+            super().__init__(road, position, heading, speed)
         self.LENGTH, self.WIDTH = float(length_m), float(width_m)
         self.diagonal = float(np.hypot(self.LENGTH, self.WIDTH))
         self.check_collisions = False  # collisions are measured, not simulated (no impulses, no stops)
@@ -43,10 +53,21 @@ class PlanVehicle(Vehicle):
         self.clock_s, self.dt_s = clock_s, dt_s
         self.external = external
         self.plan: Plan | None = None
+        self._samples: PlanSamples | None = None  # the plan as the controller reads it (made on first use)
         self.steering_rad: float | None = None  # the steering applied last (the rate bound starts from it)
 
     def set_plan(self, plan: Plan) -> None:
-        self.plan = plan
+        if plan is not self.plan:
+            self.plan, self._samples = plan, None
+
+    @property
+    def plan_samples(self) -> PlanSamples | None:
+        """The current plan as the simulator reads it each step (made once per plan), or None."""
+        if self.plan is None:
+            return None
+        if self._samples is None or self._samples.plan is not self.plan:
+            self._samples = PlanSamples.of(self.plan)
+        return self._samples
 
     def act(self, action: dict | None = None) -> None:
         if action is not None:
@@ -59,7 +80,7 @@ class PlanVehicle(Vehicle):
         if self.plan is None or self.exact:
             self.action = {"acceleration": 0.0, "steering": 0.0}
             return
-        control = track(self.plan, self.clock_s, float(self.position[0]), float(self.position[1]),
+        control = track(self.plan_samples, self.clock_s, float(self.position[0]), float(self.position[1]),
                         float(self.heading), float(self.speed), self.LENGTH, self.controller)
         accel = max(control.acceleration_mps2, -self.speed / self.dt_s)  # brake to a stop, never reverse
         steering = control.steering_rad
@@ -71,13 +92,16 @@ class PlanVehicle(Vehicle):
 
     def step(self, dt: float) -> None:
         if self.exact and self.plan is not None:
-            x, y, heading, speed = self.plan.state_at(self.clock_s + dt)
+            x, y, heading, speed = self.plan_samples.state_at(self.clock_s + dt)
             self.position = np.array([x, y])
             self.heading, self.speed = heading, speed
             self.clock_s += dt
             self.on_state_update()
             return
-        super().step(dt)
+        if self.crashed or self.impact is not None:  # never with collisions off; highway-env's own handling
+            super().step(dt)
+        else:
+            bicycle_step(self, dt)
         self.speed = max(self.speed, 0.0)
         self.clock_s += dt
 
