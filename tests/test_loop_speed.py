@@ -291,3 +291,49 @@ def test_plan_vehicles_on_a_route_start_on_the_routes_lane():
     assert vehicle.road is road
     assert vehicle.lane_index == lanes.lane_at(progress.s_m)
     assert vehicle.lane is scene.network.get_lane(vehicle.lane_index)
+
+
+def _reference_boxes_overlap(center_a, heading_a, length_a, width_a, center_b, heading_b, length_b, width_b,
+                             tolerance_m: float = 1e-9) -> np.ndarray:
+    """The separating-axis test on every pair, no centre-distance pre-test (the reference for it)."""
+    offset = np.asarray(center_b, float) - np.asarray(center_a, float)
+    heading_a, heading_b = np.asarray(heading_a, float), np.asarray(heading_b, float)
+    half_a = (np.asarray(length_a, float) / 2, np.asarray(width_a, float) / 2)
+    half_b = (np.asarray(length_b, float) / 2, np.asarray(width_b, float) / 2)
+
+    def axes(h):
+        return np.stack([np.cos(h), np.sin(h)], -1), np.stack([-np.sin(h), np.cos(h)], -1)
+
+    def radius(ax, half, axis):
+        return half[0] * np.abs(np.sum(ax[0] * axis, -1)) + half[1] * np.abs(np.sum(ax[1] * axis, -1))
+
+    axes_a, axes_b = axes(heading_a), axes(heading_b)
+    separated = np.zeros(np.broadcast_shapes(offset.shape[:-1], heading_a.shape, heading_b.shape, half_a[0].shape,
+                                             half_b[0].shape), bool)
+    for axis in (*axes_a, *axes_b):
+        separated |= (np.abs(np.sum(offset * axis, -1)) - radius(axes_a, half_a, axis)
+                      - radius(axes_b, half_b, axis)) >= -tolerance_m
+    return ~separated
+
+
+def test_boxes_overlap_pre_test_changes_no_answer():
+    rng = np.random.default_rng(6)
+    for spread_m in (3.0, 8.0, 40.0):  # mostly overlapping, mixed, mostly far apart
+        a = rng.normal(0.0, spread_m, (50, 1, 2))
+        b = rng.normal(0.0, spread_m, (1, 40, 2))
+        ha, hb = rng.uniform(-4, 4, (50, 1)), rng.uniform(-4, 4, (1, 40))
+        la, wa = rng.uniform(0.5, 6.0, (50, 1)), rng.uniform(0.5, 3.0, (50, 1))
+        lb, wb = rng.uniform(0.5, 6.0, 40), rng.uniform(0.5, 3.0, 40)
+        args = (a, ha, la, wa, b, hb, lb, wb)
+        got, want = boxes_overlap(*args), _reference_boxes_overlap(*args)
+        assert got.shape == want.shape == (50, 40) and np.array_equal(got, want)
+    # touching (not overlapping), exactly at the pre-test's edge, NaN, and scalars
+    assert not boxes_overlap(np.zeros(2), 0.0, 4.0, 2.0, np.array([4.0, 0.0]), 0.0, 4.0, 2.0)
+    assert boxes_overlap(np.zeros(2), 0.0, 4.0, 2.0, np.array([3.9, 0.0]), 0.0, 4.0, 2.0)
+    diagonal = np.hypot(4.0, 2.0)
+    corner = np.array([diagonal, 0.0])  # corner to corner along the diagonals: within the pre-test's reach
+    for heading in (np.arctan2(2.0, 4.0), np.arctan2(2.0, 4.0) - 1e-3):
+        args = (np.zeros(2), heading, 4.0, 2.0, corner, heading + np.pi, 4.0, 2.0)
+        assert boxes_overlap(*args) == _reference_boxes_overlap(*args)
+    nan_args = (np.array([[np.nan, 0.0], [50.0, 0.0]]), 0.0, 4.0, 2.0, np.zeros(2), 0.0, 4.0, 2.0)
+    assert np.array_equal(boxes_overlap(*nan_args), _reference_boxes_overlap(*nan_args))

@@ -29,6 +29,9 @@ def _box_axes(heading_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.stack([cos_h, sin_h], -1), np.stack([-sin_h, cos_h], -1)
 
 
+BROAD_PHASE_MARGIN_M = 0.1  # slack of `boxes_overlap`'s centre-distance pre-test (far above rounding)
+
+
 def boxes_overlap(center_a_m: np.ndarray, heading_a_rad: np.ndarray, length_a_m: np.ndarray, width_a_m: np.ndarray,
                   center_b_m: np.ndarray, heading_b_rad: np.ndarray, length_b_m: np.ndarray, width_b_m: np.ndarray,
                   tolerance_m: float = 1e-9) -> np.ndarray:
@@ -37,12 +40,42 @@ def boxes_overlap(center_a_m: np.ndarray, heading_a_rad: np.ndarray, length_a_m:
     Args: centres (..., 2); headings, lengths (along the heading) and widths (...). Returns (...) bool.
     Two rectangles are disjoint iff one of the four edge normals separates their projections; boxes
     that only touch (gap within `tolerance_m` of 0) do not overlap.
+
+    Most pairs a caller asks about are far apart (a plan checked against another over 8 s, every pair
+    of a scene): a box lies within half its diagonal of its centre, so pairs whose centres are further
+    apart than the two half diagonals (plus a margin) are disjoint, and only the others go through the
+    separating-axis test (`_separating_axis_overlap`; the same answers, a fraction of the work).
     """
     center_a, center_b = np.asarray(center_a_m, float), np.asarray(center_b_m, float)
     offset = center_b - center_a  # (..., 2)
     heading_a, heading_b = np.asarray(heading_a_rad, float), np.asarray(heading_b_rad, float)
-    half_a = (np.asarray(length_a_m, float) / 2, np.asarray(width_a_m, float) / 2)
-    half_b = (np.asarray(length_b_m, float) / 2, np.asarray(width_b_m, float) / 2)
+    length_a, width_a = np.asarray(length_a_m, float), np.asarray(width_a_m, float)
+    length_b, width_b = np.asarray(length_b_m, float), np.asarray(width_b_m, float)
+    shape = np.broadcast_shapes(offset.shape[:-1], heading_a.shape, heading_b.shape, length_a.shape, width_a.shape,
+                                length_b.shape, width_b.shape)
+    reach = 0.5 * (np.hypot(length_a, width_a) + np.hypot(length_b, width_b)) + BROAD_PHASE_MARGIN_M  # (...)
+    near = ~(offset[..., 0] ** 2 + offset[..., 1] ** 2 > reach ** 2)  # (...) NaN counts as near
+    near = np.broadcast_to(near, shape)
+    if near.all():
+        return _separating_axis_overlap(offset, heading_a, length_a, width_a, heading_b, length_b, width_b,
+                                        tolerance_m, shape)
+    hit = np.zeros(shape, bool)
+    if near.any():
+        def pick(x: np.ndarray, trailing: tuple[int, ...] = ()) -> np.ndarray:
+            return np.broadcast_to(x, shape + trailing)[near]
+
+        hit[near] = _separating_axis_overlap(pick(offset, (2,)), pick(heading_a), pick(length_a), pick(width_a),
+                                             pick(heading_b), pick(length_b), pick(width_b), tolerance_m,
+                                             (int(near.sum()),))
+    return hit
+
+
+def _separating_axis_overlap(offset: np.ndarray, heading_a: np.ndarray, length_a: np.ndarray, width_a: np.ndarray,
+                             heading_b: np.ndarray, length_b: np.ndarray, width_b: np.ndarray, tolerance_m: float,
+                             shape: tuple[int, ...]) -> np.ndarray:
+    """The separating-axis test of `boxes_overlap` (offset: centre b - centre a, (..., 2)) -> `shape` bool."""
+    half_a = (length_a / 2, width_a / 2)
+    half_b = (length_b / 2, width_b / 2)
     axes_a = _box_axes(heading_a)
     axes_b = _box_axes(heading_b)
 
@@ -51,9 +84,7 @@ def boxes_overlap(center_a_m: np.ndarray, heading_a_rad: np.ndarray, length_a_m:
         """Half the extent of a box projected on `axis`."""
         return (half[0] * np.abs(np.sum(axes[0] * axis, -1)) + half[1] * np.abs(np.sum(axes[1] * axis, -1)))
 
-    separated = np.zeros(np.broadcast_shapes(offset.shape[:-1], heading_a.shape, heading_b.shape,
-                                             half_a[0].shape, half_a[1].shape, half_b[0].shape, half_b[1].shape),
-                         dtype=bool)
+    separated = np.zeros(shape, dtype=bool)
     for axis in (*axes_a, *axes_b):
         gap = np.abs(np.sum(offset * axis, -1)) - radius(axes_a, half_a, axis) - radius(axes_b, half_b, axis)
         separated |= gap >= -tolerance_m
