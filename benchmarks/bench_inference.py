@@ -7,7 +7,9 @@ First, what the closed loop pays per replan (medians over `--replan-repeats` cal
   conditional / marginal query, batch 1: `M2IPredictor.conditionals([query])` / `marginals([query])` on a
       live window (`window_from_scenario`; the influencer's true future is the plan), split into
       features (`build_sample`), model (`predict` on the collated batch) and the whole call (features,
-      collate, predict, back to the scene frame). The shipped checkpoints by default (their goal NMS is
+      collate, predict, back to the scene frame); and the gated replan the m2i policy makes
+      (`act_batched`): one `prepare_sample` of the reactor, the relation call and the conditional call
+      finished from it. The shipped checkpoints by default (their goal NMS is
       that of a trained model); `--checkpoints DIR` for others, `--random-replan` for random weights
       (the only choice with `--preset paper`). Scenes: the specs in scenarios/ when the sim layer
       loads them, plus `--scenes` synthetic ones.
@@ -35,7 +37,8 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from m2i_sim.features import FeatureConfig, build_sample, collate, window_from_scenario  # noqa: E402
+from m2i_sim.features import (FeatureConfig, build_sample, collate, prepare_sample,  # noqa: E402
+                              window_from_scenario)
 from m2i_sim.features.training import ground_truth_future  # noqa: E402
 from m2i_sim.features.vectors import NUM_CHANNELS  # noqa: E402
 from m2i_sim.models import ModelConfig, RelationPredictor, TrajectoryPredictor  # noqa: E402
@@ -96,6 +99,11 @@ def replan_costs(predictor: M2IPredictor, queries: list[tuple[str, ConditionalQu
         def marg_features(q: MarginalQuery = mq) -> object:
             return build_sample(q.scene, q.agent, mf, other=q.other)
 
+        def gated(q: ConditionalQuery = cq) -> None:  # what the m2i policy's replan runs (act_batched)
+            base = prepare_sample(q.scene, q.reactor, predictor.relation_features, other=q.influencer)
+            predictor.relation_log_probs([(q.scene, (q.reactor, q.influencer))], [base])
+            predictor.conditionals([q._replace(base=base)])
+
         cond_batch, marg_batch = collate([cond_features()], cf), collate([marg_features()], mf)
         goals = int(cond_batch.goal_mask.sum())
         rows.append((name, goals,
@@ -104,18 +112,20 @@ def replan_costs(predictor: M2IPredictor, queries: list[tuple[str, ConditionalQu
                      median_ms(timed(lambda q=cq: predictor.conditionals([q]), repeats)),
                      median_ms(timed(marg_features, repeats)),
                      median_ms(timed(lambda b=marg_batch: predictor.marginal_model.predict(b), repeats)),
-                     median_ms(timed(lambda q=mq: predictor.marginals([q]), repeats))))
+                     median_ms(timed(lambda q=mq: predictor.marginals([q]), repeats)),
+                     median_ms(timed(gated, repeats))))
     print(f"closed-loop replan, batch 1, median ms over {repeats} calls "
-          f"(features = build_sample, model = predict, total = the whole M2IPredictor call):")
+          f"(features = build_sample, model = predict, total = the whole M2IPredictor call; gated = relation +"
+          f" conditional on one prepared sample, as the m2i policy replans):")
     print(f"  {'scene':30s} {'goals':>5s} | {'conditional: features':>21s} {'model':>6s} {'total':>6s} | "
-          f"{'marginal: features':>18s} {'model':>6s} {'total':>6s}")
+          f"{'marginal: features':>18s} {'model':>6s} {'total':>6s} | {'gated':>6s}")
     for name, goals, *ms in rows:
         print(f"  {name:30s} {goals:5d} | {ms[0]:21.2f} {ms[1]:6.2f} {ms[2]:6.2f} | "
-              f"{ms[3]:18.2f} {ms[4]:6.2f} {ms[5]:6.2f}")
+              f"{ms[3]:18.2f} {ms[4]:6.2f} {ms[5]:6.2f} | {ms[6]:6.2f}")
     if len(rows) > 1:
-        med = [statistics.median(r[2 + i] for r in rows) for i in range(6)]
+        med = [statistics.median(r[2 + i] for r in rows) for i in range(7)]
         print(f"  {'median over scenes':30s} {'':5s} | {med[0]:21.2f} {med[1]:6.2f} {med[2]:6.2f} | "
-              f"{med[3]:18.2f} {med[4]:6.2f} {med[5]:6.2f}")
+              f"{med[3]:18.2f} {med[4]:6.2f} {med[5]:6.2f} | {med[6]:6.2f}")
 
 
 def main() -> None:
