@@ -7,10 +7,10 @@ point over the whole route is ambiguous; searching a window around the last arc 
 from __future__ import annotations
 
 import bisect
-import math
 
 import numpy as np
 
+from m2i_sim.scenario.geometry import nearest_on_segments
 from m2i_sim.scenario.synthetic.routes import ROUTE_STEP_M, Route
 
 BACK_WINDOW_M = 6.0
@@ -37,28 +37,11 @@ class RouteProgress:
         hi = min(int((self.s_m + AHEAD_WINDOW_M) / ROUTE_STEP_M) + 2, len(line.x_m))
         if hi - lo < 2:
             lo = max(hi - 2, 0)
-        # The nearest point on the segments lo .. hi - 2 (the first of equally near ones, as numpy's argmin).
-        best_k, best_u, best_d2 = lo, 0.0, math.inf
-        k = lo
-        for ax, ay, sx, sy, len2 in zip(line.x_m[lo:hi - 1], line.y_m[lo:hi - 1], line.seg_x_m[lo:hi - 1],
-                                        line.seg_y_m[lo:hi - 1], line.seg_len2_m2[lo:hi - 1]):
-            u = ((x_m - ax) * sx + (y_m - ay) * sy) / len2
-            if u < 0.0:
-                u = 0.0
-            elif u > 1.0:
-                u = 1.0
-            ex, ey = x_m - (ax + u * sx), y_m - (ay + u * sy)
-            d2 = ex * ex + ey * ey
-            if not d2 >= best_d2:  # nearer, or NaN (which numpy's argmin takes, the first one)
-                best_k, best_u, best_d2 = k, u, d2
-                if math.isnan(d2):
-                    break
-            k += 1
-        k = best_k
+        k, u, distance = nearest_on_segments(line.x_m, line.y_m, line.seg_x_m, line.seg_y_m, line.seg_len2_m2,
+                                             x_m, y_m, lo, hi - 1)
         cross = line.seg_x_m[k] * (y_m - line.y_m[k]) - line.seg_y_m[k] * (x_m - line.x_m[k])
-        distance = math.sqrt(best_d2)
         lateral = distance if cross > 0.0 else -distance if cross < 0.0 else cross * distance  # np.sign(cross) * d
-        return (k + best_u) * ROUTE_STEP_M, lateral
+        return (k + u) * ROUTE_STEP_M, lateral
 
     def update(self, x_m: float, y_m: float) -> tuple[float, float]:
         s, lateral = self.project(x_m, y_m)

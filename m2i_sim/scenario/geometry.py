@@ -1,6 +1,10 @@
-"""Oriented-box geometry on numpy arrays: footprints and a vectorised separating-axis overlap test."""
+"""Oriented-box geometry on numpy arrays (footprints, a vectorised separating-axis overlap test), and the
+nearest point on a polyline for per-step scalar projections."""
 
 from __future__ import annotations
+
+import math
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -89,3 +93,30 @@ def _separating_axis_overlap(offset: np.ndarray, heading_a: np.ndarray, length_a
         gap = np.abs(np.sum(offset * axis, -1)) - radius(axes_a, half_a, axis) - radius(axes_b, half_b, axis)
         separated |= gap >= -tolerance_m
     return ~separated
+
+
+def nearest_on_segments(x_m: Sequence[float], y_m: Sequence[float], seg_x_m: Sequence[float],
+                        seg_y_m: Sequence[float], seg_len2_m2: Sequence[float], px_m: float, py_m: float,
+                        first: int, stop: int) -> tuple[int, float, float]:
+    """The point nearest to (px_m, py_m) on segments first .. stop - 1 of a polyline: (segment k,
+    fraction u along it, distance in metres); the first of equally near ones, and the first NaN.
+
+    Segment k runs from point k by (seg_x_m[k], seg_y_m[k]), squared length seg_len2_m2[k] (> 0). Plain
+    float arithmetic on sequences of floats: the closed loop projects every vehicle onto its plan and
+    its route every step, on windows of a few dozen points, where numpy calls cost more than the sums.
+    """
+    best_k, best_u, best_d2 = first, 0.0, math.inf
+    for k in range(first, stop):
+        ax, ay, sx, sy = x_m[k], y_m[k], seg_x_m[k], seg_y_m[k]
+        u = ((px_m - ax) * sx + (py_m - ay) * sy) / seg_len2_m2[k]
+        if u < 0.0:
+            u = 0.0
+        elif u > 1.0:
+            u = 1.0
+        ex, ey = px_m - (ax + u * sx), py_m - (ay + u * sy)
+        d2 = ex * ex + ey * ey
+        if not d2 >= best_d2:  # nearer, or NaN (which numpy's argmin takes, the first one)
+            best_k, best_u, best_d2 = k, u, d2
+            if math.isnan(d2):
+                break
+    return best_k, best_u, math.sqrt(best_d2)

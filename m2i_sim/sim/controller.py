@@ -18,6 +18,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from m2i_sim.policies.plan import Plan
+from m2i_sim.scenario.geometry import nearest_on_segments
 
 WINDOW_S = 1.5  # the plan is searched from just before now to this far ahead (plus the look-ahead at low speed)
 
@@ -98,7 +99,8 @@ class PlanSamples:
     The controller works on a window of about twenty points a step and the simulator reads one
     state a step; on lists of floats that is plain arithmetic, where numpy would spend most of its
     time making tiny arrays. The queries give bitwise what the `Plan` methods of the same names do.
-    step_m: (T - 1,) the distances between consecutive points.
+    step_m: (T - 1,) the distances between consecutive points; seg_x_m, seg_y_m: (T - 1,) each step
+    (next point minus this one), seg_len2_m2: (T - 1,) its squared length, at least 1e-12.
     """
 
     plan: Plan
@@ -108,13 +110,18 @@ class PlanSamples:
     heading_rad: list[float]
     speed_mps: list[float]
     step_m: list[float]
+    seg_x_m: list[float]
+    seg_y_m: list[float]
+    seg_len2_m2: list[float]
 
     @staticmethod
     def of(plan: Plan) -> PlanSamples:
         x, y = plan.x_m, plan.y_m
         dx, dy = x[1:] - x[:-1], y[1:] - y[:-1]
+        len2 = dx * dx + dy * dy
         return PlanSamples(plan, plan.t_s.tolist(), x.tolist(), y.tolist(), plan.heading_rad.tolist(),
-                           plan.speed_mps.tolist(), np.sqrt(dx * dx + dy * dy).tolist())
+                           plan.speed_mps.tolist(), np.sqrt(len2).tolist(), dx.tolist(), dy.tolist(),
+                           np.maximum(len2, 1e-12).tolist())
 
     def acceleration_at(self, t_s: float, window_s: float = 0.5) -> float:
         """`Plan.acceleration_at`: the speed profile's mean acceleration over [t, t + window_s]."""
@@ -148,28 +155,6 @@ class PlanSamples:
                 _interp_at(t_s, j, t, self.heading_rad), speed)
 
 
-def _nearest_on_path(xs: Sequence[float], ys: Sequence[float], px: float, py: float) -> tuple[int, float, float]:
-    """Segment index, fraction along it and distance of the point on the path (xs, ys) nearest to
-    (px, py); the first of equally near segments."""
-    best_k, best_u, best_d2 = 0, 0.0, math.inf
-    for k in range(len(xs) - 1):
-        ax, ay = xs[k], ys[k]
-        sx, sy = xs[k + 1] - ax, ys[k + 1] - ay
-        len2 = max(sx * sx + sy * sy, 1e-12)
-        u = ((px - ax) * sx + (py - ay) * sy) / len2
-        if u < 0.0:
-            u = 0.0
-        elif u > 1.0:
-            u = 1.0
-        ex, ey = ax + u * sx - px, ay + u * sy - py
-        d2 = ex * ex + ey * ey
-        if not d2 >= best_d2:  # nearer, or NaN (which numpy's argmin takes, the first one)
-            best_k, best_u, best_d2 = k, u, d2
-            if math.isnan(d2):
-                break
-    return best_k, best_u, math.sqrt(best_d2)
-
-
 def track(plan: Plan | PlanSamples, t_s: float, x_m: float, y_m: float, heading_rad: float, speed_mps: float,
           length_m: float, config: ControllerConfig) -> Control:
     """The inputs that follow `plan` from the vehicle state at scene time `t_s` (pass `PlanSamples`
@@ -189,7 +174,9 @@ def track(plan: Plan | PlanSamples, t_s: float, x_m: float, y_m: float, heading_
         accel = config.position_gain_1ps2 * along - config.speed_gain_1ps * speed_mps
         accel = min(max(accel, -config.max_decel_mps2), config.max_accel_mps2)
         return Control(accel, 0.0, along, 0.0)
-    k, u, cross = _nearest_on_path(xs, ys, x_m, y_m)
+    k, u, cross = nearest_on_segments(samples.x_m, samples.y_m, samples.seg_x_m, samples.seg_y_m,
+                                      samples.seg_len2_m2, x_m, y_m, start, stop - 1)
+    k -= start  # into the window
     s_here = s_cum[k] + u * (s_cum[k + 1] - s_cum[k])
 
     # Steering: pure pursuit on the look-ahead point.
