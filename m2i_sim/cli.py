@@ -221,6 +221,8 @@ def _train_config(args: argparse.Namespace):
 
     overrides = {name: getattr(args, name) for name in ("epochs", "num_workers", "max_samples", "seed")
                  if getattr(args, name, None) is not None}
+    if getattr(args, "relation_both_orders", False):
+        overrides["relation_both_orders"] = True
     return TrainConfig.preset(args.preset, **overrides)
 
 
@@ -294,6 +296,8 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--workers", dest="num_workers", type=int, metavar="W",
                        help="feature-building processes (default 2)")
     train.add_argument("--max-samples", type=int, help="use only the first N training samples")
+    train.add_argument("--relation-both-orders", action="store_true",
+                       help="relation: each labelled pair in both orders, its label swapped (twice the samples)")
     train.add_argument("--resume", action="store_true", help="continue the run in --out from its last.pt")
     train.add_argument("--quiet", action="store_true", help="no progress bars")
     train.set_defaults(handler=_train)

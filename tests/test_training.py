@@ -13,12 +13,13 @@ import numpy as np
 import pytest
 import torch
 
-from m2i_sim.cli import main
+from m2i_sim.cli import _train_config, build_parser, main
 from m2i_sim.errors import SpecError
 from m2i_sim.features.builder import collate
 from m2i_sim.models import load_checkpoint
 from m2i_sim.scenario.dataset import generate_dataset, iter_dataset
 from m2i_sim.scenario.synthetic.generator import GENERATOR_VERSION, SyntheticEpisodes
+from m2i_sim.scenario.types import RelationLabel
 from m2i_sim.training import (TrainConfig, build_samples, collate_fn_for, feature_config_for,
                               feature_config_from_dict, feature_config_to_dict, fit, model_config_for,
                               new_model, train_kind)
@@ -94,6 +95,24 @@ def test_samples_do_not_depend_on_the_number_of_workers(dataset):
     assert len(build_samples(scenes, "conditional", features, max_samples=3, progress=False)) == 3
     with pytest.raises(SpecError, match="conditional"):
         build_samples(scenes, "marginal", features, progress=False)
+
+
+def test_relation_samples_in_both_orders(dataset):
+    features = feature_config_for("relation")
+    scenes = [s for s in iter_dataset(dataset, "train") if s.relation is not None][:6]
+    one = build_samples(scenes, "relation", features, progress=False)
+    both = build_samples(scenes, "relation", features, workers=2, progress=False, relation_both_orders=True)
+    assert len(both) == 2 * len(one) == 2 * len(scenes)
+    swapped = {RelationLabel.FIRST_INFLUENCES: RelationLabel.SECOND_INFLUENCES,
+               RelationLabel.SECOND_INFLUENCES: RelationLabel.FIRST_INFLUENCES, RelationLabel.NONE: RelationLabel.NONE}
+    for single, forward, backward in zip(one, both[0::2], both[1::2]):
+        np.testing.assert_array_equal(single.vectors, forward.vectors)
+        assert (backward.agent, backward.other) == (forward.other, forward.agent)
+        assert backward.relation_label == swapped[RelationLabel(forward.relation_label)]
+    with pytest.raises(SpecError, match="relation_both_orders: only for the relation kind"):
+        build_samples(scenes, "marginal", features, progress=False, relation_both_orders=True)
+    args = build_parser().parse_args(["train", "relation", "--data", "d", "--out", "o", "--relation-both-orders"])
+    assert _train_config(args).relation_both_orders and not TrainConfig.preset("cpu").relation_both_orders
 
 
 @pytest.mark.parametrize("kind", ["relation", "marginal"])

@@ -1,6 +1,7 @@
 """The three kinds of training sample M2I needs, from one labelled dataset Scenario.
 
-- relation: target = first agent of `interacting`, other = second, label = the pair's `RelationLabel`.
+- relation: target = first agent of `interacting`, other = second, label = the pair's `RelationLabel`
+  (optionally also the reverse order, target = second, its label swapped).
 - marginal: each interacting agent as target (the other as `other`), no conditioning.
 - conditional: target = the reactor, conditioned on the influencer's ground-truth future (teacher
   forcing); only scenes with a known, non-NONE relation.
@@ -16,12 +17,16 @@ from m2i_sim.features.config import FeatureConfig
 from m2i_sim.scenario.types import NUM_FUTURE_STEPS, Scenario
 
 
-def relation_samples(scene: Scenario, config: FeatureConfig) -> list[AgentSample]:
-    """One sample for the relation predictor, or [] when the relation is unknown."""
+def relation_samples(scene: Scenario, config: FeatureConfig, *, both_orders: bool = False) -> list[AgentSample]:
+    """One sample for the relation predictor (two with `both_orders`: the pair seen from each agent, the
+    label swapped with the order), or [] when the relation is unknown."""
     if scene.relation is None:
         return []
     first, second = (int(i) for i in scene.interacting)
-    return [build_sample(scene, first, config, other=second)]
+    samples = [build_sample(scene, first, config, other=second)]
+    if both_orders:
+        samples.append(build_sample(scene, second, config, other=first))
+    return samples
 
 
 def marginal_samples(scene: Scenario, config: FeatureConfig) -> list[AgentSample]:

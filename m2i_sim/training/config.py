@@ -34,6 +34,8 @@ class TrainConfig:
       num_workers: processes building feature samples (1: in this process).
       max_samples: keep only the first N training samples (None: all); validation keeps at most
         max(1, N // 4). For smoke tests and benchmarks.
+      relation_both_orders: relation kind only: each labelled pair in both orders, (a, b) and (b, a) with
+        the label swapped, for training and validation (twice the samples from the same scenes).
     """
 
     epochs: int = 8
@@ -44,12 +46,15 @@ class TrainConfig:
     seed: int = 0
     num_workers: int = 2
     max_samples: int | None = None
+    relation_both_orders: bool = False
 
     def __post_init__(self) -> None:
         for name in ("epochs", "batch_size", "lr_decay_every_epochs", "num_workers"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise SpecError(f"TrainConfig.{name}: expected a positive int, got {value!r}")
+        if not isinstance(self.relation_both_orders, bool):
+            raise SpecError(f"TrainConfig.relation_both_orders: expected a bool, got {self.relation_both_orders!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int):
             raise SpecError(f"TrainConfig.seed: expected an int, got {self.seed!r}")
         if not (isinstance(self.lr, (int, float)) and self.lr > 0):
@@ -83,7 +88,10 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, data: Any) -> TrainConfig:
-        return cls(**_checked_fields(cls, data))
+        """Inverse of `to_dict`: every field must be present (but `relation_both_orders`, False in runs
+        saved before it existed), none unknown."""
+        required = [f.name for f in dataclasses.fields(cls) if f.name != "relation_both_orders"]
+        return cls(**dataclass_kwargs(cls, data, required=required))
 
     def differences(self, other: TrainConfig, ignore: tuple[str, ...] = ()) -> list[str]:
         return [f.name for f in dataclasses.fields(self)

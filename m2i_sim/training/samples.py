@@ -73,7 +73,10 @@ def _init_worker() -> None:
         pass
 
 
-def _build_chunk(kind: str, config: FeatureConfig, scenes: list[Scenario]) -> list[Any]:
+def _build_chunk(kind: str, config: FeatureConfig, scenes: list[Scenario], relation_both_orders: bool = False
+                 ) -> list[Any]:
+    if relation_both_orders:
+        return [sample for scene in scenes for sample in relation_samples(scene, config, both_orders=True)]
     builder = _BUILDERS[kind]
     return [sample for scene in scenes for sample in builder(scene, config)]
 
@@ -91,8 +94,9 @@ def _chunks(scenes: Iterable[Scenario], size: int) -> Iterator[list[Scenario]]:
 
 def build_samples(scenes: Iterable[Scenario], kind: str, config: FeatureConfig, *, workers: int = 1,
                   max_samples: int | None = None, progress: bool = True, desc: str | None = None,
-                  total: int | None = None) -> list[Any]:
+                  total: int | None = None, relation_both_orders: bool = False) -> list[Any]:
     """Feature samples of `kind` for `scenes`, in scene order; at most `max_samples` (the first ones).
+    `relation_both_orders` (relation kind only): each pair in both orders (`relation_samples`).
 
     `workers` > 1 builds chunks of scenes in that many spawned processes (at most 2 chunks per
     worker in flight, so memory stays bounded); the result does not depend on `workers`.
@@ -104,6 +108,8 @@ def build_samples(scenes: Iterable[Scenario], kind: str, config: FeatureConfig, 
         raise SpecError("FeatureConfig.conditional: the conditional kind needs a conditional feature config")
     if kind != "conditional" and config.conditional:
         raise SpecError(f"FeatureConfig.conditional: the {kind} kind needs a non-conditional feature config")
+    if relation_both_orders and kind != "relation":
+        raise SpecError(f"relation_both_orders: only for the relation kind, not {kind}")
     samples: list[Any] = []
     bar = tqdm(total=total, desc=desc or f"{kind} samples", unit="scene", disable=not progress, leave=False)
 
@@ -116,7 +122,7 @@ def build_samples(scenes: Iterable[Scenario], kind: str, config: FeatureConfig, 
     try:
         if workers == 1:
             for chunk in _chunks(scenes, CHUNK_SCENES):
-                if take(_build_chunk(kind, config, chunk), len(chunk)):
+                if take(_build_chunk(kind, config, chunk, relation_both_orders), len(chunk)):
                     break
         else:
             context = multiprocessing.get_context("spawn")
@@ -130,7 +136,8 @@ def build_samples(scenes: Iterable[Scenario], kind: str, config: FeatureConfig, 
                         chunk = next(chunks, None)
                         if chunk is None:
                             break
-                        pending.append((pool.submit(_build_chunk, kind, config, chunk), len(chunk)))
+                        pending.append((pool.submit(_build_chunk, kind, config, chunk, relation_both_orders),
+                                        len(chunk)))
                     if not pending:
                         break
                     future, count = pending.popleft()
@@ -143,7 +150,8 @@ def build_samples(scenes: Iterable[Scenario], kind: str, config: FeatureConfig, 
 
 
 def load_split_samples(data_dir: str | Path, split: str, kind: str, config: FeatureConfig, *, workers: int = 1,
-                       max_samples: int | None = None, progress: bool = True) -> list[Any]:
+                       max_samples: int | None = None, progress: bool = True,
+                       relation_both_orders: bool = False) -> list[Any]:
     """`build_samples` over one split of a dataset written by `m2i-sim generate`."""
     from m2i_sim.scenario.dataset import iter_dataset, read_manifest
 
@@ -151,4 +159,5 @@ def load_split_samples(data_dir: str | Path, split: str, kind: str, config: Feat
     manifest = read_manifest(data_dir)
     total = sum(r.num_scenes for r in manifest.shards if r.split == split)
     return build_samples(iter_dataset(data_dir, split), kind, config, workers=workers, max_samples=max_samples,
-                         progress=progress, desc=f"{kind} {split} samples", total=total)
+                         progress=progress, desc=f"{kind} {split} samples", total=total,
+                         relation_both_orders=relation_both_orders)

@@ -57,12 +57,14 @@ def train_kind(kind: str, data_dir: str | Path, out_dir: str | Path, *, preset: 
         features = feature_config_for(kind, preset)
         show = progress and context.is_main
         limit = config.max_samples
+        both = config.relation_both_orders
         train = load_split_samples(data_dir, "train", kind, features, workers=config.num_workers,
-                                   max_samples=limit, progress=show)
+                                   max_samples=limit, progress=show, relation_both_orders=both)
         if not train:
             raise SpecError(f"data: {data_dir} has no {kind} training samples in its train split")
         val = load_split_samples(data_dir, "val", kind, features, workers=config.num_workers,
-                                 max_samples=None if limit is None else max(1, limit // 4), progress=show)
+                                 max_samples=None if limit is None else max(1, limit // 4), progress=show,
+                                 relation_both_orders=both)
         model_config = model_config_for(features, preset)
         model = new_model(kind, model_config, config.seed)
         meta: dict[str, Any] = {"feature_config": feature_config_to_dict(features), "preset": preset, "kind": kind,
