@@ -10,7 +10,6 @@ import bisect
 
 import numpy as np
 
-from m2i_sim.scenario.geometry import nearest_on_segments
 from m2i_sim.scenario.synthetic.routes import ROUTE_STEP_M, Route
 
 BACK_WINDOW_M = 6.0
@@ -37,8 +36,7 @@ class RouteProgress:
         hi = min(int((self.s_m + AHEAD_WINDOW_M) / ROUTE_STEP_M) + 2, len(line.x_m))
         if hi - lo < 2:
             lo = max(hi - 2, 0)
-        k, u, distance = nearest_on_segments(line.x_m, line.y_m, line.seg_x_m, line.seg_y_m, line.seg_len2_m2,
-                                             x_m, y_m, lo, hi - 1)
+        k, u, distance = line.nearest(x_m, y_m, lo, hi - 1)
         cross = line.seg_x_m[k] * (y_m - line.y_m[k]) - line.seg_y_m[k] * (x_m - line.x_m[k])
         lateral = distance if cross > 0.0 else -distance if cross < 0.0 else cross * distance  # np.sign(cross) * d
         return (k + u) * ROUTE_STEP_M, lateral

@@ -3,8 +3,8 @@ nearest point on a polyline for per-step scalar projections."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
-from collections.abc import Sequence
 
 import numpy as np
 
@@ -95,28 +95,47 @@ def _separating_axis_overlap(offset: np.ndarray, heading_a: np.ndarray, length_a
     return ~separated
 
 
-def nearest_on_segments(x_m: Sequence[float], y_m: Sequence[float], seg_x_m: Sequence[float],
-                        seg_y_m: Sequence[float], seg_len2_m2: Sequence[float], px_m: float, py_m: float,
-                        first: int, stop: int) -> tuple[int, float, float]:
-    """The point nearest to (px_m, py_m) on segments first .. stop - 1 of a polyline: (segment k,
-    fraction u along it, distance in metres); the first of equally near ones, and the first NaN.
+@dataclasses.dataclass(frozen=True, eq=False)
+class FloatPolyline:
+    """A polyline and its segments as Python floats, for per-step scalar projections: the closed loop
+    projects every vehicle onto its plan and its route every step, on windows of a few dozen points,
+    where numpy calls cost more than the sums (and indexing numpy arrays element by element is slow).
 
-    Segment k runs from point k by (seg_x_m[k], seg_y_m[k]), squared length seg_len2_m2[k] (> 0). Plain
-    float arithmetic on sequences of floats: the closed loop projects every vehicle onto its plan and
-    its route every step, on windows of a few dozen points, where numpy calls cost more than the sums.
+    x_m, y_m: (n,) the points; seg_x_m, seg_y_m: (n - 1,) each segment (next point minus this one);
+    seg_length_m: (n - 1,) its length; seg_len2_m2: (n - 1,) its squared length, at least 1e-12.
     """
-    best_k, best_u, best_d2 = first, 0.0, math.inf
-    for k in range(first, stop):
-        ax, ay, sx, sy = x_m[k], y_m[k], seg_x_m[k], seg_y_m[k]
-        u = ((px_m - ax) * sx + (py_m - ay) * sy) / seg_len2_m2[k]
-        if u < 0.0:
-            u = 0.0
-        elif u > 1.0:
-            u = 1.0
-        ex, ey = px_m - (ax + u * sx), py_m - (ay + u * sy)
-        d2 = ex * ex + ey * ey
-        if not d2 >= best_d2:  # nearer, or NaN (which numpy's argmin takes, the first one)
-            best_k, best_u, best_d2 = k, u, d2
-            if math.isnan(d2):
-                break
-    return best_k, best_u, math.sqrt(best_d2)
+
+    x_m: list[float]
+    y_m: list[float]
+    seg_x_m: list[float]
+    seg_y_m: list[float]
+    seg_length_m: list[float]
+    seg_len2_m2: list[float]
+
+    @staticmethod
+    def of(x_m: np.ndarray, y_m: np.ndarray) -> FloatPolyline:
+        """From (n,) float arrays of the points."""
+        dx, dy = x_m[1:] - x_m[:-1], y_m[1:] - y_m[:-1]
+        len2 = dx * dx + dy * dy
+        return FloatPolyline(x_m.tolist(), y_m.tolist(), dx.tolist(), dy.tolist(), np.sqrt(len2).tolist(),
+                             np.maximum(len2, 1e-12).tolist())
+
+    def nearest(self, px_m: float, py_m: float, first: int, stop: int) -> tuple[int, float, float]:
+        """The point nearest to (px_m, py_m) on segments first .. stop - 1: (segment k, fraction u along
+        it, distance in metres); the first of equally near ones, and the first NaN."""
+        x, y, seg_x, seg_y, seg_len2 = self.x_m, self.y_m, self.seg_x_m, self.seg_y_m, self.seg_len2_m2
+        best_k, best_u, best_d2 = first, 0.0, math.inf
+        for k in range(first, stop):
+            ax, ay, sx, sy = x[k], y[k], seg_x[k], seg_y[k]
+            u = ((px_m - ax) * sx + (py_m - ay) * sy) / seg_len2[k]
+            if u < 0.0:
+                u = 0.0
+            elif u > 1.0:
+                u = 1.0
+            ex, ey = px_m - (ax + u * sx), py_m - (ay + u * sy)
+            d2 = ex * ex + ey * ey
+            if not d2 >= best_d2:  # nearer, or NaN (which numpy's argmin takes, the first one)
+                best_k, best_u, best_d2 = k, u, d2
+                if math.isnan(d2):
+                    break
+        return best_k, best_u, math.sqrt(best_d2)

@@ -18,7 +18,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from m2i_sim.policies.plan import Plan
-from m2i_sim.scenario.geometry import nearest_on_segments
+from m2i_sim.scenario.geometry import FloatPolyline
 
 WINDOW_S = 1.5  # the plan is searched from just before now to this far ahead (plus the look-ahead at low speed)
 
@@ -99,29 +99,19 @@ class PlanSamples:
     The controller works on a window of about twenty points a step and the simulator reads one
     state a step; on lists of floats that is plain arithmetic, where numpy would spend most of its
     time making tiny arrays. The queries give bitwise what the `Plan` methods of the same names do.
-    step_m: (T - 1,) the distances between consecutive points; seg_x_m, seg_y_m: (T - 1,) each step
-    (next point minus this one), seg_len2_m2: (T - 1,) its squared length, at least 1e-12.
+    path: the plan's points and their segments.
     """
 
     plan: Plan
     t_s: list[float]
-    x_m: list[float]
-    y_m: list[float]
+    path: FloatPolyline
     heading_rad: list[float]
     speed_mps: list[float]
-    step_m: list[float]
-    seg_x_m: list[float]
-    seg_y_m: list[float]
-    seg_len2_m2: list[float]
 
     @staticmethod
     def of(plan: Plan) -> PlanSamples:
-        x, y = plan.x_m, plan.y_m
-        dx, dy = x[1:] - x[:-1], y[1:] - y[:-1]
-        len2 = dx * dx + dy * dy
-        return PlanSamples(plan, plan.t_s.tolist(), x.tolist(), y.tolist(), plan.heading_rad.tolist(),
-                           plan.speed_mps.tolist(), np.sqrt(len2).tolist(), dx.tolist(), dy.tolist(),
-                           np.maximum(len2, 1e-12).tolist())
+        return PlanSamples(plan, plan.t_s.tolist(), FloatPolyline.of(plan.x_m, plan.y_m), plan.heading_rad.tolist(),
+                           plan.speed_mps.tolist())
 
     def acceleration_at(self, t_s: float, window_s: float = 0.5) -> float:
         """`Plan.acceleration_at`: the speed profile's mean acceleration over [t, t + window_s]."""
@@ -142,7 +132,7 @@ class PlanSamples:
         if math.isnan(t_s):
             return t_s, t_s
         j = _bracket(t_s, self.t_s)
-        return _interp_at(t_s, j, self.t_s, self.x_m), _interp_at(t_s, j, self.t_s, self.y_m)
+        return _interp_at(t_s, j, self.t_s, self.path.x_m), _interp_at(t_s, j, self.t_s, self.path.y_m)
 
     def state_at(self, t_s: float) -> tuple[float, float, float, float]:
         """(x_m, y_m, heading_rad, speed_mps) at one time; speed 0 after the plan's end (`Plan.state_at`)."""
@@ -151,7 +141,7 @@ class PlanSamples:
             return t_s, t_s, t_s, 0.0
         j = _bracket(t_s, t)
         speed = _interp_at(t_s, j, t, self.speed_mps) if t_s <= t[-1] + 1e-9 else 0.0
-        return (_interp_at(t_s, j, t, self.x_m), _interp_at(t_s, j, t, self.y_m),
+        return (_interp_at(t_s, j, t, self.path.x_m), _interp_at(t_s, j, t, self.path.y_m),
                 _interp_at(t_s, j, t, self.heading_rad), speed)
 
 
@@ -166,16 +156,16 @@ def track(plan: Plan | PlanSamples, t_s: float, x_m: float, y_m: float, heading_
     start = max(bisect.bisect_left(t, t_s) - 2, 0)
     reach_s = t_s + WINDOW_S + config.lookahead_min_m / max(speed_mps, 1.0)
     stop = min(max(bisect.bisect_left(t, reach_s) + 1, start + 2), len(t))
-    xs, ys = samples.x_m[start:stop], samples.y_m[start:stop]
-    s_cum = [0.0, *itertools.accumulate(samples.step_m[start:stop - 1])]  # arc length along the window
+    path = samples.path
+    xs, ys = path.x_m[start:stop], path.y_m[start:stop]
+    s_cum = [0.0, *itertools.accumulate(path.seg_length_m[start:stop - 1])]  # arc length along the window
     if len(xs) < 2 or s_cum[-1] < 1e-3:  # a standing plan: stop where it stands
         ref_x, ref_y, _, _ = plan.state_at(t_s)
         along = float(np.dot([ref_x - x_m, ref_y - y_m], [math.cos(heading_rad), math.sin(heading_rad)]))
         accel = config.position_gain_1ps2 * along - config.speed_gain_1ps * speed_mps
         accel = min(max(accel, -config.max_decel_mps2), config.max_accel_mps2)
         return Control(accel, 0.0, along, 0.0)
-    k, u, cross = nearest_on_segments(samples.x_m, samples.y_m, samples.seg_x_m, samples.seg_y_m,
-                                      samples.seg_len2_m2, x_m, y_m, start, stop - 1)
+    k, u, cross = path.nearest(x_m, y_m, start, stop - 1)
     k -= start  # into the window
     s_here = s_cum[k] + u * (s_cum[k + 1] - s_cum[k])
 

@@ -16,7 +16,7 @@ import functools
 import cv2
 import numpy as np
 
-from m2i_sim.scenario.geometry import boxes_overlap
+from m2i_sim.scenario.geometry import FloatPolyline, boxes_overlap
 from m2i_sim.scenario.synthetic.layouts import Family, RoadLayout, RouteSpec, layout_for
 
 ROUTE_STEP_M = 1.0
@@ -34,22 +34,6 @@ class ZoneKind(enum.IntEnum):
     NONE = 0
     CROSSING = 1  # paths cross: one clears the zone before the other enters
     MERGE = 2  # paths join: one passes the merge point first, the other follows it
-
-
-@dataclasses.dataclass(frozen=True, eq=False)
-class RoutePolyline:
-    """A route's centre line as Python floats, for per-step scalar projections (`RouteProgress`):
-    indexing lists of floats is fast where indexing numpy arrays element by element is not.
-
-    x_m, y_m: (n,) the points; seg_x_m, seg_y_m: (n - 1,) each segment (next point minus this one);
-    seg_len2_m2: (n - 1,) its squared length, at least 1e-12.
-    """
-
-    x_m: list[float]
-    y_m: list[float]
-    seg_x_m: list[float]
-    seg_y_m: list[float]
-    seg_len2_m2: list[float]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -76,12 +60,9 @@ class Route:
         return (len(self.xy_m) - 1) * ROUTE_STEP_M
 
     @functools.cached_property
-    def polyline(self) -> RoutePolyline:
-        """The centre line and its segments as Python floats (made on first use)."""
-        seg = np.diff(self.xy_m, axis=0)  # (n - 1, 2)
-        len2 = np.maximum((seg**2).sum(axis=1), 1e-12)
-        return RoutePolyline(self.xy_m[:, 0].tolist(), self.xy_m[:, 1].tolist(), seg[:, 0].tolist(),
-                             seg[:, 1].tolist(), len2.tolist())
+    def polyline(self) -> FloatPolyline:
+        """The centre line and its segments as Python floats (made on first use; `RouteProgress`)."""
+        return FloatPolyline.of(self.xy_m[:, 0], self.xy_m[:, 1])
 
     def pose_at(self, s_m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Position and heading at arc lengths `s_m` (any shape), linearly interpolated."""
