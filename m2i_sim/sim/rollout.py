@@ -47,7 +47,6 @@ from m2i_sim.sim.types import (
 from m2i_sim.sim.vehicles import PlanVehicle
 
 Requests = list[tuple[LearnedPolicy, Observation]]
-COLLISION_MARGIN_M = 0.1  # slack of the collision test's broad phase (far above rounding)
 
 
 @dataclasses.dataclass(eq=False)
@@ -305,18 +304,11 @@ def _collision_events(scene: SimScene, x, y, heading, valid, ci: int) -> list[Ev
         return []
     length, width = scene.context.length_m, scene.context.width_m
     both = valid[ii, ci:] & valid[jj, ci:]  # (P, T')
-    # Broad phase: boxes that overlap have centres closer than the sums of their half lengths and
-    # half widths (each box lies within that of its centre), so only the pairs and steps within it
-    # (plus a margin for rounding; NaN distances included) need the exact test, which with the 250
-    # agents of a real scene is otherwise a few million box tests.
-    reach = 0.5 * (length.astype(np.float64) + width.astype(np.float64))  # (A,)
-    limit2 = ((reach[ii] + reach[jj] + COLLISION_MARGIN_M) ** 2)[:, None]  # (P, 1)
-    dx, dy = x[ii, ci:] - x[jj, ci:], y[ii, ci:] - y[jj, ci:]
-    p_near, t_near = np.nonzero(~(dx * dx + dy * dy >= limit2) & both)
-    a, b, t = ii[p_near], jj[p_near], ci + t_near
-    hit = np.zeros(both.shape, bool)
-    hit[p_near, t_near] = boxes_overlap(np.stack([x[a, t], y[a, t]], axis=-1), heading[a, t], length[a], width[a],
-                                        np.stack([x[b, t], y[b, t]], axis=-1), heading[b, t], length[b], width[b])
+    # (boxes_overlap skips the exact test for pairs too far apart to touch: a 250-agent scene is
+    # millions of pairs and steps, a few hundred of them near)
+    xy = np.stack([x, y], axis=-1)[:, ci:]  # (A, T', 2)
+    hit = boxes_overlap(xy[ii], heading[ii, ci:], length[ii, None], width[ii, None],
+                        xy[jj], heading[jj, ci:], length[jj, None], width[jj, None]) & both  # (P, T')
     events = []
     for p, t in zip(*np.nonzero(hit & ~np.pad(hit, ((0, 0), (1, 0)))[:, :-1])):
         a, b = int(ii[p]), int(jj[p])
