@@ -67,8 +67,25 @@ def test_damaged_framing_is_always_a_format_error(payloads: list[bytes], where: 
     if data and flip:
         data[where % len(data)] ^= flip
     records = stream_file(bytes(data))
-    if not flip and payloads:
+    if not payloads:
+        assert records is None  # an empty file is a FormatError too
+    elif flip:
+        # Any one damaged byte lands in a length, a CRC or a payload, and CRC32C catches every error
+        # burst up to 32 bits: the reader must say so (FormatError), never return records.
+        assert records is None, f"a flip of byte {where % len(data)} by {flip:#x} was not detected"
+    else:
         assert records == payloads
+
+
+@pytest.mark.parametrize("flip", [0x01, 0x80, 0xFF])
+def test_every_damaged_byte_of_a_small_file_is_a_format_error(flip: int) -> None:
+    """Exhaustively: each byte of a two-record file (headers, CRCs, payloads), damaged in turn."""
+    data = encode_record(b"first") + encode_record(b"")
+    assert stream_file(data) == [b"first", b""]
+    for where in range(len(data)):
+        damaged = bytearray(data)
+        damaged[where] ^= flip
+        assert stream_file(bytes(damaged)) is None, f"byte {where} xor {flip:#x} was not detected"
 
 
 @FUZZ
