@@ -10,7 +10,7 @@ unfolded goal scorer `DenseTNTHead.goal_log_probs`, which training uses, and `se
 - model: the raster CNN's batch norms folded into its convs, trailing padding trimmed, real vectors only in the subgraph, the goal scorer's linear maps
   folded into per-sample matrices, NMS in numpy on CPU;
 - end to end: batch of three queries == each alone, and the shipped checkpoints' predictions equal the
-  reference pipeline's (trajectories within 1e-3 m, identical log-prob ordering).
+  reference pipeline's (trajectories within 2e-5 m, identical log-prob ordering).
 """
 
 from __future__ import annotations
@@ -40,8 +40,12 @@ from m2i_sim.scenario.synthetic.generator import generate_episode
 from m2i_sim.scenario.types import RoadMap, RoadType
 
 torch.set_num_threads(1)
-TRAJECTORY_ATOL_M = 1e-3
-LOG_PROB_ATOL = 1e-4
+# Float32 rounding only. The worst trajectory difference over this file's cases, measured: 7.6e-6 m for the
+# shipped models against the reference pipeline and for batch against alone (one float32 ulp at 64-128 m,
+# the size of the agent-frame outputs the models predict), 3.8e-6 m on the random batches. 2e-5 m (the
+# README's figure) is about one ulp at 128-256 m: room for other CPUs' kernels, not for a real change.
+TRAJECTORY_ATOL_M = 2e-5
+LOG_PROB_ATOL = 2e-5  # measured worst: 2.4e-6 (shipped models against the reference pipeline)
 
 
 @pytest.fixture(scope="module")
@@ -74,7 +78,7 @@ def live_queries(scenes):
 
 
 def assert_same_predictions(fast, reference):
-    """Trajectories within 1e-3 m, log-probs within 1e-4 and the same ordering of the samples."""
+    """Trajectories within TRAJECTORY_ATOL_M, log-probs within LOG_PROB_ATOL, the same ordering of the samples."""
     assert fast.agent == reference.agent
     np.testing.assert_allclose(fast.trajectories, reference.trajectories, rtol=0, atol=TRAJECTORY_ATOL_M)
     np.testing.assert_allclose(fast.log_probs, reference.log_probs, rtol=0, atol=LOG_PROB_ATOL)
