@@ -8,6 +8,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from m2i_sim import __version__
 from m2i_sim.errors import M2ISimError
 
 
@@ -151,7 +152,7 @@ def _suite(args: argparse.Namespace) -> int:
     policies = tuple(PolicyKind.parse(p) for p in args.policies)
     config = SuiteConfig(seed=args.seed, variants_per_spec=args.variants, policies=policies, workers=args.workers,
                          checkpoints=args.checkpoints, learned=_learned_config(args))
-    with tqdm(total=0, desc="specs", unit="spec", disable=args.quiet) as bar:
+    with tqdm(total=0, desc="suite", unit="rollout", disable=args.quiet) as bar:
         def progress(done: int, total: int) -> None:
             bar.total = total
             bar.update(done - bar.n)
@@ -199,10 +200,10 @@ def _demo(args: argparse.Namespace) -> int:
     from m2i_sim.studies import demo
     from m2i_sim.studies.report import table
 
-    spec = demo.demo_spec()
+    spec, config = demo.demo_spec(), demo.demo_config(workers=args.workers)
     print(f"m2i-sim demo: {spec.name}, the oncoming car's plan swept over {' x '.join(demo.DEMO_GRID)}; the M2I reactor "
           f"(shipped checkpoints) beside the oracle reactor (the true counterfactual response)")
-    result = demo.run_demo(args.out, workers=args.workers, progress=not args.quiet)
+    result = demo.run_demo(args.out, config, progress=not args.quiet)
     print(table(sorted(result.rows, key=lambda r: r["index"]), DEMO_COLUMNS))
     fidelity = result.summary.get("fidelity", {})
     if fidelity:
@@ -252,6 +253,7 @@ def _train_all(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="m2i-sim", description="Closed-loop, counterfactual driving simulation with learned M2I predictors.")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     commands = parser.add_subparsers(dest="command", required=True)
 
     gen = commands.add_parser("generate", help="generate a synthetic interactive dataset (oracle-driven scenes)")

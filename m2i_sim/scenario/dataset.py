@@ -903,8 +903,10 @@ def _start_state(directory: Path, requested: Manifest, resume: bool) -> Manifest
         return _resume_state(directory, requested)
     entries = [e for e in sorted(directory.iterdir()) if not (TMP_NAME_RE.fullmatch(e.name) and e.is_file())]
     if entries:
-        hint = ("it has no manifest.json, so it is not a dataset to resume" if resume else
-                "pass resume=True (--resume) to continue the dataset in it")
+        if (directory / MANIFEST_NAME).exists():
+            hint = "it holds a dataset: add --resume to finish it"
+        else:
+            hint = f"it has no {MANIFEST_NAME}, so it is not a dataset{' to resume' if resume else ''}"
         raise DatasetError(f"{directory}: directory is not empty (holds {entries[0].name}); {hint}, "
                            f"or pick an empty directory")
     for stray in directory.iterdir():

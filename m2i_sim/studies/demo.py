@@ -27,7 +27,12 @@ def demo_spec() -> Path:
     return path
 
 
-def run_demo(out_dir: str | Path, *, workers: int = 2, progress: bool = True) -> SweepResult:
+def demo_config(workers: int = 2) -> SweepConfig:
+    """The demo's sweep settings (checked now: a bad `workers` is a SpecError before anything runs)."""
+    return SweepConfig(oracle=True, workers=workers)
+
+
+def run_demo(out_dir: str | Path, config: SweepConfig | None = None, *, progress: bool = True) -> SweepResult:
     """Run the default sweep into `out_dir` (resuming a finished or interrupted demo there)."""
-    config = SweepConfig(oracle=True, workers=workers)
+    config = demo_config() if config is None else config
     return run_sweep(demo_spec(), list(DEMO_GRID), config, Path(out_dir), resume=True, progress=progress)

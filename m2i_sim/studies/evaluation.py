@@ -49,6 +49,7 @@ from m2i_sim.predict.m2i import (
     combine_independent,
 )
 from m2i_sim.predict.types import JointPrediction, MarginalPrediction
+from m2i_sim.scenario.dataset import read_manifest
 from m2i_sim.scenario.types import NUM_FUTURE_STEPS, Relation, RelationLabel, Scenario
 
 HEADLINE_HORIZON_S = 8.0
@@ -236,7 +237,17 @@ def evaluate(dataset_path: str | Path, split: str | None = "test", predictor: M2
     if HEADLINE_HORIZON_S not in config.horizons_s:
         raise SpecError(f"metrics_config.horizons_s: must include the {HEADLINE_HORIZON_S} s headline horizon")
     started = time.perf_counter()
-    scenes = load_dataset(dataset_path, split)  # checks the manifest and the split now
+    manifest = read_manifest(dataset_path)
+    names = [r.name for r in manifest.split_ranges]
+    if split is not None and split not in names:
+        raise SpecError(f"split: {split!r} is not one of {', '.join(names)} (or all)")
+    scenes = load_dataset(dataset_path, split)  # checks the rest of the manifest and the shards now
+    counts = manifest.split_counts()
+    in_split = sum(counts.values()) if split is None else counts.get(split, 0)
+    to_evaluate = in_split if limit is None else min(limit, in_split)
+    if progress:
+        print(f"evaluate: split {split or 'all'} of {dataset_path}, {in_split} scenes"
+              + ("" if limit is None or limit >= in_split else f", the first {limit} eligible (--limit)"))
     if predictor is None:
         predictor = M2IPredictor.from_checkpoints(checkpoints)
     missing = []
@@ -259,7 +270,7 @@ def evaluate(dataset_path: str | Path, split: str | None = "test", predictor: M2
                 skipped += 1
 
     stream = eligible() if limit is None else itertools.islice(eligible(), limit)
-    with tqdm(total=limit, unit="scene", disable=not progress, desc="evaluate") as bar:
+    with tqdm(total=to_evaluate, unit="scene", disable=not progress, desc=f"evaluate {split or 'all'}") as bar:
         for chunk in _chunks(stream, chunk_scenes):
             evaluator.add_chunk(chunk)
             bar.update(len(chunk))

@@ -41,9 +41,9 @@ def womd_files(path: Path) -> list[Path]:
     elif _GLOB_CHARS & set(str(path)):
         files = sorted(Path(p) for p in glob.glob(str(path)) if Path(p).is_file())
     else:
-        raise FormatError(f"{path}: record 0: no such file or directory")
+        raise FormatError(f"{path}: no such file or directory")
     if not files:
-        raise FormatError(f"{path}: record 0: no WOMD files found there")
+        raise FormatError(f"{path}: no WOMD files found there (an empty directory, or a glob that matches no file)")
     return files
 
 

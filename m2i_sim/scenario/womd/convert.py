@@ -264,7 +264,7 @@ def _sha256_and_size(path: Path) -> tuple[str, int, bool]:
                 digest.update(chunk)
                 size += len(chunk)
     except OSError as error:
-        raise FormatError(f"{path}: record 0: cannot read ({error.strerror or error})") from error
+        raise FormatError(f"{path}: cannot read ({error.strerror or error})") from error
     return digest.hexdigest(), size, head == GZIP_MAGIC
 
 

@@ -68,7 +68,7 @@ def iter_tfrecord(path: Path, *, max_record_bytes: int = DEFAULT_MAX_RECORD_BYTE
         compressed = _is_gzip(path)
         size_on_disk = path.stat().st_size
     except OSError as err:
-        raise FormatError(f"{name}: record 0: cannot open ({err.strerror or err})") from err
+        raise FormatError(f"{name}: cannot open ({err.strerror or err})") from err
     index = 0
     offset = 0  # position of the current record in the (decompressed) stream
     try:
