@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import multiprocessing
 import os
+import queue
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -134,12 +135,14 @@ class _SpecTask:
     path: str
     index: int
     config: SuiteConfig
+    finished: Any = None  # a queue (multiprocessing proxy) that hears the number of rollouts each time some finish
 
 
 def run_spec(task: _SpecTask, predictor: Any = None) -> tuple[list[dict[str, Any]], int]:
     """Every variant x policy rollout of one spec, scored (one row per rollout), and the number of
     perturbations redrawn because the oracle reactor collided under them."""
     config = task.config
+    report = (lambda count: None) if task.finished is None else task.finished.put
     scene = load_spec(task.path)
     if predictor is None and any(p in LEARNED for p in config.policies):
         predictor = load_predictor(config.checkpoints)
@@ -160,40 +163,59 @@ def run_spec(task: _SpecTask, predictor: Any = None) -> tuple[list[dict[str, Any
             score = score_rollout(variant, result, reference, area)
             rows.append({"spec": scene.name, "variant": k, "perturbation": perturbation.name, "policy": kind.value,
                          **score.as_dict()})
+        report(len(drawn))
     return rows, unavoidable
 
 
 def run_suite(directory: Path, config: SuiteConfig,
               progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
-    """Run every spec of `directory`; returns the JSON-ready results (summary per policy and rows)."""
+    """Run every spec of `directory`; returns the JSON-ready results (summary per policy and rows).
+
+    `progress(done, total)` hears the number of finished rollouts (of specs x variants x policies) as
+    they finish, from the worker processes too."""
     files = spec_files(directory)
     names = [load_spec(f).name for f in files]  # fail early, naming the file, before any work starts
-    tasks = [_SpecTask(str(f), i, config) for i, f in enumerate(files)]
-    rows: list[dict[str, Any]] = []
-    done = unavoidable = 0
+    total = len(files) * config.variants_per_spec * len(config.policies)
+    counter = _RolloutCounter(total, progress)
+    counter.add(0)
     if config.workers == 1:
         predictor = load_predictor(config.checkpoints) if any(p in LEARNED for p in config.policies) else None
-        for task in tasks:
-            spec_rows, spec_unavoidable = run_spec(task, predictor)
-            rows.extend(spec_rows)
-            unavoidable += spec_unavoidable
-            done += 1
-            if progress:
-                progress(done, len(tasks))
+        results = [run_spec(_SpecTask(str(f), i, config, finished=counter), predictor) for i, f in enumerate(files)]
     else:
         ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(min(config.workers, len(tasks), os.cpu_count() or 1), mp_context=ctx,
-                                 initializer=one_torch_thread) as pool:
-            for spec_rows, spec_unavoidable in pool.map(run_spec, tasks):
-                rows.extend(spec_rows)
-                unavoidable += spec_unavoidable
-                done += 1
-                if progress:
-                    progress(done, len(tasks))
+        with ctx.Manager() as manager, ProcessPoolExecutor(min(config.workers, len(files), os.cpu_count() or 1),
+                                                           mp_context=ctx, initializer=one_torch_thread) as pool:
+            finished = manager.Queue()
+            futures = [pool.submit(run_spec, _SpecTask(str(f), i, config, finished=finished))
+                       for i, f in enumerate(files)]
+            while not all(future.done() for future in futures):
+                try:
+                    counter.add(finished.get(timeout=0.2))
+                except queue.Empty:
+                    pass
+            while not finished.empty():  # what the last tasks reported just before they ended
+                counter.add(finished.get())
+            results = [future.result() for future in futures]
+    rows = [row for spec_rows, _ in results for row in spec_rows]
+    unavoidable = sum(spec_unavoidable for _, spec_unavoidable in results)
     return {"seed": config.seed, "variants_per_spec": config.variants_per_spec,
             "specs": names, "num_rollouts": len(rows),
             "redrawn_unavoidable_collisions": unavoidable,
             "policies": summarise(rows, config.policies), "rollouts": rows}
+
+
+class _RolloutCounter:
+    """Adds up finished rollouts and tells `progress` (done, total); `put` lets it stand in for the queue."""
+
+    def __init__(self, total: int, progress: Callable[[int, int], None] | None) -> None:
+        self.total, self.done, self.progress = total, 0, progress
+
+    def add(self, count: int) -> None:
+        self.done += count
+        if self.progress is not None:
+            self.progress(self.done, self.total)
+
+    put = add
 
 
 def summarise(rows: Sequence[dict[str, Any]], policies: Sequence[PolicyKind]) -> dict[str, dict[str, float | int]]:
