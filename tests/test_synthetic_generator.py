@@ -94,14 +94,41 @@ def _interactive_scenes(family: Family, count: int):
 
 @pytest.mark.parametrize("family", list(Family))
 def test_forcing_the_recorded_plan_reproduces_the_scene(family):
-    """Replaying the influencer's own motion as a plan leaves the reactor where it was."""
+    """Replaying the influencer's own motion (arc lengths and speeds) as a plan reproduces the scene exactly.
+
+    Exact equality is right here: both runs are the same numpy code on the same inputs in one process.
+    """
     tables = route_tables(family)
     for scene, setup in _interactive_scenes(family, 2):
         base = simulate(setup, tables)
+        inf = scene.relation.influencer
+        again = simulate(setup, tables, forced_s_m={inf: base.s_m[:, inf].copy()},
+                         forced_v_mps={inf: base.v_mps[:, inf].copy()})
+        np.testing.assert_array_equal(again.s_m, base.s_m)
+        np.testing.assert_array_equal(again.v_mps, base.v_mps)
+
+
+def test_forced_arc_lengths_alone_give_the_others_estimated_speeds():
+    """Without its speeds a forced agent's speed is the central difference of its arc lengths (up to
+    0.13 m/s off the integrated speed in the scenes measured): the others react to that, so the replay
+    is close, not exact (it moved a reactor by up to 0.64 m in 52 intersection scenes, seeds 0-119)."""
+    tables = route_tables(Family.INTERSECTION)
+    moved = []
+    for scene, setup in _interactive_scenes(Family.INTERSECTION, 6):
+        base = simulate(setup, tables)
         inf, reactor = scene.relation.influencer, scene.relation.reactor
         again = simulate(setup, tables, forced_s_m={inf: base.s_m[:, inf].copy()})
-        np.testing.assert_allclose(again.s_m[:, inf], base.s_m[:, inf])
-        assert np.abs(again.s_m[:, reactor] - base.s_m[:, reactor]).max() < 1.0
+        np.testing.assert_array_equal(again.s_m[:, inf], base.s_m[:, inf])
+        np.testing.assert_allclose(again.v_mps[:, inf], np.gradient(base.s_m[:, inf], scene.dt_s), rtol=0, atol=1e-12)
+        moved.append(np.abs(again.s_m[:, reactor] - base.s_m[:, reactor]).max())
+    assert max(moved) < 1.0
+    assert max(moved) > 0.0  # the estimated speeds do move a reactor: the exact replay needs the real ones
+
+
+def test_speeds_for_an_agent_that_is_not_forced_are_a_spec_error():
+    _, setup = _interactive_scenes(Family.MERGE, 1)[0]
+    with pytest.raises(SpecError, match="forced_v_mps"):
+        simulate(setup, route_tables(Family.MERGE), forced_v_mps={0: np.zeros(WARMUP_STEPS + NUM_STEPS)})
 
 
 def test_counterfactual_reactor_reacts_to_a_stopped_influencer():

@@ -17,7 +17,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from m2i_sim.errors import ScenarioError
+from m2i_sim.errors import ScenarioError, SpecError
 from m2i_sim.scenario.geometry import boxes_overlap
 from m2i_sim.scenario.relation_labels import label_pair
 from m2i_sim.scenario.synthetic.layouts import Family, Maneuver, layout_for
@@ -81,15 +81,23 @@ class Simulation:
 
 
 def simulate(setup: SceneSetup, tables: RouteTables, num_steps: int = WARMUP_STEPS + NUM_STEPS,
-             forced_s_m: dict[int, np.ndarray] | None = None, history: Simulation | None = None) -> Simulation:
+             forced_s_m: dict[int, np.ndarray] | None = None, history: Simulation | None = None,
+             forced_v_mps: dict[int, np.ndarray] | None = None) -> Simulation:
     """Drive a setup with the oracle for `num_steps` steps.
 
     `forced_s_m` maps agents to prescribed arc lengths (num_steps,): those agents follow them
-    exactly (a scripted plan) and everyone else reacts to what they do. `history`, when given,
+    exactly (a scripted plan) and everyone else reacts to what they do. The others see a forced
+    agent's speeds `forced_v_mps[agent]` (num_steps,) when given, else central differences of its
+    arc lengths (which differ from the speeds the oracle integrated: replaying a simulation's own
+    arc lengths reproduces it exactly only with its speeds too). `history`, when given,
     fixes everyone's first steps ((H, A) arc lengths and speeds; the setup's s0 / v0 are then
     unused) and the oracle drives from its last step on.
     """
     forced_s_m = forced_s_m or {}
+    forced_v_mps = forced_v_mps or {}
+    if not set(forced_v_mps) <= set(forced_s_m):
+        raise SpecError(f"forced_v_mps: agents {sorted(set(forced_v_mps) - set(forced_s_m))} have speeds "
+                        f"but no forced arc lengths")
     driver = OracleDriver(tables, setup.route_index, setup.length_m, setup.width_m, setup.driver,
                           setup.behaviour, DT_S)
     num = setup.num_agents
@@ -101,7 +109,7 @@ def simulate(setup: SceneSetup, tables: RouteTables, num_steps: int = WARMUP_STE
         s_hist[:first + 1], v_hist[:first + 1] = history.s_m, history.v_mps
     for agent, s_plan in forced_s_m.items():
         s_hist[:, agent] = s_plan
-        v_hist[:, agent] = np.gradient(s_plan, DT_S)
+        v_hist[:, agent] = forced_v_mps[agent] if agent in forced_v_mps else np.gradient(s_plan, DT_S)
     free = np.array([a not in forced_s_m for a in range(num)])
     state = driver.initial_state()
     for step in range(first, num_steps - 1):
