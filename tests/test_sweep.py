@@ -21,7 +21,6 @@ from m2i_sim.sim.scene import PolicyKind
 from m2i_sim.sim.spec import load_spec
 from m2i_sim.studies.sweep import (
     TIMING_KEYS,
-    Backend,
     GridAxis,
     SweepConfig,
     grid_variants,
@@ -317,14 +316,7 @@ def test_cli_sweep(tmp_path, capsys):
     assert "grid delay: expected start:stop:step" in capsys.readouterr().err
 
 
-def test_ray_backend_gives_the_local_rows(tmp_path):
-    pytest.importorskip("ray", reason="ray is not installed (pip install 'm2i-sim[ray]')")
-    grid = ["delay=0,1"]
-    local = run_sweep(SPEC, grid, SweepConfig(policy=PolicyKind.CV, recording=False), tmp_path / "local")
-    # A local Ray instance (started and stopped by the sweep), one task per variant.
-    ray = run_sweep(SPEC, grid, SweepConfig(policy=PolicyKind.CV, recording=False, backend=Backend.RAY, workers=1,
-                                            batch_size=1), tmp_path / "ray")
-    assert _without_timings(ray.rows) == _without_timings(local.rows)
+# The Ray backend (with the m2i reactor, through the CLI): tests/test_ray_backend.py
 
 
 # ----------------------------------------------------------------------------------------------
