@@ -1,27 +1,38 @@
-"""The closed loop's fast paths give bitwise what the numpy / highway-env code they replace gives.
+"""The closed loop's fast paths give what the numpy / highway-env code they replace gives.
 
 The per-step work of a rollout (tracking, route projection, the bicycle model, highway-env's IDM,
 plan queries, collision search) runs on Python floats or on fewer numpy calls; each is checked here
 against a reference: numpy itself, highway-env's stock methods, or the former numpy implementation
 kept below as the reference.
+
+Exact (bitwise) comparisons are only made where both sides evaluate the same functions: IEEE
+arithmetic, `sqrt` and comparisons are correctly rounded on every machine, but numpy's SIMD kernels
+for `tan`, `arctan`, `sin`, `cos` (AVX-512, AVX2 or none, picked at run time) and the C library's
+`math` functions may differ in the last bit. highway-env's bicycle model calls numpy's, the fast one
+`math`'s: it is checked bitwise against highway-env's code run on `math`'s functions, and against
+highway-env's stock code within a stated tolerance.
 """
 
 from __future__ import annotations
 
 import copy
 import math
+from collections.abc import Iterator
+from contextlib import contextmanager, nullcontext
 from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
+import shapely
+from highway_env.vehicle import kinematics
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
 from m2i_sim.policies.idm import IdmPolicy, bicycle_step
 from m2i_sim.policies.plan import Plan
 from m2i_sim.policies.route_tracking import AHEAD_WINDOW_M, BACK_WINDOW_M, RouteLanes, RouteProgress
-from m2i_sim.scenario.geometry import boxes_overlap
+from m2i_sim.scenario.geometry import box_corners, boxes_overlap
 from m2i_sim.scenario.synthetic.layouts import Family
 from m2i_sim.scenario.synthetic.routes import ROUTE_STEP_M, route_tables
 from m2i_sim.sim.controller import WINDOW_S, ControllerConfig, PlanSamples, interp, track
@@ -198,71 +209,163 @@ def test_route_lanes_pose_at_and_project_are_unchanged():
         assert lanes.lane_at(float(s)) == lanes.lanes[k]
 
 
-def test_bicycle_step_is_highway_envs():
+# numpy's and the C library's tan / arctan / sin / cos differ in the last bit for a fraction of a percent of
+# inputs on some machines (AVX-512 kernels), and a step's error grows with speed * dt / (length / 2) (up
+# to ~100 here) on the heading and with speed * dt on the position: a few 1e-14 rad or m. 1e-12 relative
+# (with a 1e-12 floor near 0) leaves a hundredfold margin and still sees any change to the model (a
+# wrong factor or term moves a step by 1e-3 or more).
+STOCK_REL_TOLERANCE = 1e-12
+
+
+@contextmanager
+def _libm_trig_in_highway_env(monkeypatch) -> Iterator[None]:
+    """highway-env's kinematics module with numpy's tan / arctan / sin / cos replaced by `math`'s (the
+    functions `bicycle_step` calls), so that the two sides compute with the same functions."""
+    namespace = SimpleNamespace(array=np.array, tan=math.tan, arctan=math.atan, sin=math.sin, cos=math.cos)
+    with monkeypatch.context() as patch:
+        patch.setattr(kinematics, "np", namespace)
+        yield
+
+
+def _close(a: float, b: float) -> bool:
+    return math.isclose(a, b, rel_tol=STOCK_REL_TOLERANCE, abs_tol=STOCK_REL_TOLERANCE)
+
+
+def _random_vehicle(rng: np.random.Generator) -> tuple[Vehicle, float]:
+    vehicle = Vehicle(None, rng.uniform(-100.0, 100.0, 2), float(rng.uniform(-7.0, 7.0)),
+                      float(rng.choice([rng.uniform(0.0, 30.0), rng.uniform(-45.0, 45.0)])))
+    vehicle.LENGTH = float(rng.uniform(0.5, 6.0))
+    vehicle.act({"steering": float(rng.uniform(-1.2, 1.2)), "acceleration": float(rng.uniform(-9.0, 5.0))})
+    return vehicle, float(rng.choice([0.1, rng.uniform(0.01, 0.5)]))
+
+
+def test_bicycle_step_is_highway_envs_arithmetic(monkeypatch):
+    """The same arithmetic in the same order as highway-env's `Vehicle.step`: bitwise the same state
+    when highway-env computes with the same trigonometric functions."""
+    rng = np.random.default_rng(4)
+    with _libm_trig_in_highway_env(monkeypatch):
+        for _ in range(3000):
+            stock, dt = _random_vehicle(rng)
+            fast = copy.deepcopy(stock)
+            Vehicle.step(stock, dt)
+            bicycle_step(fast, dt)
+            assert fast.position.tolist() == stock.position.tolist()
+            assert (fast.heading, fast.speed, fast.action) == (stock.heading, stock.speed, stock.action)
+
+
+def test_bicycle_step_is_stock_highway_env_within_rounding():
+    """Against highway-env's stock step (numpy's trigonometry): the same state to `STOCK_REL_TOLERANCE`
+    after one step; the speed and the actions involve no trigonometry and are exactly the same."""
     rng = np.random.default_rng(4)
     for _ in range(3000):
-        stock = Vehicle(None, rng.uniform(-100.0, 100.0, 2), float(rng.uniform(-7.0, 7.0)),
-                        float(rng.choice([rng.uniform(0.0, 30.0), rng.uniform(-45.0, 45.0)])))
-        stock.LENGTH = float(rng.uniform(0.5, 6.0))
-        stock.act({"steering": float(rng.uniform(-1.2, 1.2)), "acceleration": float(rng.uniform(-9.0, 5.0))})
+        stock, dt = _random_vehicle(rng)
         fast = copy.deepcopy(stock)
-        dt = float(rng.choice([0.1, rng.uniform(0.01, 0.5)]))
         Vehicle.step(stock, dt)
         bicycle_step(fast, dt)
-        assert fast.position.tolist() == stock.position.tolist()
-        assert (fast.heading, fast.speed, fast.action) == (stock.heading, stock.speed, stock.action)
+        assert all(_close(a, b) for a, b in zip(fast.position.tolist(), stock.position.tolist()))
+        assert _close(fast.heading, float(stock.heading))
+        assert (fast.speed, fast.action) == (stock.speed, stock.action)
 
 
-def test_route_idm_vehicle_steps_as_highway_envs_idm():
+# Over a rollout the last-bit differences add up: a car's heading moves at most speed * dt / (length / 2)
+# ~ 1.5 rad a step here, a few 1e-16 rad of error each, ~1e-13 rad over 80 steps; over a path of at most
+# 240 m that is ~3e-11 m. 1e-9 m / rad leaves a thirtyfold margin.
+ROLLOUT_TOLERANCE = 1e-9
+
+
+def test_bicycle_rollouts_are_stock_highway_envs_within_rounding():
+    """80 steps of 0.1 s at road speeds and steering: within `ROLLOUT_TOLERANCE` of stock highway-env."""
+    rng = np.random.default_rng(8)
+    for _ in range(100):
+        stock = Vehicle(None, rng.uniform(-100.0, 100.0, 2), float(rng.uniform(-3.2, 3.2)), float(rng.uniform(0.0, 30.0)))
+        stock.LENGTH = float(rng.uniform(4.0, 5.0))
+        fast = copy.deepcopy(stock)
+        for _ in range(80):
+            action = {"steering": float(rng.uniform(-0.5, 0.5)), "acceleration": float(rng.uniform(-6.0, 3.0))}
+            stock.act(dict(action))
+            fast.act(dict(action))
+            Vehicle.step(stock, 0.1)
+            bicycle_step(fast, 0.1)
+        assert np.abs(fast.position - stock.position).max() <= ROLLOUT_TOLERANCE
+        assert abs(fast.heading - float(stock.heading)) <= ROLLOUT_TOLERANCE and fast.speed == stock.speed
+
+
+def _route_idm_road_and_vehicles(rng: np.random.Generator) -> list:
     scene = load_spec(SCENARIOS / "cut_in_ahead.toml")
     context = scene.context
+    road = MeasuredRoad(network=scene.network, vehicles=[], np_random=np.random.RandomState(0), record_history=False)
+    vehicles = []
+    for agent in range(scene.num_agents):
+        route = context.routes[agent]
+        s = float(rng.uniform(5.0, route.length_m - 40.0))
+        x, y, heading = (float(v[0]) for v in route.pose_at(np.array([s])))
+        position = np.array([x + rng.normal(0.0, 0.5), y + rng.normal(0.0, 0.5)])
+        policy = IdmPolicy(float(rng.uniform(5.0, 30.0)))
+        policy.reset(context, agent)
+        vehicle = policy.make_vehicle(road, position, heading + float(rng.normal(0.0, 0.1)),
+                                      float(rng.uniform(0.0, 30.0)))
+        vehicles.append(vehicle)
+        road.vehicles.append(vehicle)
+    for vehicle in vehicles:
+        vehicle.act()
+    return vehicles
+
+
+@pytest.mark.parametrize("same_trigonometry", [True, False], ids=["libm-both", "stock"])
+def test_route_idm_vehicle_steps_as_highway_envs_idm(same_trigonometry, monkeypatch):
+    """`RouteIDMVehicle.step` is `IDMVehicle.step`: bitwise with the same trigonometric functions on
+    both sides, to `STOCK_REL_TOLERANCE` against stock highway-env (same lane and timer either way)."""
     rng = np.random.default_rng(5)
-    for _ in range(40):
-        road = MeasuredRoad(network=scene.network, vehicles=[], np_random=np.random.RandomState(0),
-                            record_history=False)
-        vehicles = []
-        for agent in range(scene.num_agents):
-            route = context.routes[agent]
-            s = float(rng.uniform(5.0, route.length_m - 40.0))
-            x, y, heading = (float(v[0]) for v in route.pose_at(np.array([s])))
-            position = np.array([x + rng.normal(0.0, 0.5), y + rng.normal(0.0, 0.5)])
-            policy = IdmPolicy(float(rng.uniform(5.0, 30.0)))
-            policy.reset(context, agent)
-            vehicle = policy.make_vehicle(road, position, heading + float(rng.normal(0.0, 0.1)),
-                                          float(rng.uniform(0.0, 30.0)))
-            vehicles.append(vehicle)
-            road.vehicles.append(vehicle)
-        for vehicle in vehicles:
-            vehicle.act()
-        for vehicle in vehicles:
-            stock = copy.deepcopy(vehicle)
-            vehicle.step(0.1)
-            IDMVehicle.step(stock, 0.1)
-            assert vehicle.position.tolist() == stock.position.tolist()
-            assert (vehicle.heading, vehicle.speed, vehicle.timer, vehicle.lane_index) == \
-                (stock.heading, stock.speed, stock.timer, stock.lane_index)
+    same = _same_state if same_trigonometry else _close_state
+    with _libm_trig_in_highway_env(monkeypatch) if same_trigonometry else nullcontext():
+        for _ in range(40):
+            for vehicle in _route_idm_road_and_vehicles(rng):
+                stock = copy.deepcopy(vehicle)
+                vehicle.step(0.1)
+                IDMVehicle.step(stock, 0.1)
+                assert same(vehicle, stock)
+                assert (vehicle.speed, vehicle.timer, vehicle.lane_index) == (stock.speed, stock.timer, stock.lane_index)
 
 
-def _reference_collisions(names, length, width, x, y, heading, valid, ci: int) -> list[tuple[int, str]]:
-    """The collision search over every pair and step (the reference for the broad phase)."""
-    ii, jj = np.triu_indices(len(names), 1)
-    xy = np.stack([x, y], axis=-1)[:, ci:]
-    both = valid[ii, ci:] & valid[jj, ci:]
-    hit = boxes_overlap(xy[ii], heading[ii, ci:], length[ii, None], width[ii, None],
-                        xy[jj], heading[jj, ci:], length[jj, None], width[jj, None]) & both
-    return [(ci + int(t), f"{names[ii[p]]} and {names[jj[p]]} collide")
-            for p, t in zip(*np.nonzero(hit & ~np.pad(hit, ((0, 0), (1, 0)))[:, :-1]))]
+def _same_state(a, b) -> bool:
+    return a.position.tolist() == b.position.tolist() and a.heading == b.heading
 
 
-def test_the_collision_broad_phase_misses_no_overlap():
+def _close_state(a, b) -> bool:
+    return all(_close(p, q) for p, q in zip(a.position.tolist(), b.position.tolist())) and _close(a.heading, b.heading)
+
+
+def _reference_collisions(names, length, width, x, y, heading, valid, ci: int) -> list[tuple[int, tuple[int, int], str]]:
+    """Collision onsets found another way: each pair's footprints as shapely polygons, overlapping when
+    their interiors meet (touching is not overlapping), walked step by step. A non-finite position
+    overlaps every valid footprint (as `boxes_overlap` counts it: no axis separates a NaN)."""
+    events = []
+    for i in range(len(names)):
+        for j in range(i + 1, len(names)):
+            steps = np.arange(ci, x.shape[1])
+            corners = [box_corners(x[a, steps], y[a, steps], heading[a, steps], np.full(len(steps), length[a]),
+                                   np.full(len(steps), width[a])) for a in (i, j)]  # (T', 4, 2) each
+            finite = np.isfinite(corners[0]).all(axis=(1, 2)) & np.isfinite(corners[1]).all(axis=(1, 2))
+            polygons = [shapely.polygons(np.where(finite[:, None, None], c, 0.0)) for c in corners]
+            meet = shapely.intersects(*polygons) & ~shapely.touches(*polygons)
+            overlapping = False
+            for k, step in enumerate(steps.tolist()):
+                hit = bool(valid[i, step] and valid[j, step] and (meet[k] or not finite[k]))
+                if hit and not overlapping:
+                    events.append((step, (i, j), f"{names[i]} and {names[j]} collide"))
+                overlapping = hit
+    return events
+
+
+def test_collision_events_are_the_first_step_of_each_overlap():
     rng = np.random.default_rng(6)
     found = 0
     for _ in range(60):
-        num, steps, ci = int(rng.integers(2, 30)), 25, 3
+        num, steps, ci = int(rng.integers(2, 14)), 25, 3
         length = rng.uniform(0.5, 6.0, num).astype(np.float32)
         width = rng.uniform(0.5, 2.5, num).astype(np.float32)
-        x = np.cumsum(rng.normal(0.0, 1.0, (num, steps)), axis=1) + rng.uniform(0.0, 25.0, (num, 1))
-        y = np.cumsum(rng.normal(0.0, 1.0, (num, steps)), axis=1) + rng.uniform(0.0, 25.0, (num, 1))
+        x = np.cumsum(rng.normal(0.0, 1.0, (num, steps)), axis=1) + rng.uniform(0.0, 15.0, (num, 1))
+        y = np.cumsum(rng.normal(0.0, 1.0, (num, steps)), axis=1) + rng.uniform(0.0, 15.0, (num, 1))
         heading = rng.uniform(-4.0, 4.0, (num, steps))
         valid = rng.uniform(size=(num, steps)) < 0.9
         x[0, 5] = np.nan  # a non-finite position counts as it always did
@@ -270,7 +373,7 @@ def test_the_collision_broad_phase_misses_no_overlap():
         scene = SimpleNamespace(num_agents=num, names=names, context=SimpleNamespace(length_m=length, width_m=width))
         events = _collision_events(scene, x, y, heading, valid, ci)
         want = _reference_collisions(names, length, width, x, y, heading, valid, ci)
-        assert [(e.step, e.text) for e in events] == want
+        assert sorted((e.step, e.agents, e.text) for e in events) == sorted(want)
         found += len(want)
     assert found > 50  # the draws do collide
 
