@@ -28,9 +28,12 @@ INTENT_HORIZON_S = 3.0
 
 def bicycle_step(vehicle: Vehicle, dt: float) -> None:
     """highway-env's `Vehicle.step` (its kinematic bicycle model) for a vehicle that is not crashed and
-    has no pending impact: the same arithmetic in the same order on Python floats, so the same state
-    bitwise (highway-env 1.12, tests/test_loop_speed.py checks it), without numpy's scalar calls and
-    the velocity array it makes each step, which cost more than the model."""
+    has no pending impact: the same arithmetic in the same order on Python floats (highway-env 1.12),
+    without numpy's scalar calls and the velocity array it makes each step, which cost more than the
+    model. Its tan / atan / sin / cos are `math`'s (the C library's), highway-env's are numpy's: where
+    numpy runs SIMD kernels (AVX-512) they differ in the last bit for a fraction of a percent of inputs,
+    so the state is bitwise highway-env's when both use the same functions, and otherwise equal to
+    rounding (1e-12 relative a step; tests/test_loop_speed.py checks both)."""
     vehicle.clip_actions()
     beta = math.atan(1 / 2 * math.tan(vehicle.action["steering"]))
     speed, course = vehicle.speed, vehicle.heading + beta
@@ -47,7 +50,7 @@ class RouteIDMVehicle(IDMVehicle):
 
     Stock highway-env finds a vehicle's lane by searching every lane of the network each step
     (~1-2 ms on our roads); this one reads it off its route. Lane changes (MOBIL) are off: the
-    route says which lanes it drives. Its `step` is `bicycle_step` (the same state bitwise).
+    route says which lanes it drives. Its `step` is `bicycle_step` (highway-env's arithmetic, see there).
     """
 
     def __init__(self, road: Road, position: np.ndarray, heading: float, speed: float, route: Route,

@@ -55,7 +55,8 @@ class Control:
 
 
 def interp(x: float, xp: Sequence[float], fp: Sequence[float]) -> float:
-    """`np.interp(x, xp, fp)` for one x, with the same arithmetic (bitwise the same result).
+    """`np.interp(x, xp, fp)` for one x, with the same arithmetic (bitwise the same result on any
+    machine: interpolation is IEEE arithmetic only, no transcendental function).
 
     xp: non-decreasing sample points (a list: indexing numpy arrays element by element is slow);
     fp: the values there. Outside [xp[0], xp[-1]] it holds the end values. One numpy call on a
@@ -98,7 +99,8 @@ class PlanSamples:
 
     The controller works on a window of about twenty points a step and the simulator reads one
     state a step; on lists of floats that is plain arithmetic, where numpy would spend most of its
-    time making tiny arrays. The queries give bitwise what the `Plan` methods of the same names do.
+    time making tiny arrays. The queries give bitwise what the `Plan` methods of the same names do
+    (interpolation on both sides: arithmetic only, the same on any machine).
     path: the plan's points and their segments.
     """
 

@@ -165,8 +165,8 @@ class OracleDriver:
         """What `accelerations` would otherwise gather or derive anew every step from the fixed
         setup: index arrays into the flattened tables and per-pair / per-triple constants. The
         driver runs every step on arrays of a few dozen entries, where each numpy call costs more
-        than its arithmetic; each constant is the same expression the step computed, so the results
-        are bitwise the same."""
+        than its arithmetic; each constant is the same numpy expression the step computed, so the
+        results are bitwise the same (the same numpy functions on the same machine)."""
         tables, route_index, num = self.tables, self.route_index, len(self.route_index)
         p = self.params
         n_max = tables.heading_rad.shape[1]
