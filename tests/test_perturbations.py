@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +13,7 @@ from m2i_sim.policies.perturbations import (AlternateRoute, Compose, GapAcceptan
                                             LateralOffset, SpeedScale, StopAndWait, TimeShift,
                                             perturbation_from_dict)
 from m2i_sim.policies.plan import Plan
-from m2i_sim.sim.spec import load_spec, perturbation_context
+from m2i_sim.sim.spec import load_spec, perturbation_context, scene_from_spec
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
 
@@ -107,7 +108,42 @@ def test_road_aware_perturbations_use_the_scene():
         AlternateRoute("arm2-right").apply(scene.influencer_plan, context)
     with pytest.raises(SpecError, match="unknown route"):
         AlternateRoute("nowhere").apply(scene.influencer_plan, context)
-    bolder = GapAcceptance(0.5).apply(scene.influencer_plan, context)
-    assert isinstance(bolder, Plan) and bolder.end_s >= 8.0
     with pytest.raises(SpecError, match="oracle"):
         GapAcceptance(0.5).apply(scene.influencer_plan)
+
+
+def _arc_length_at(plan: Plan, t_s: float) -> float:
+    """How far along its path the plan is at `t_s`, metres."""
+    s = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(plan.x_m), np.diff(plan.y_m)))])
+    return float(np.interp(t_s, plan.t_s, s))
+
+
+def _four_way(swap_roles: bool):
+    """The four-way crossing: the crosser (influencer) takes its gap ahead of the through car; with the
+    roles swapped the through car is the influencer and yields to the crosser."""
+    data = tomllib.loads((SCENARIOS / "four_way_crossing.toml").read_text(encoding="utf-8"))
+    if swap_roles:
+        crosser, through = data["agents"][0], data["agents"][1]
+        crosser["role"], through["role"] = "reactor", "influencer"
+        crosser["policy"] = through.pop("policy")
+    return scene_from_spec(data, "four_way_crossing.toml")
+
+
+def test_gap_acceptance_re_drives_the_influencer_more_timid_or_bolder():
+    goes = _four_way(swap_roles=False)
+    context = perturbation_context(goes)
+    # Factor 1 is the oracle's own driver: the scene's oracle plan itself.
+    same = GapAcceptance(1.0).apply(goes.influencer_plan, context)
+    np.testing.assert_array_equal(np.stack([same.x_m, same.y_m]), np.stack([goes.influencer_plan.x_m,
+                                                                              goes.influencer_plan.y_m]))
+    # Twice the critical gap: the crosser no longer takes the gap ahead of the through car and waits.
+    timid = GapAcceptance(2.0).apply(goes.influencer_plan, context)
+    times = np.arange(0.0, 8.01, 0.5)
+    behind = [_arc_length_at(goes.influencer_plan, t) - _arc_length_at(timid, t) for t in times]
+    assert min(behind) >= -1e-6 and behind[times.tolist().index(4.0)] > 5.0
+    # A fifth of the critical gap: the through car, yielding at factor 1, goes sooner.
+    yields = _four_way(swap_roles=True)
+    context = perturbation_context(yields)
+    bold = GapAcceptance(0.2).apply(yields.influencer_plan, context)
+    ahead = [_arc_length_at(bold, t) - _arc_length_at(yields.influencer_plan, t) for t in times]
+    assert min(ahead) >= -1e-6 and ahead[times.tolist().index(6.0)] > 2.0
