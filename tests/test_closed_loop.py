@@ -17,7 +17,7 @@ from m2i_sim.policies.plan import Plan
 from m2i_sim.policies.route_tracking import RouteProgress
 from m2i_sim.predict.m2i import M2IPredictor
 from m2i_sim.scenario.relation_labels import graph_from_edges
-from m2i_sim.scenario.types import CURRENT_INDEX
+from m2i_sim.scenario.types import CURRENT_INDEX, RelationLabel
 from m2i_sim.sim.rollout import rollout, rollout_batched
 from m2i_sim.sim.scene import PolicyKind
 from m2i_sim.sim.scene_policies import make_policies
@@ -206,14 +206,75 @@ def test_a_collision_is_an_event_and_scored(left_turn):
     assert score.reactor_collided and score.compliance.min_gap_m == 0.0
 
 
+def _influencers_by_step(result) -> dict[int, dict[int, int | None]]:
+    """Each replan step's {agent: its influencer} (in the order the agents replanned)."""
+    steps: dict[int, dict[int, int | None]] = {}
+    for r in result.replans:
+        steps.setdefault(r.step, {})[r.agent] = r.influencer
+    return steps
+
+
+def _assert_acyclic_and_ordered(result) -> None:
+    """At each replan step the agent -> influencer links have no cycle, and an influencer that replans
+    at that step replans before the agents reacting to it."""
+    for step, influencers in _influencers_by_step(result).items():
+        order = list(influencers)
+        for agent in influencers:
+            seen, current = {agent}, influencers[agent]
+            while current is not None and current in influencers:
+                assert current not in seen, f"step {step}: a cycle through agent {current}"
+                seen.add(current)
+                current = influencers[current]
+            if influencers[agent] in influencers:
+                assert order.index(influencers[agent]) < order.index(agent), (step, order)
+
+
 def test_predicted_relations_make_a_dag_each_replan(predictor):
     scene = scene_from_spec(_chain_spec())
     result = rollout(scene, make_policies(scene, predictor=predictor),
                      RolloutConfig(relations=RelationSource.PREDICTED, horizon_steps=10))
     learned = [r for r in result.replans if r.agent in (1, 2)]
     assert learned and all(r.influencer in (None, 0, 1, 2) and r.influencer != r.agent for r in learned)
+    _assert_acyclic_and_ordered(result)
     # Without a predicted influencer the reactor predicts marginally.
     assert all((r.debug["conditioned_on"] is None) or (r.debug["conditioned_on"] == r.influencer) for r in learned)
+
+
+def test_a_predicted_cycle_is_broken_at_its_weakest_edge(predictor, monkeypatch):
+    """A relation predictor that names a cycle last -> middle (0.9), middle -> lead (0.8), lead -> last
+    (0.6): the rollout drops lead -> last, so the last car is a root and replans first, the middle car
+    reacts to it, and the lead (the scripted influencer) has no influencer."""
+    edges = {(2, 1): 0.9, (1, 0): 0.8, (0, 2): 0.6}
+
+    def scripted_log_probs(items, bases=None):
+        rows = []
+        for _, (first, second) in items:
+            if (first, second) in edges:
+                label, p = RelationLabel.FIRST_INFLUENCES, edges[(first, second)]
+            elif (second, first) in edges:
+                label, p = RelationLabel.SECOND_INFLUENCES, edges[(second, first)]
+            else:
+                label, p = RelationLabel.NONE, 0.9
+            probs = np.full(3, (1.0 - p) / 2)
+            probs[int(label)] = p
+            rows.append(np.log(probs))
+        return np.array(rows).reshape(-1, 3)
+
+    monkeypatch.setattr(predictor, "relation_log_probs", scripted_log_probs)
+    scene = scene_from_spec(_chain_spec())
+    result = rollout(scene, make_policies(scene, predictor=predictor),
+                     RolloutConfig(relations=RelationSource.PREDICTED, horizon_steps=10))
+    _assert_acyclic_and_ordered(result)
+    by_step = _influencers_by_step(result)
+    assert sorted(by_step) == [CURRENT_INDEX, CURRENT_INDEX + 5]
+    for influencers in by_step.values():
+        learned = {a: i for a, i in influencers.items() if a in (1, 2)}
+        assert learned == {2: None, 1: 2} and list(learned) == [2, 1]
+    conditioned = {r.agent: r.debug["conditioned_on"] for r in result.replans if r.agent in (1, 2)}
+    assert conditioned == {1: 2, 2: None}
+    changes = sorted(e.agents for e in result.events if e.kind is EventKind.INFLUENCER_CHANGE)
+    assert changes == [(1,), (2,)] and all(e.step == CURRENT_INDEX for e in result.events
+                                           if e.kind is EventKind.INFLUENCER_CHANGE)
 
 
 def test_graph_from_edges_breaks_the_weakest_edge_of_a_cycle():
