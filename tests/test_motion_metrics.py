@@ -1,7 +1,13 @@
-"""Hand-computed checks of the WOMD-style motion metrics (m2i_sim.metrics.motion, .trajectory_type)."""
+"""Hand-computed checks of the WOMD motion metrics (m2i_sim.metrics.motion, .trajectory_type).
+
+The tests marked "Decision N" pin the nine points where the official op (waymo-open-dataset 1.6.7)
+defines something a reasonable implementation could do otherwise (issue 13): each scene is small
+enough to work out on paper, the number is in a comment, and the test fails if the definition drifts.
+"""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -9,18 +15,21 @@ import pytest
 
 from m2i_sim.errors import ScenarioError, SpecError
 from m2i_sim.metrics.motion import (MotionMetricsAccumulator, MotionMetricsConfig, MotionScene, average_precision,
-                                    boxes_overlap, evaluate_scene, greedy_true_positives, headings_from_positions_rad,
-                                    horizon_step_index, joint_ade_m, joint_fde_m, joint_hits,
-                                    lateral_longitudinal_errors_m, marginal_hits, marginal_min_ade_m,
-                                    marginal_min_fde_m, marginal_scene, mean_average_precision, min_ade_m, min_fde_m,
-                                    sample_overlaps, scaled_miss_thresholds_m, speed_scale)
-from m2i_sim.metrics.trajectory_type import MAP_BUCKETS, TrajectoryType, classify_trajectory, map_bucket
+                                    best_sample_index, boxes_overlap, evaluate_scene, greedy_true_positives,
+                                    ground_truth_rows, horizon_step_index, joint_ade_m, joint_fde_m, joint_hits,
+                                    lateral_longitudinal_errors_m, marginal_scene, mean_average_precision, min_ade_m,
+                                    min_fde_m, overlap_headings_rad, signed_boxes_overlap, speed_scale)
+from m2i_sim.metrics.trajectory_type import (MAP_BUCKETS, TrajectoryType, classify_trajectory,
+                                             joint_trajectory_type, map_bucket)
 
 T = TrajectoryType
+# A tiny evaluation for hand-made scenes: 1 s steps, horizons at 2 s and 4 s (steps 1 and 3).
+TINY = MotionMetricsConfig(dt_s=1.0, track_dt_s=1.0, horizons_s=(2.0, 4.0), lateral_miss_threshold_m=(1.0, 1.0),
+                           longitudinal_miss_threshold_m=(2.0, 2.0))
 
 
 # ------------------------------------------------------------------------------------------------
-# Horizons
+# Horizons and configurations
 
 
 @pytest.mark.parametrize(("horizon_s", "dt_s", "index"), [(3.0, 0.1, 29), (5.0, 0.1, 49), (8.0, 0.1, 79),
@@ -29,17 +38,43 @@ def test_horizon_step_index(horizon_s: float, dt_s: float, index: int) -> None:
     assert horizon_step_index(horizon_s, dt_s) == index
 
 
-def test_horizon_not_whole_steps_is_a_spec_error() -> None:
-    with pytest.raises(SpecError, match="horizons_s"):
-        horizon_step_index(0.25, 0.1)
-    assert MotionMetricsConfig().horizon_steps == (29, 49, 79)
+def test_the_two_womd_configs() -> None:
+    ten, two = MotionMetricsConfig.womd_10hz(), MotionMetricsConfig.womd_2hz()
+    assert ten == MotionMetricsConfig() and ten.horizon_steps == (29, 49, 79)
+    assert ten.track_steps_per_prediction_step == 1
+    assert two.horizon_steps == (5, 9, 15) and two.track_steps_per_prediction_step == 5
+    assert two.max_predictions == 6 and not two.overlap_valid_steps_only
 
 
 def test_config_checks_its_fields() -> None:
+    with pytest.raises(SpecError, match="horizons_s"):
+        horizon_step_index(0.25, 0.1)
     with pytest.raises(SpecError, match="lateral_miss_threshold_m"):
         MotionMetricsConfig(horizons_s=(3.0, 5.0), lateral_miss_threshold_m=(1.0,))
     with pytest.raises(SpecError, match="dt_s"):
         MotionMetricsConfig(dt_s=0.0)
+    with pytest.raises(SpecError, match="dt_s: 0.25 s is not a whole number of track_dt_s"):
+        MotionMetricsConfig(dt_s=0.25, horizons_s=(3.0, 5.0, 8.0))
+    with pytest.raises(SpecError, match="max_predictions"):
+        MotionMetricsConfig(max_predictions=0)
+
+
+def _bare_scene(num_steps: int, num_gt_steps: int) -> MotionScene:
+    return MotionScene(pred_xy_m=np.zeros((1, 1, num_steps, 2)), scores=np.ones(1),
+                       gt_xy_m=np.zeros((1, num_gt_steps, 2)), gt_heading_rad=np.zeros((1, num_gt_steps)),
+                       gt_speed_mps=np.zeros((1, num_gt_steps)), gt_valid=np.ones((1, num_gt_steps), bool),
+                       current_xy_m=np.zeros((1, 2)), current_heading_rad=np.zeros(1), current_speed_mps=np.zeros(1),
+                       length_m=np.ones(1), width_m=np.ones(1))
+
+
+def test_ground_truth_rows_at_either_rate() -> None:
+    two = MotionMetricsConfig.womd_2hz()
+    # 2 Hz predicted step s lies (s + 1) * 0.5 s ahead: 10 Hz row (s + 1) * 5 - 1
+    np.testing.assert_array_equal(ground_truth_rows(_bare_scene(16, 80), two), np.arange(1, 17) * 5 - 1)
+    np.testing.assert_array_equal(ground_truth_rows(_bare_scene(16, 16), two), np.arange(16))
+    np.testing.assert_array_equal(ground_truth_rows(_bare_scene(80, 80), MotionMetricsConfig()), np.arange(80))
+    with pytest.raises(ScenarioError, match=r"gt_xy_m: expected 80 ground-truth steps .* or 16 .* got 40"):
+        ground_truth_rows(_bare_scene(16, 40), two)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -48,8 +83,8 @@ def test_config_checks_its_fields() -> None:
 # One agent, three steps, ground truth at the origin. Sample 0 is off by (3, 4) = 5 m at every step;
 # sample 1 is exact, then off by (6, 8) = 10 m at step 2.
 PRED_1 = np.array([[[3.0, 4.0], [3.0, 4.0], [3.0, 4.0]],
-                   [[0.0, 0.0], [0.0, 0.0], [6.0, 8.0]]])  # (K=2, T=3, 2)
-GT_1 = np.zeros((3, 2))
+                   [[0.0, 0.0], [0.0, 0.0], [6.0, 8.0]]])[:, None]  # (K=2, M=1, T=3, 2)
+GT_1 = np.zeros((1, 3, 2))
 
 
 @pytest.mark.parametrize(("horizon_step", "valid", "ade", "fde"), [
@@ -59,21 +94,43 @@ GT_1 = np.zeros((3, 2))
     (2, [True, True, False], 0.0, math.nan),  # horizon step invalid: no FDE, ADE over steps 0-1
     (2, [False, False, False], math.nan, math.nan),
 ])
-def test_marginal_min_ade_fde(horizon_step: int, valid: list[bool], ade: float, fde: float) -> None:
+def test_min_ade_fde_one_agent(horizon_step: int, valid: list[bool], ade: float, fde: float) -> None:
     gt = GT_1.copy()
-    gt[~np.array(valid)] = np.nan  # padding at invalid steps must not leak
-    got_ade = marginal_min_ade_m(PRED_1, gt, np.array(valid), horizon_step)
-    got_fde = marginal_min_fde_m(PRED_1, gt, np.array(valid), horizon_step)
-    np.testing.assert_allclose([got_ade, got_fde], [ade, fde], equal_nan=True)
+    gt[:, ~np.array(valid)] = np.nan  # padding at invalid steps must not leak
+    mask = np.array([valid])
+    got = [min_ade_m(PRED_1, gt, mask, horizon_step), min_fde_m(PRED_1, gt, mask, horizon_step)]
+    np.testing.assert_allclose(got, [ade, fde], equal_nan=True)
 
 
-def test_joint_ade_pools_agents_and_valid_steps() -> None:
-    pred = np.zeros((1, 2, 3, 2))
-    pred[0, 0, :, 0] = 1.0  # agent 0: 1 m off at 3 steps
-    pred[0, 1, :, 1] = 4.0  # agent 1: 4 m off, but valid only at step 0
-    valid = np.array([[True, True, True], [True, False, False]])
-    np.testing.assert_allclose(joint_ade_m(pred, np.zeros((2, 3, 2)), valid, 2), [(3 * 1 + 4) / 4])
-    assert math.isnan(min_fde_m(pred, np.zeros((2, 3, 2)), valid, 2))  # agent 1 invalid at the horizon
+def test_decision_5_joint_ade_averages_each_agents_own_ade() -> None:
+    # Agent 0 is 1 m off at all 4 steps; agent 1 is 4 m off, valid only at step 0.
+    # Op: mean over agents of their own ADEs, (1 + 4) / 2 = 2.5 (pooling the 5 agent-steps would give 8 / 5 = 1.6).
+    pred = np.zeros((1, 2, 4, 2))
+    pred[0, 0, :, 0] = 1.0
+    pred[0, 1, :, 1] = 4.0
+    valid = np.array([[True] * 4, [True, False, False, False]])
+    np.testing.assert_allclose(joint_ade_m(pred, np.zeros((2, 4, 2)), valid, 3), [2.5])
+    # Agent 1 valid only at step 3: up to step 1 it has no valid step, so the scene has no minADE there.
+    late = np.array([[True] * 4, [False, False, False, True]])
+    assert math.isnan(min_ade_m(pred, np.zeros((2, 4, 2)), late, 1))
+    assert min_ade_m(pred, np.zeros((2, 4, 2)), late, 3) == pytest.approx(2.5)
+    assert math.isnan(min_fde_m(pred, np.zeros((2, 4, 2)), valid, 3))  # agent 1 invalid at the horizon
+
+
+def test_decision_5_scene_without_a_valid_agent_step_is_left_out_of_min_ade() -> None:
+    # Scene 1: one agent 1 m off at every step. Scene 2: two agents, the second one invalid at steps 0-1:
+    # at 2 s (step 1) scene 2 is left out (minADE 1.0 from scene 1 alone); at 4 s it counts: agent 0
+    # exact (ADE 0), agent 1 3 m off at step 3 of its valid steps 2-3 (ADE 1.5), so (0 + 1.5) / 2 = 0.75,
+    # and the mean over scenes is (1 + 0.75) / 2 = 0.875.
+    acc = MotionMetricsAccumulator(TINY)
+    acc.add(_line_scene(pred_offset_m=(0.0, 1.0)))
+    gt = np.stack([_line(0.0), _line(20.0)])  # (2, 4, 2)
+    pred = gt[None].copy()
+    pred[0, 1, 3, 0] += 3.0
+    valid = np.array([[True] * 4, [False, False, True, True]])
+    acc.add(_scene(pred, gt, valid=valid))
+    assert acc.summary()[2.0]["minADE"] == pytest.approx(1.0)
+    assert acc.summary()[4.0]["minADE"] == pytest.approx(0.875)
 
 
 def test_joint_fde_is_mean_over_agents_and_min_over_samples() -> None:
@@ -84,7 +141,34 @@ def test_joint_fde_is_mean_over_agents_and_min_over_samples() -> None:
     valid = np.ones((2, 3), bool)
     np.testing.assert_allclose(joint_fde_m(pred, np.zeros((2, 3, 2)), valid, 2), [2.0, 2.5])
     assert min_fde_m(pred, np.zeros((2, 3, 2)), valid, 2) == pytest.approx(2.0)
-    assert min_ade_m(pred, np.zeros((2, 3, 2)), valid, 2) == pytest.approx(4 / 6)
+    # ADE of sample 0: agent 0 1/3, agent 1 3/3 -> 2/3
+    assert min_ade_m(pred, np.zeros((2, 3, 2)), valid, 2) == pytest.approx(2 / 3)
+
+
+def test_only_the_first_max_predictions_samples_count() -> None:
+    # Seven samples: the first six are 10 m ahead, the seventh exact; the op reads six: minFDE 10.
+    gt = _line(0.0)
+    pred = np.stack([gt + [10.0, 0.0]] * 6 + [gt])[:, None]  # (7, 1, 4, 2)
+    result = evaluate_scene(_scene(pred, gt[None], scores=np.ones(7)), TINY)
+    assert result.horizons[1].min_fde_m == pytest.approx(10.0) and result.scores.shape == (6,)
+    wider = dataclasses.replace(TINY, max_predictions=7)
+    assert evaluate_scene(_scene(pred, gt[None], scores=np.ones(7)), wider).horizons[1].min_fde_m == 0.0
+
+
+def test_2hz_errors_are_read_at_the_2hz_steps() -> None:
+    # 2 Hz: predicted step s is 10 Hz row (s + 1) * 5 - 1. The ground truth sits at the origin; the
+    # rows between the 2 Hz ones hold 1000 m, never read. The prediction is s + 1 metres off at
+    # step s, so at 3 s (step 5) ADE = mean(1..6) = 3.5 and FDE = 6.
+    gt = np.full((1, 80, 2), 1000.0)
+    gt[0, 4::5] = 0.0
+    pred = np.zeros((1, 1, 16, 2))
+    pred[0, 0, :, 0] = np.arange(1, 17)
+    scene = MotionScene(pred_xy_m=pred, scores=np.ones(1), gt_xy_m=gt, gt_heading_rad=np.zeros((1, 80)),
+                        gt_speed_mps=np.full((1, 80), 10.0), gt_valid=np.ones((1, 80), bool),
+                        current_xy_m=np.zeros((1, 2)), current_heading_rad=np.zeros(1),
+                        current_speed_mps=np.full(1, 10.0), length_m=np.ones(1), width_m=np.ones(1))
+    first = evaluate_scene(scene, MotionMetricsConfig.womd_2hz()).horizons[0]
+    assert (first.horizon_s, first.min_ade_m, first.min_fde_m) == (3.0, pytest.approx(3.5), pytest.approx(6.0))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -94,35 +178,25 @@ def test_joint_fde_is_mean_over_agents_and_min_over_samples() -> None:
 @pytest.mark.parametrize(("speed_mps", "scale"), [(0.0, 0.5), (1.4, 0.5), (3.8, 0.625), (6.2, 0.75),
                                                   (11.0, 1.0), (25.0, 1.0)])
 def test_speed_scale_breakpoints(speed_mps: float, scale: float) -> None:
-    assert float(speed_scale(speed_mps)) == pytest.approx(scale)
-
-
-def test_scaled_thresholds_per_horizon() -> None:
-    config = MotionMetricsConfig()
-    lateral, longitudinal = scaled_miss_thresholds_m(config, 0, np.array([0.0, 6.2, 11.0]))
-    np.testing.assert_allclose(lateral, [0.5, 0.75, 1.0])
-    np.testing.assert_allclose(longitudinal, [1.0, 1.5, 2.0])
-    lateral, longitudinal = scaled_miss_thresholds_m(config, 2, np.array([20.0]))
-    np.testing.assert_allclose([lateral[0], longitudinal[0]], [3.0, 6.0])
-    lateral, longitudinal = scaled_miss_thresholds_m(config, 1, np.array([1.0]))
-    np.testing.assert_allclose([lateral[0], longitudinal[0]], [0.9, 1.8])
+    assert float(speed_scale(speed_mps)) == pytest.approx(scale, abs=1e-6)
 
 
 def _one_step_hit(error_xy: tuple[float, float], heading_rad: float, speed_mps: float, horizon_index: int = 0) -> bool:
     """Hit at a single-step horizon for one agent whose prediction is off by `error_xy` (world frame)."""
-    lateral_m, longitudinal_m = scaled_miss_thresholds_m(MotionMetricsConfig(), horizon_index, np.array([speed_mps]))
-    hits = marginal_hits(np.array([[error_xy]]), np.zeros((1, 2)), np.array([heading_rad]), np.array([True]), 0,
-                         lateral_m[0], longitudinal_m[0])
+    config = MotionMetricsConfig()
+    hits = joint_hits(np.array([[[error_xy]]]), np.zeros((1, 1, 2)), np.array([[heading_rad]]),
+                      np.array([[True]]), 0, config.lateral_miss_threshold_m[horizon_index],
+                      config.longitudinal_miss_threshold_m[horizon_index], speed_scale(np.array([speed_mps])))
     assert hits is not None
     return bool(hits[0])
 
 
 @pytest.mark.parametrize(("error_xy", "speed_mps", "hit"), [
-    ((1.2, 0.0), 0.0, False),  # longitudinal 1.2 > 2.0 * 0.5
-    ((1.2, 0.0), 6.2, True),  # 1.2 <= 2.0 * 0.75
+    ((1.2, 0.0), 0.0, False),  # longitudinal 1.2 / 0.5 = 2.4 > 2.0
+    ((1.2, 0.0), 6.2, True),  # 1.2 / 0.75 = 1.6 <= 2.0
     ((1.2, 0.0), 11.0, True),
-    ((0.0, 0.6), 0.0, False),  # lateral 0.6 > 1.0 * 0.5
-    ((0.0, 0.6), 6.2, True),  # 0.6 <= 0.75
+    ((0.0, 0.6), 0.0, False),  # lateral 0.6 / 0.5 = 1.2 > 1.0
+    ((0.0, 0.6), 6.2, True),  # 0.6 / 0.75 = 0.8 <= 1.0
     ((2.0, 0.0), 11.0, True),  # exactly on the threshold counts as a hit
     ((0.0, 1.01), 11.0, False),
 ])
@@ -141,34 +215,25 @@ def test_miss_error_is_rotated_into_gt_heading(error_xy: tuple[float, float], he
 
 
 def test_lateral_longitudinal_errors() -> None:
-    lateral, longitudinal = lateral_longitudinal_errors_m(np.array([1.5, 0.0]), np.zeros(2), np.pi / 2)
+    lateral, longitudinal = lateral_longitudinal_errors_m(np.array([1.5, 0.0]), np.pi / 2)
     assert (float(lateral), float(longitudinal)) == pytest.approx((-1.5, 0.0), abs=1e-12)  # to the right
 
 
-def test_joint_miss_when_one_agent_misses() -> None:
-    gt = np.zeros((2, 1, 2))
-    heading = np.zeros((2, 1))
+def test_joint_miss_when_one_agent_misses_and_each_agent_has_its_own_scale() -> None:
+    gt, heading = np.zeros((2, 1, 2)), np.zeros((2, 1))
     pred = np.zeros((2, 2, 1, 2))
     pred[0, 1, 0] = [0.0, 1.5]  # sample 0: agent 1 lateral 1.5 > 1.0
     pred[1, :, 0] = [[0.0, 0.9], [1.9, 0.0]]  # sample 1: both inside
-    hits = joint_hits(pred, gt, heading, np.ones((2, 1), bool), 0, 1.0, 2.0)
-    np.testing.assert_array_equal(hits, [False, True])
+    np.testing.assert_array_equal(joint_hits(pred, gt, heading, np.ones((2, 1), bool), 0, 1.0, 2.0), [False, True])
     assert joint_hits(pred, gt, heading, np.array([[True], [False]]), 0, 1.0, 2.0) is None
-
-
-def test_joint_miss_uses_each_agents_own_speed_scale() -> None:
-    config = MotionMetricsConfig()
-    pred = np.zeros((1, 2, 1, 2))
-    pred[0, :, 0, 0] = 1.5  # both agents 1.5 m ahead of the ground truth
-    for speeds, hit in (([11.0, 11.0], True), ([0.0, 11.0], False), ([11.0, 0.0], False)):
-        lateral_m, longitudinal_m = scaled_miss_thresholds_m(config, 0, np.array(speeds))
-        hits = joint_hits(pred, np.zeros((2, 1, 2)), np.zeros((2, 1)), np.ones((2, 1), bool), 0,
-                          lateral_m, longitudinal_m)
-        assert bool(hits[0]) is hit, speeds
+    ahead = np.zeros((1, 2, 1, 2))
+    ahead[0, :, 0, 0] = 1.5  # both 1.5 m ahead: a hit at scale 1 (1.5 <= 2), a miss at 0.5 (3 > 2)
+    for scales, hit in (([1.0, 1.0], True), ([0.5, 1.0], False), ([1.0, 0.5], False)):
+        assert bool(joint_hits(ahead, gt, heading, np.ones((2, 1), bool), 0, 1.0, 2.0, np.array(scales))[0]) is hit
 
 
 # ------------------------------------------------------------------------------------------------
-# Overlap
+# Overlap: boxes and headings
 
 Q = math.pi / 4
 R2 = math.sqrt(2.0)
@@ -179,70 +244,119 @@ R2 = math.sqrt(2.0)
     ((0, 0, 0, 4, 1), (0, 0, math.pi / 2, 4, 1), True),  # a cross
     ((0, 0, Q, 4, 0.5), (0, 0, -Q, 4, 0.5), True),  # an X at 45 degrees
     ((0, 0, 0, 2, 2), (2, 0, 0, 2, 2), False),  # sharing an edge: touching is not overlapping
-    ((0, 0, 0, 2, 2), (2.01, 0, 0, 2, 2), False),
     ((0, 0, 0, 2, 2), (1.99, 0, 0, 2, 2), True),
     ((0, 0, 0, 1, 1), (1, 1, Q, 1, 1), False),  # bounding boxes overlap, the diamond's edge passes the corner
-    ((0, 0, 0, 1, 1), (0.8, 0.8, Q, 1, 1), True),  # diamond edge x + y = 1.6 - 0.707 < 1 reaches the corner
+    ((0, 0, 0, 1, 1), (0.8, 0.8, Q, 1, 1), True),
     ((0, 0, Q, 1, 1), (R2, 0, Q, 1, 1), False),  # two diamonds touching at a vertex
-    ((0, 0, Q, 1, 1), (R2 - 0.01, 0, Q, 1, 1), True),
     ((0, 0, 0.3, 10, 10), (1, 1, 1.0, 1, 0.5), True),  # one inside the other
-    ((0, 0, 0, 4, 2), (0, 1.4, math.pi, 4, 1), True),  # opposite headings, sides overlap by 0.1 m
 ])
 def test_boxes_overlap(box_a: tuple[float, ...], box_b: tuple[float, ...], overlap: bool) -> None:
     xa, ya, ha, la, wa = box_a
     xb, yb, hb, lb, wb = box_b
     assert bool(boxes_overlap(np.array([xa, ya]), ha, la, wa, np.array([xb, yb]), hb, lb, wb)) is overlap
-    assert bool(boxes_overlap(np.array([xb, yb]), hb, lb, wb, np.array([xa, ya]), ha, la, wa)) is overlap
+    assert bool(signed_boxes_overlap(np.array([xb, yb]), hb, lb, wb, np.array([xa, ya]), ha, la, wa)) is overlap
 
 
-def test_boxes_overlap_broadcasts() -> None:
-    centers = np.array([[0.0, 0.0], [1.5, 0.0], [3.0, 0.0]])  # (3, 2) against one 2 x 2 box at the origin
-    got = boxes_overlap(centers[:, None], np.zeros((3, 1)), 2.0, 2.0, np.zeros((1, 2, 2)), np.zeros((1, 2)), 2.0, 2.0)
-    np.testing.assert_array_equal(got, [[True, True], [True, True], [False, False]])
-
-
-def test_headings_from_positions_keep_previous_on_tiny_steps() -> None:
-    xy = np.array([[[0.0, 0.001], [1.0, 0.001], [1.0, 1.001], [1.0, 1.002], [0.0, 1.002]]])  # (1, 5, 2)
-    got = headings_from_positions_rad(xy, np.zeros((1, 2)), np.array([0.7]), min_step_m=0.05)
-    # step 0 is tiny: start heading; then +x, +y, tiny (keep +y), -x
-    np.testing.assert_allclose(got, [[0.7, 0.0, math.pi / 2, math.pi / 2, math.pi]], atol=1e-9)
-
-
-def _overlap_case(others_valid_at_2: bool = True, horizon_step: int = 4, agent_valid: bool = True) -> bool:
-    """One agent driving +x at 1 m/step from x=1; a parked 2 x 2 object at x=3, valid at step 2 only."""
-    xy = np.stack([np.arange(1.0, 6.0), np.zeros(5)], -1)[None]  # (1, 5, 2): x = 1..5
-    heading = np.zeros((1, 5))
-    others_valid = np.zeros((1, 5), bool)
-    others_valid[0, 2] = others_valid_at_2
-    agent_ok = np.ones((1, 5), bool)
-    agent_ok[0, 2] = agent_valid
-    others_xy = np.full((1, 5, 2), np.nan)  # invalid steps hold NaN padding
-    others_xy[0, 2] = [3.0, 0.0]
-    return bool(sample_overlaps(xy, heading, np.array([2.0]), np.array([1.0]), agent_ok, others_xy,
-                                np.zeros((1, 5)), np.array([2.0]), np.array([2.0]), others_valid, horizon_step)[0])
-
-
-@pytest.mark.parametrize(("kwargs", "overlap"), [
-    ({}, True),
-    ({"others_valid_at_2": False}, False),  # the object is not there at that step
-    ({"horizon_step": 1}, False),  # the overlap happens after the horizon
-    ({"agent_valid": False}, False),  # the agent's ground truth is invalid at that step
+@pytest.mark.parametrize(("size", "offset_y_m", "overlap"), [
+    ((4.0, 2.0), 1.6, True),  # real box: half widths 1 + 1 = 2 > 1.6
+    ((-1.0, -1.0), 1.6, False),  # padding -1 x -1 is a 1 x 1 box: 0.5 + 1 = 1.5 < 1.6
+    ((-1.0, -1.0), 1.2, True),  # ... and 1.5 > 1.2
+    ((-1.0, 2.0), 1.2, False),  # one negative side: no area, never overlaps
+    ((4.0, -2.0), 0.0, False),
+    ((4.0, 0.0), 0.0, False),  # no width: no area
 ])
-def test_sample_overlaps_other_objects(kwargs: dict, overlap: bool) -> None:
-    assert _overlap_case(**kwargs) is overlap
+def test_signed_box_sizes_as_the_op_reads_them(size: tuple[float, float], offset_y_m: float, overlap: bool) -> None:
+    # A box at the origin against a 2 x 2 box straight beside it.
+    got = signed_boxes_overlap(np.zeros(2), 0.0, size[0], size[1], np.array([0.0, offset_y_m]), 0.0, 2.0, 2.0)
+    assert bool(got) is overlap
 
 
-def test_sample_overlaps_between_agents_of_one_sample() -> None:
-    xy = np.array([[[0.0, 0.0], [1.0, 0.0]], [[0.0, 5.0], [1.0, 0.5]]])  # (M=2, T=2, 2): meet at step 1
-    heading = np.zeros((2, 2))
-    empty = dict(others_xy_m=np.zeros((0, 2, 2)), others_heading_rad=np.zeros((0, 2)),
-                 others_length_m=np.zeros(0), others_width_m=np.zeros(0), others_valid=np.zeros((0, 2), bool))
-    sizes = dict(length_m=np.array([2.0, 2.0]), width_m=np.array([1.0, 1.0]))
-    np.testing.assert_array_equal(
-        sample_overlaps(xy, heading, agent_valid=np.ones((2, 2), bool), horizon_step=1, **sizes, **empty), [True, True])
-    np.testing.assert_array_equal(
-        sample_overlaps(xy, heading, agent_valid=np.ones((2, 2), bool), horizon_step=0, **sizes, **empty),
-        [False, False])
+def test_decision_6_overlap_headings_from_the_predicted_track() -> None:
+    # Points: (0,0) (1,0) (1,1) (1,1.001) (0,1.001). Step 0: the direction to step 1 (0); step 1: the
+    # circular mean of 0 and pi/2 (pi/4); step 2: into +y, out +y by only 1 mm -- no hold for a short
+    # step -- (pi/2); step 3: mean of pi/2 and pi (3 pi/4); the last step: the direction from step 3 (pi).
+    xy = np.array([[[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [1.0, 1.001], [0.0, 1.001]]])
+    np.testing.assert_allclose(overlap_headings_rad(xy), [[0.0, Q, 2 * Q, 3 * Q, 4 * Q]], atol=1e-12)
+    # Into 170 deg, out of -170 deg: the circular mean is 180 deg (the plain mean, 0, is the same box reversed).
+    turn = np.array([[[0.0, 0.0], [-math.cos(0.1745), math.sin(0.1745)], [-2 * math.cos(0.1745), 0.0]]])
+    assert abs(abs(overlap_headings_rad(turn)[0, 1]) - math.pi) < 1e-9
+    assert overlap_headings_rad(np.zeros((2, 1, 2))).shape == (2, 1)
+
+
+def test_decision_6_the_corner_box_is_turned_half_way() -> None:
+    # A 6 x 0.2 m box drives (0,0) -> (10,0) -> (10,10): at the corner step its heading is pi/4, so it
+    # reaches the 1 x 1 object at (12, 2) (2.83 m along the diagonal, within its 3 m half length).
+    # Headed along x (0) or along y (pi/2) it would miss it by more than 1 m.
+    pred = np.array([[[[0.0, 0.0], [10.0, 0.0], [10.0, 10.0], [10.0, 20.0]]]])
+    scene = _scene(pred, pred[0], length=6.0, width=0.2,
+                   others=_parked((12.0, 2.0), num_steps=4, size=(1.0, 1.0)))
+    assert [h.overlap for h in evaluate_scene(scene, TINY).horizons] == [True, True]
+    for heading in (0.0, math.pi / 2):
+        assert not signed_boxes_overlap(np.array([10.0, 0.0]), heading, 6.0, 0.2, np.array([12.0, 2.0]), 0.0, 1.0, 1.0)
+
+
+# ------------------------------------------------------------------------------------------------
+# Overlap: which sample, which objects, which steps
+
+
+def test_best_sample_index_normalises_by_the_sum() -> None:
+    assert best_sample_index(np.array([0.1, 0.7, 0.2]), 6) == 1
+    assert best_sample_index(np.array([0.4, 0.4, 0.2]), 6) == 0  # ties: the first
+    assert best_sample_index(np.zeros(3), 6) == 0  # a zero sum: all equal
+    assert best_sample_index(np.array([0.1, 0.2, 0.3, 0.9]), 3) == 2  # only the first max_predictions
+    # Log-probabilities: the sum is negative, so dividing turns the order around and the op takes the
+    # LEAST likely sample: -3 / -4.1 = 0.73 is the largest normalised value.
+    assert best_sample_index(np.array([-0.1, -3.0, -1.0]), 6) == 1
+
+
+def test_decision_2_only_objects_valid_at_the_current_step_are_targets() -> None:
+    # The agent drives x = 5, 10, 15, 20 (4 x 2 box, exact prediction); a 4 x 2 car is parked at
+    # (15, 0), on the agent's step 2. Valid now: overlap by 4 s (step 2 <= 3), not by 2 s (x = 10,
+    # 5 m apart > 4 m of half lengths). Appearing only after now: never a target, OR 0.
+    for current_valid, expected in ((True, [False, True]), (False, [False, False])):
+        scene = _line_scene(others=_parked((15.0, 0.0), num_steps=4, current_valid=current_valid))
+        assert [h.overlap for h in evaluate_scene(scene, TINY).horizons] == expected
+
+
+def test_decision_7_the_pair_is_tested_against_each_others_ground_truth() -> None:
+    # Both agents' predictions meet at (15, 0) at step 2, but their ground truths run 10 m to either
+    # side (y = -10 and y = +10): the op compares each prediction with the OTHER agent's ground truth,
+    # so there is no overlap (comparing the two predictions would count one).
+    meet = np.stack([_line(0.0), _line(0.0)])  # (2, 4, 2)
+    meet[1, :, 0] = [30.0, 25.0, 15.0, 10.0]  # agent 1 comes the other way and is at x = 15 at step 2
+    apart = np.stack([_line(-10.0), _line(10.0)])
+    assert [h.overlap for h in evaluate_scene(_scene(meet[None], apart), TINY).horizons] == [False, False]
+    # Agent 1's ground truth parked on agent 0's predicted step 2 (agent 1's prediction far away): overlap.
+    parked = np.stack([_line(-10.0), np.broadcast_to([15.0, 0.0], (4, 2))])
+    pred = np.stack([_line(0.0), _line(50.0)])[None]
+    assert [h.overlap for h in evaluate_scene(_scene(pred, parked), TINY).horizons] == [False, True]
+
+
+def test_decision_8_scenes_without_valid_agent_steps_count_in_the_overlap_rate() -> None:
+    # Scene 1 overlaps by 4 s (the parked car of decision 2); scene 2's ground truth is invalid at
+    # every step, and nothing is near it: OR@4s = 1 / 2 (leaving scene 2 out would give 1 / 1).
+    acc = MotionMetricsAccumulator(TINY)
+    acc.add(_line_scene(others=_parked((15.0, 0.0), num_steps=4)))
+    acc.add(_line_scene(valid=np.zeros(4, bool)))
+    assert acc.summary()[4.0]["OR"] == pytest.approx(0.5)
+    assert acc.summary()[4.0]["num_scenes"] == 1.0  # minFDE, MR and mAP see scene 1 only
+
+
+def test_decision_9_padded_steps_are_tested_with_that_steps_size() -> None:
+    # The agent drives x = 5, 10, 15, 20 with its ground truth invalid at step 2 (x = 15); a 2 x 2
+    # object sits beside that spot at (15, y). The op still tests the agent's box at step 2, with
+    # that step's ground-truth size:
+    #   per-agent size 4 x 2 (the real box; what the project's evaluation passes): 1 + 1 = 2 > 1.6, overlap;
+    #   tf.Example padding -1 x -1 (a 1 x 1 box): 0.5 + 1 = 1.5 < 1.6 none, but > 1.2 overlap;
+    #   overlap_valid_steps_only (the project's option): step 2 is not tested, none.
+    valid = np.array([True, True, False, True])
+    padded = np.where(valid, 4.0, -1.0), np.where(valid, 2.0, -1.0)
+    cases = [(1.6, (4.0, 2.0), TINY, True), (1.6, padded, TINY, False), (1.2, padded, TINY, True),
+             (1.6, (4.0, 2.0), dataclasses.replace(TINY, overlap_valid_steps_only=True), False)]
+    for y_m, (length, width), config, overlap in cases:
+        scene = _line_scene(valid=valid, length=length, width=width,
+                            others=_parked((15.0, y_m), num_steps=4, size=(2.0, 2.0)))
+        assert evaluate_scene(scene, config).horizons[1].overlap is overlap, (y_m, length, config)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -251,7 +365,7 @@ def test_sample_overlaps_between_agents_of_one_sample() -> None:
 
 def _track(end_xy: tuple[float, float], end_heading_rad: float, speed_mps: float = 10.0,
            start_heading_rad: float = 0.0, start_speed_mps: float | None = None) -> tuple[np.ndarray, ...]:
-    """A 3-step track from the origin: start, a midpoint, the end (only first and last matter)."""
+    """A 3-row track from the origin: the current state, a midpoint, the end (only the first and last matter)."""
     xy = np.array([[0.0, 0.0], [end_xy[0] / 2, end_xy[1] / 2], end_xy])
     heading = np.array([start_heading_rad, 0.0, end_heading_rad])
     start_speed = speed_mps if start_speed_mps is None else start_speed_mps
@@ -261,15 +375,13 @@ def _track(end_xy: tuple[float, float], end_heading_rad: float, speed_mps: float
 
 @pytest.mark.parametrize(("track", "expected"), [
     (_track((50.0, 1.0), 0.05), T.STRAIGHT),
-    (_track((50.0, 6.0), 0.1), T.STRAIGHT_LEFT),
-    (_track((50.0, -6.0), -0.1), T.STRAIGHT_RIGHT),
+    (_track((50.0, 3.0), 0.1), T.STRAIGHT_LEFT),
+    (_track((50.0, -3.0), -0.1), T.STRAIGHT_RIGHT),
     (_track((20.0, 20.0), math.pi / 2), T.LEFT_TURN),
     (_track((20.0, -20.0), -math.pi / 2), T.RIGHT_TURN),
     (_track((-10.0, 8.0), 3.0), T.LEFT_U_TURN),
     (_track((-10.0, -8.0), -3.0), T.RIGHT_U_TURN),
-    (_track((1.0, 8.0), math.pi), T.LEFT_TURN),  # turned around without going back 5 m: not a U-turn
     (_track((1.0, 0.2), 0.4, speed_mps=0.5, start_speed_mps=0.3), T.STATIONARY),
-    (_track((6.0, 0.0), 0.0, speed_mps=1.0), T.STRAIGHT),  # slow but moved 6 m
     (_track((1.0, 0.0), 0.0, speed_mps=3.0), T.STRAIGHT),  # barely moved but fast
     (_track((-50.0, 0.5), -3.1, start_heading_rad=3.1), T.STRAIGHT),  # heading wraps across pi
 ])
@@ -277,19 +389,55 @@ def test_classify_trajectory(track: tuple[np.ndarray, ...], expected: Trajectory
     assert classify_trajectory(*track) is expected
 
 
-def test_classify_uses_last_valid_step() -> None:
+@pytest.mark.parametrize(("track", "expected", "before_2024"), [
+    (_track((4.0, 0.0), 0.0, speed_mps=1.0), T.STRAIGHT, T.STATIONARY),  # slow, moved 4 m >= 3.0 (was 5.0)
+    (_track((50.0, 3.0), 0.1), T.STRAIGHT_LEFT, T.STRAIGHT),  # 3 m lateral >= 2.5 (was 5.0)
+    (_track((-2.0, 8.0), 3.0), T.LEFT_U_TURN, T.LEFT_TURN),  # ends 2 m behind: dx < 0.0 (was -5.0)
+    (_track((10.0, -10.0), math.pi / 3), T.RIGHT_TURN, T.LEFT_TURN),  # dy < 0 is right, whatever the heading
+])
+def test_decision_1_the_march_2024_classifier(track: tuple[np.ndarray, ...], expected: TrajectoryType,
+                                              before_2024: TrajectoryType) -> None:
+    # The op's thresholds are 3.0 m / 2.5 m / 0.0 m and a right turn is any turn with dy < 0; each
+    # track here falls on the other side of one of the old rules (5.0 / 5.0 / -5.0, dh < -pi/6).
+    assert classify_trajectory(*track) is expected
+    assert expected is not before_2024
+
+
+def test_classify_reads_the_current_row_and_the_last_valid_later_row() -> None:
     xy, heading, speed, valid = _track((20.0, 20.0), math.pi / 2)
     xy = np.vstack([xy, [[np.nan, np.nan]]])  # an invalid, NaN-padded last step
     heading, speed, valid = np.append(heading, np.nan), np.append(speed, np.nan), np.append(valid, False)
     assert classify_trajectory(xy, heading, speed, valid) is T.LEFT_TURN
+    assert classify_trajectory(xy, heading, speed, np.array([False, True, True, False])) is None  # invalid now
+    assert classify_trajectory(xy, heading, speed, np.array([True, False, False, False])) is None  # no future
     with pytest.raises(ScenarioError, match="valid"):
-        classify_trajectory(xy, heading, speed, np.zeros(4, bool))
+        classify_trajectory(xy, heading, speed, np.ones(4))
 
 
 def test_map_buckets_merge_right_u_turn() -> None:
     assert map_bucket(T.RIGHT_U_TURN) is T.RIGHT_TURN
     assert map_bucket(T.LEFT_U_TURN) is T.LEFT_U_TURN
     assert len(MAP_BUCKETS) == 7 and T.RIGHT_U_TURN not in MAP_BUCKETS
+
+
+def test_decision_3_a_joint_scene_takes_its_agents_highest_priority_type() -> None:
+    # Priorities: stationary 0, straight 1, straight-right 2, straight-left 3, right turn 4, left
+    # turn 5, left U-turn 6, right U-turn 7 (merged into the right-turn bucket after choosing).
+    assert joint_trajectory_type([T.STRAIGHT, T.LEFT_TURN]) is T.LEFT_TURN
+    assert joint_trajectory_type([T.LEFT_TURN, T.STRAIGHT]) is T.LEFT_TURN
+    assert joint_trajectory_type([T.LEFT_U_TURN, T.RIGHT_U_TURN]) is T.RIGHT_U_TURN
+    assert joint_trajectory_type([None, T.STATIONARY]) is T.STATIONARY and joint_trajectory_type([None]) is None
+    # A scene: agent 0 drives straight, agent 1 turns left (a quarter circle of radius 10 m).
+    angle = np.linspace(0.0, math.pi / 2, 5)[1:]
+    left = np.stack([10.0 * np.sin(angle), 10.0 * (1 - np.cos(angle)) - 30.0], -1)
+    gt = np.stack([_line(0.0), left])
+    heading = np.stack([np.zeros(4), angle])
+    scene = _scene(gt[None], gt, heading=heading, current_xy=np.array([[0.0, 0.0], [0.0, -30.0]]))
+    assert evaluate_scene(scene, TINY).bucket is T.LEFT_TURN
+    # Agent 1 invalid at the current step has no type: the scene is agent 0's, straight.
+    scene = _scene(gt[None], gt, heading=heading, current_xy=np.array([[0.0, 0.0], [0.0, -30.0]]),
+                   current_valid=np.array([True, False]))
+    assert evaluate_scene(scene, TINY).bucket is T.STRAIGHT
 
 
 # ------------------------------------------------------------------------------------------------
@@ -319,11 +467,23 @@ def test_average_precision(ranked_tp: list[bool], num_positives: int, ap: float)
     assert average_precision(scores, np.array(ranked_tp), num_positives) == pytest.approx(ap)
 
 
+def test_decision_4_equal_scores_rank_false_positives_first() -> None:
+    # Two scenes of one bucket, one sample each, both scored 0.5: A hits, B misses. False positive
+    # first: precision 0 then 1/2 at recall 1/2 -> AP = 1/2 * 1/2 = 0.25 (true positive first: 0.5).
+    assert average_precision(np.array([0.5, 0.5]), np.array([True, False]), 2) == pytest.approx(0.25)
+    assert average_precision(np.array([0.5, 0.5]), np.array([False, True]), 2) == pytest.approx(0.25)
+    acc = MotionMetricsAccumulator(TINY)
+    acc.add(_line_scene(scores=np.array([0.5])))
+    acc.add(_line_scene(pred_offset_m=(5.0, 0.0), scores=np.array([0.5])))
+    assert acc.summary()[4.0]["mAP"] == pytest.approx(0.25)
+    # Scores tie as the op's float32: 0.3 and 0.3 + 1e-9 are one float32 value.
+    assert average_precision(np.array([0.3, 0.3 + 1e-9]), np.array([True, False]), 2) == pytest.approx(0.25)
+
+
 def test_map_on_hand_made_scenes() -> None:
     # Straight bucket, two scenes. Scene A: hits at scores 0.8 and 0.3 -> TP 0.8, the 0.3 hit is a FP.
     # Scene B: one hit at 0.1. Pooled ranking: .9 F, .8 T, .7 F, .6 F, .3 F, .1 T; precision at the
     # TPs 1/2 and 2/6; envelope 1/2 and 1/3 -> AP = 0.5 * 1/2 + 0.5 * 1/3 = 5/12.
-    # Without the greedy rule the 0.3 hit would be a TP and AP would be 0.5 * 0.5 + 0.5 * 0.4 = 0.45.
     buckets = [T.STRAIGHT, T.STRAIGHT, T.RIGHT_U_TURN]
     scores = [np.array([0.9, 0.8, 0.3]), np.array([0.7, 0.6, 0.1]), np.array([0.2, 0.4])]
     hits = [np.array([False, True, True]), np.array([False, False, True]), np.array([False, True])]
@@ -334,7 +494,7 @@ def test_map_on_hand_made_scenes() -> None:
 
 
 # ------------------------------------------------------------------------------------------------
-# Scenes and the accumulator
+# Scenes and the accumulator at 10 Hz
 
 STEPS = 80
 
@@ -348,12 +508,12 @@ def _straight_scene(offset_xy: list[tuple[float, float]], scores: list[float], i
     valid = np.ones(STEPS, bool)
     valid[list(invalid_steps)] = False
     others: dict[str, np.ndarray] = {}
-    if parked_at_step is not None:  # a parked car where the agent is at that step, valid only then
+    if parked_at_step is not None:  # a car where the agent is at that step: valid now and then only
         others_valid = np.zeros((1, STEPS), bool)
         others_valid[0, parked_at_step] = True
         others = dict(others_xy_m=np.broadcast_to(gt[parked_at_step], (1, STEPS, 2)).copy(),
                       others_heading_rad=np.zeros((1, STEPS)), others_length_m=np.array([4.5]),
-                      others_width_m=np.array([2.0]), others_valid=others_valid)
+                      others_width_m=np.array([2.0]), others_valid=others_valid, others_current_valid=np.ones(1, bool))
     return marginal_scene(pred, np.array(scores), gt, np.zeros(STEPS), np.full(STEPS, 10.0), valid, np.zeros(2),
                           0.0, 10.0, 4.5, 2.0, **others)
 
@@ -361,24 +521,24 @@ def _straight_scene(offset_xy: list[tuple[float, float]], scores: list[float], i
 def test_accumulator_summary_by_hand() -> None:
     # Speed 10 m/s: scale 0.5 + 0.5 * 8.6 / 9.6 = 0.948; 3 s lateral threshold 0.948 m.
     # Scene A: sample 0 is 0.5 m to the left (hit at every horizon), sample 1 is 5 m ahead (miss);
-    #   the more likely sample 1 misses -> ranked F, T: AP 0.5. Its best sample has nothing to overlap.
+    #   the more likely sample 1 misses -> ranked F, T: AP 0.5. Its tested sample has nothing to overlap.
     # Scene B: exact, but ground truth invalid at step 29 (3 s) and a parked car at step 60 (8 s).
     acc = MotionMetricsAccumulator()
     acc.add(_straight_scene([(0.0, 0.5), (5.0, 0.0)], [0.2, 0.8]))
-    acc.add(_straight_scene([(0.0, 0.0)], [0.0], invalid_steps=(29,), parked_at_step=60))
+    acc.add(_straight_scene([(0.0, 0.0)], [1.0], invalid_steps=(29,), parked_at_step=60))
     summary = acc.summary()
     assert set(summary) == {3.0, 5.0, 8.0}
     assert summary[3.0] == pytest.approx({"minADE": 0.25, "minFDE": 0.5, "MR": 0.0, "OR": 0.0, "mAP": 0.5,
                                           "num_scenes": 1.0})
-    # 5 s: both scenes; pooled straight bucket: .8 F, .2 T, .0 T -> envelope 2/3 at recall .5 and 1.
-    assert summary[5.0] == pytest.approx({"minADE": 0.25, "minFDE": 0.25, "MR": 0.0, "OR": 0.0, "mAP": 2 / 3,
+    # 5 s: both scenes; pooled straight bucket: 1.0 T, .8 F, .2 T -> precision 1, 1/2, 2/3 -> AP 1/2 + 1/2 * 2/3.
+    assert summary[5.0] == pytest.approx({"minADE": 0.25, "minFDE": 0.25, "MR": 0.0, "OR": 0.0, "mAP": 5 / 6,
                                           "num_scenes": 2.0})
     # 8 s: A's 5 m-ahead sample now hits too (longitudinal threshold 6.0 * 0.948 = 5.69 m), so A's
-    # top sample is its TP and its 0.2 hit a FP: .8 T, .2 F, .0 T -> AP 0.5 * 1 + 0.5 * 2/3 = 5/6.
-    assert summary[8.0] == pytest.approx({"minADE": 0.25, "minFDE": 0.25, "MR": 0.0, "OR": 0.5, "mAP": 5 / 6,
+    # top sample is its TP and its 0.2 hit a FP: 1.0 T, .8 T, .2 F -> AP 1.
+    assert summary[8.0] == pytest.approx({"minADE": 0.25, "minFDE": 0.25, "MR": 0.0, "OR": 0.5, "mAP": 1.0,
                                           "num_scenes": 2.0})
     flat = acc.flat_summary()
-    assert flat["mAP@5s"] == pytest.approx(2 / 3) and flat["num_scenes@3s"] == 1.0 and len(flat) == 18
+    assert flat["mAP@5s"] == pytest.approx(5 / 6) and flat["num_scenes@3s"] == 1.0 and len(flat) == 18
     assert acc.average_precision_by_bucket(3.0) == {T.STRAIGHT: pytest.approx(0.5)}
     assert len(acc) == 2
     acc.reset()
@@ -395,29 +555,18 @@ def test_miss_rate_counts_scenes_without_a_hit() -> None:
 
 
 def test_overlap_uses_the_most_likely_sample() -> None:
-    low_overlaps = evaluate_scene(_straight_scene([(0.0, 0.0), (0.0, 10.0)], [0.1, 0.9], parked_at_step=60),
-                                  MotionMetricsConfig())
-    high_overlaps = evaluate_scene(_straight_scene([(0.0, 0.0), (0.0, 10.0)], [0.9, 0.1], parked_at_step=60),
-                                   MotionMetricsConfig())
-    assert [h.overlap for h in low_overlaps.horizons] == [False, False, False]
-    assert [h.overlap for h in high_overlaps.horizons] == [False, False, True]
+    low = evaluate_scene(_straight_scene([(0.0, 0.0), (0.0, 10.0)], [0.1, 0.9], parked_at_step=60),
+                         MotionMetricsConfig())
+    high = evaluate_scene(_straight_scene([(0.0, 0.0), (0.0, 10.0)], [0.9, 0.1], parked_at_step=60),
+                          MotionMetricsConfig())
+    assert [h.overlap for h in low.horizons] == [False, False, False]
+    assert [h.overlap for h in high.horizons] == [False, False, True]
 
 
-def test_joint_scene_is_bucketed_by_its_first_agent() -> None:
-    t = np.arange(1, STEPS + 1) * 0.1
-    straight = np.stack([10.0 * t, np.zeros(STEPS)], -1)  # (T, 2)
-    angle = t / 8.0 * (math.pi / 2)  # a quarter circle of radius 20 m, turning left
-    left = np.stack([20.0 * np.sin(angle), 20.0 * (1 - np.cos(angle))], -1)
-    for first, second, bucket in ((left, straight, T.LEFT_TURN), (straight, left, T.STRAIGHT)):
-        gt = np.stack([first, second])  # (M=2, T, 2)
-        heading = np.stack([angle if first is left else np.zeros(STEPS), angle if second is left else np.zeros(STEPS)])
-        scene = MotionScene(pred_xy_m=gt[None], scores=np.zeros(1), gt_xy_m=gt, gt_heading_rad=heading,
-                            gt_speed_mps=np.full((2, STEPS), 8.0), gt_valid=np.ones((2, STEPS), bool),
-                            current_xy_m=np.array([[0.0, 0.0], [0.0, -30.0]]), current_heading_rad=np.zeros(2),
-                            current_speed_mps=np.full(2, 8.0), length_m=np.full(2, 4.5), width_m=np.full(2, 2.0))
-        result = evaluate_scene(scene, MotionMetricsConfig())
-        assert result.bucket is bucket
-        assert all(h.miss is False and h.min_fde_m == 0.0 for h in result.horizons)
+def test_add_result_checks_horizons() -> None:
+    acc = MotionMetricsAccumulator()
+    with pytest.raises(SpecError, match="result.horizons"):
+        acc.add_result(evaluate_scene(_line_scene(), TINY))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -432,11 +581,13 @@ def _scene_kwargs() -> dict[str, np.ndarray]:
 
 
 @pytest.mark.parametrize(("field", "value", "message"), [
-    ("pred_xy_m", np.zeros((6, 80, 2)), r"pred_xy_m: expected shape \(K, M, T, 2\)"),
-    ("gt_xy_m", np.zeros((2, 79, 2)), r"gt_xy_m: expected shape \(M, T, 2\) = \(2, 80, 2\)"),
+    ("pred_xy_m", np.zeros((6, 80, 2)), r"pred_xy_m: expected shape \(K, M, TP, 2\)"),
+    ("gt_heading_rad", np.zeros((2, 79)), r"gt_heading_rad: expected shape \(M, T\) = \(2, 80\)"),
     ("scores", np.zeros(5), r"scores: expected shape \(K,\)"),
     ("gt_valid", np.ones((2, 80)), "gt_valid: expected a bool array"),
     ("length_m", np.array([1.0, 0.0]), "length_m: box sizes must be positive"),
+    ("width_m", np.full((2, 80), -1.0), r"width_m: box sizes must be positive .* at index \(0, 0\)"),
+    ("current_valid", np.ones(2), "current_valid: expected a bool array"),
     ("pred_xy_m", np.full((6, 2, 80, 2), np.nan), "pred_xy_m: non-finite"),
 ])
 def test_malformed_scene_names_the_field(field: str, value: np.ndarray, message: str) -> None:
@@ -446,7 +597,7 @@ def test_malformed_scene_names_the_field(field: str, value: np.ndarray, message:
         MotionScene(**kwargs)
 
 
-def test_nan_allowed_only_at_invalid_gt_steps() -> None:
+def test_nan_and_padding_allowed_only_at_invalid_gt_steps() -> None:
     kwargs = _scene_kwargs()
     kwargs["gt_xy_m"] = kwargs["gt_xy_m"].copy()
     kwargs["gt_xy_m"][1, 40] = np.nan
@@ -454,17 +605,67 @@ def test_nan_allowed_only_at_invalid_gt_steps() -> None:
         MotionScene(**kwargs)
     kwargs["gt_valid"] = kwargs["gt_valid"].copy()
     kwargs["gt_valid"][1, 40] = False
-    MotionScene(**kwargs)
+    kwargs["width_m"] = np.ones((2, 80))
+    kwargs["width_m"][1, 40] = -1.0  # tf.Example padding at the invalid step
+    assert MotionScene(**kwargs).width_m.shape == (2, 80)
 
 
 def test_partial_others_and_short_futures_are_errors() -> None:
     kwargs = _scene_kwargs()
     with pytest.raises(ScenarioError, match="others_heading_rad"):
         MotionScene(**kwargs, others_xy_m=np.zeros((1, 80, 2)))
+    others = _parked((0.0, 0.0), num_steps=80)
+    del others["others_current_valid"]
+    with pytest.raises(ScenarioError, match="others_current_valid: give all others_"):
+        MotionScene(**kwargs, **others)
     short = {**kwargs, "pred_xy_m": np.zeros((6, 2, 50, 2)), "gt_xy_m": np.zeros((2, 50, 2)),
              "gt_heading_rad": np.zeros((2, 50)), "gt_speed_mps": np.zeros((2, 50)), "gt_valid": np.ones((2, 50), bool)}
-    with pytest.raises(ScenarioError, match="needs 80 future steps"):
+    with pytest.raises(ScenarioError, match="needs 80 predicted steps"):
         evaluate_scene(MotionScene(**short), MotionMetricsConfig())
-    with pytest.raises(ScenarioError, match=r"pred_xy_m: expected shape \(K, T, 2\)"):
+    with pytest.raises(ScenarioError, match=r"pred_xy_m: expected shape \(K, TP, 2\)"):
         marginal_scene(np.zeros((6, 1, 80, 2)), np.zeros(6), np.zeros((80, 2)), np.zeros(80), np.zeros(80),
                        np.ones(80, bool), np.zeros(2), 0.0, 0.0, 1.0, 1.0)
+
+
+# ------------------------------------------------------------------------------------------------
+# Tiny-scene builders (TINY: 4 steps of 1 s)
+
+
+def _line(y_m: float) -> np.ndarray:
+    """Four positions along +x at 5 m per step from x = 5 (the current position is the origin's x), at y_m."""
+    return np.stack([5.0 * np.arange(1, 5), np.full(4, y_m)], -1)  # (4, 2)
+
+
+def _parked(xy_m: tuple[float, float], num_steps: int, size: tuple[float, float] = (4.0, 2.0),
+            current_valid: bool = True) -> dict[str, np.ndarray]:
+    """others_* for one parked object, valid at every future step."""
+    return dict(others_xy_m=np.broadcast_to(xy_m, (1, num_steps, 2)).copy(), others_heading_rad=np.zeros((1, num_steps)),
+                others_length_m=np.array([size[0]]), others_width_m=np.array([size[1]]),
+                others_valid=np.ones((1, num_steps), bool), others_current_valid=np.array([current_valid]))
+
+
+def _scene(pred: np.ndarray, gt: np.ndarray, *, scores: np.ndarray | None = None, valid: np.ndarray | None = None,
+           heading: np.ndarray | None = None, length: float | np.ndarray = 4.0, width: float | np.ndarray = 2.0,
+           current_xy: np.ndarray | None = None, current_valid: np.ndarray | None = None,
+           others: dict[str, np.ndarray] | None = None) -> MotionScene:
+    """A scene of M agents from pred (K, M, T, 2) and gt (M, T, 2), heading +x at 5 m/s unless told."""
+    num_agents, num_steps = gt.shape[:2]
+    return MotionScene(
+        pred_xy_m=pred, scores=np.ones(pred.shape[0]) if scores is None else scores, gt_xy_m=gt,
+        gt_heading_rad=np.zeros((num_agents, num_steps)) if heading is None else heading,
+        gt_speed_mps=np.full((num_agents, num_steps), 5.0),
+        gt_valid=np.ones((num_agents, num_steps), bool) if valid is None else valid,
+        current_xy_m=np.column_stack([np.zeros(num_agents), gt[:, 0, 1]]) if current_xy is None else current_xy,
+        current_heading_rad=np.zeros(num_agents), current_speed_mps=np.full(num_agents, 5.0),
+        length_m=np.broadcast_to(length, (num_agents,) + np.shape(length)).copy(),
+        width_m=np.broadcast_to(width, (num_agents,) + np.shape(width)).copy(),
+        current_valid=current_valid, **(others or {}))
+
+
+def _line_scene(pred_offset_m: tuple[float, float] = (0.0, 0.0), scores: np.ndarray | None = None,
+                valid: np.ndarray | None = None, length: float | np.ndarray = 4.0, width: float | np.ndarray = 2.0,
+                others: dict[str, np.ndarray] | None = None) -> MotionScene:
+    """One agent along `_line(0)`, one sample offset by `pred_offset_m`."""
+    gt = _line(0.0)
+    return _scene((gt + pred_offset_m)[None, None], gt[None], scores=scores,
+                  valid=None if valid is None else valid[None], length=length, width=width, others=others)

@@ -1,31 +1,33 @@
 """Trajectory-type classification of a ground-truth track, as the WOMD motion metrics bucket mAP.
 
-A track is reduced to its first and last valid states; the displacement between them is rotated
-into the first state's heading frame (x forward, y left), and the rule below picks one of eight
-types. mAP then uses seven buckets: RIGHT_U_TURN is merged into RIGHT_TURN.
+A track is reduced to its state at the current step and its last valid future state; the
+displacement between them is rotated into the current heading frame (x forward, y left), and the
+rule in `classify_trajectory` picks one of eight types. mAP then uses seven buckets: RIGHT_U_TURN
+is merged into RIGHT_TURN. A joint prediction is bucketed by the highest-priority type among its
+agents (`joint_trajectory_type`).
 
-The thresholds are the published constants of the Waymo Open Dataset motion metrics
-(`waymo_open_dataset/metrics/motion_metrics_utils.cc`: kMaxSpeedForStationary = 2.0 m/s,
-kMaxDisplacementForStationary = 5.0 m, kMaxLateralDisplacementForStraight = 5.0 m,
-kMinLongitudinalDisplacementForUTurn = -5.0 m, kMaxAbsHeadingDiffForStraight = pi / 6 rad),
-checked against several independent public re-implementations that quote them. The decision rule
-is restated here from its description, not copied.
+The constants and the rule are those of the official op (waymo-open-dataset 1.6.7,
+`metrics/motion_metrics_utils.cc`, `ClassifyTrack`; the classifier as changed in March 2024):
+stationary below 2.0 m/s and 3.0 m, straight within pi/6 rad and 2.5 m lateral, U-turn when the
+end lies behind the start (dx < 0 m), and a right turn is any non-straight track ending to the
+right (dy < 0). Restated here from the definitions, not copied.
 """
 
 from __future__ import annotations
 
 import enum
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 
 from m2i_sim.errors import ScenarioError
 
-# The published WOMD constants (see the module docstring).
 MAX_SPEED_FOR_STATIONARY_MPS = 2.0
-MAX_DISPLACEMENT_FOR_STATIONARY_M = 5.0
-MAX_LATERAL_DISPLACEMENT_FOR_STRAIGHT_M = 5.0
-MIN_LONGITUDINAL_DISPLACEMENT_FOR_U_TURN_M = -5.0
-MAX_ABS_HEADING_DIFF_FOR_STRAIGHT_RAD = np.pi / 6.0
+MAX_DISPLACEMENT_FOR_STATIONARY_M = 3.0
+MAX_LATERAL_DISPLACEMENT_FOR_STRAIGHT_M = 2.5
+MIN_LONGITUDINAL_DISPLACEMENT_FOR_U_TURN_M = 0.0
+# The op holds this one as a C++ float and compares the float heading change against it.
+MAX_ABS_HEADING_DIFF_FOR_STRAIGHT_RAD = float(np.float32(np.pi / 6.0))
 
 
 class TrajectoryType(enum.IntEnum):
@@ -44,6 +46,12 @@ class TrajectoryType(enum.IntEnum):
 # The mAP buckets: every type except RIGHT_U_TURN, which `map_bucket` merges into RIGHT_TURN.
 MAP_BUCKETS: tuple[TrajectoryType, ...] = tuple(t for t in TrajectoryType if t is not TrajectoryType.RIGHT_U_TURN)
 
+# The op's priorities for bucketing a joint prediction (higher wins): rarer, harder motion first.
+JOINT_PRIORITY: Mapping[TrajectoryType, int] = {
+    TrajectoryType.STATIONARY: 0, TrajectoryType.STRAIGHT: 1, TrajectoryType.STRAIGHT_RIGHT: 2,
+    TrajectoryType.STRAIGHT_LEFT: 3, TrajectoryType.RIGHT_TURN: 4, TrajectoryType.LEFT_TURN: 5,
+    TrajectoryType.LEFT_U_TURN: 6, TrajectoryType.RIGHT_U_TURN: 7}
+
 
 def map_bucket(trajectory_type: TrajectoryType) -> TrajectoryType:
     """The mAP bucket of a trajectory type (RIGHT_U_TURN counts as RIGHT_TURN, the rest as themselves)."""
@@ -52,31 +60,39 @@ def map_bucket(trajectory_type: TrajectoryType) -> TrajectoryType:
     return TrajectoryType(trajectory_type)
 
 
+def joint_trajectory_type(types: Sequence[TrajectoryType | None]) -> TrajectoryType | None:
+    """The type of a joint prediction: its agents' type of highest `JOINT_PRIORITY` (None if none has one).
+
+    The mAP bucket is `map_bucket` of this (the op merges RIGHT_U_TURN after choosing).
+    """
+    known = [t for t in types if t is not None]
+    return max(known, key=JOINT_PRIORITY.__getitem__) if known else None
+
+
 def wrap_angle_rad(angle_rad: np.ndarray | float) -> np.ndarray:
     """Wrap angles into [-pi, pi)."""
     return (np.asarray(angle_rad, dtype=float) + np.pi) % (2.0 * np.pi) - np.pi
 
 
 def classify_trajectory(xy_m: np.ndarray, heading_rad: np.ndarray, speed_mps: np.ndarray,
-                        valid: np.ndarray) -> TrajectoryType:
-    """Classify one track by its first and last valid states.
+                        valid: np.ndarray) -> TrajectoryType | None:
+    """Classify one track from its start (row 0, the current step) to its last valid later row.
 
     Args:
-        xy_m: (T, 2) positions in metres.
+        xy_m: (T, 2) positions in metres; row 0 is the current state, rows 1.. the future.
         heading_rad: (T,) headings in radians.
-        speed_mps: (T,) speeds in m/s (only the first and last valid ones are read).
-        valid: (T,) bool; values at invalid steps are never read (they may be NaN).
-
-    The motion metrics pass the track from the current step (first row) to the end of the future.
-    Rule (dx, dy: last minus first position in the first state's frame; dh: wrapped heading change;
-    v: the larger of the two speeds):
-      stationary      if v < 2.0 m/s and |displacement| < 5.0 m;
-      straight        if |dh| < pi/6 and |dy| < 5.0 m, else straight-left (dy > 0) / straight-right;
-      right u-turn / right turn  if dh < -pi/6 and dy < 0 (u-turn when dx < -5.0 m);
-      left u-turn / left turn    otherwise (u-turn when dx < -5.0 m).
-
+        speed_mps: (T,) speeds in m/s (only the start and the end are read).
+        valid: (T,) bool; values at invalid rows are never read (they may be NaN).
+    Returns:
+        None when row 0 is invalid or no later row is valid (the op then gives the track no type).
+        Otherwise, with dx, dy the displacement in the start frame, dh the wrapped heading change
+        and v the larger of the two speeds:
+          stationary      if v < 2.0 m/s and |displacement| < 3.0 m;
+          straight        if |dh| < pi/6 and |dy| < 2.5 m, else straight-left (dy >= 0) / straight-right;
+          right u-turn / right turn  if dy < 0 (u-turn when dx < 0);
+          left u-turn / left turn    otherwise (u-turn when dx < 0).
     Raises:
-        ScenarioError: on wrong shapes, no valid step, or non-finite values at the two valid steps read.
+        ScenarioError: on wrong shapes or non-finite values at the two rows read.
     """
     xy = np.asarray(xy_m, dtype=float)
     heading = np.asarray(heading_rad, dtype=float)
@@ -89,28 +105,30 @@ def classify_trajectory(xy_m: np.ndarray, heading_rad: np.ndarray, speed_mps: np
                              ("speed_mps", speed, (num_steps,))):
         if arr.shape != shape:
             raise ScenarioError(f"{name}: expected shape {shape}, got {arr.shape}")
-    valid_steps = np.flatnonzero(mask)
-    if valid_steps.size == 0:
-        raise ScenarioError("valid: a track with no valid step has no trajectory type")
-    first, last = int(valid_steps[0]), int(valid_steps[-1])
-    read = np.array([*xy[first], *xy[last], heading[first], heading[last], speed[first], speed[last]])
+    later = np.flatnonzero(mask[1:])
+    if num_steps == 0 or not mask[0] or later.size == 0:
+        return None
+    last = int(later[-1]) + 1
+    read = np.array([*xy[0], *xy[last], heading[0], heading[last], speed[0], speed[last]])
     if not np.isfinite(read).all():
-        raise ScenarioError(f"xy_m/heading_rad/speed_mps: non-finite value at valid step {first} or {last}")
+        raise ScenarioError(f"xy_m/heading_rad/speed_mps: non-finite value at row 0 or {last}")
 
-    delta_m = xy[last] - xy[first]  # (2,)
-    cos_h, sin_h = np.cos(heading[first]), np.sin(heading[first])
-    dx_m = cos_h * delta_m[0] + sin_h * delta_m[1]  # longitudinal, along the first heading
+    delta_m = xy[last] - xy[0]  # (2,)
+    cos_h, sin_h = np.cos(heading[0]), np.sin(heading[0])
+    dx_m = cos_h * delta_m[0] + sin_h * delta_m[1]  # longitudinal, along the start heading
     dy_m = -sin_h * delta_m[0] + cos_h * delta_m[1]  # lateral, positive to the left
-    heading_diff_rad = float(wrap_angle_rad(heading[last] - heading[first]))
-    max_speed_mps = max(speed[first], speed[last])
+    # the op subtracts the headings as floats, wraps, and keeps the change as a float
+    change = np.float32(heading[last]) - np.float32(heading[0])
+    heading_diff_rad = float(np.float32(wrap_angle_rad(float(change))))
+    max_speed_mps = max(speed[0], speed[last])
 
     if max_speed_mps < MAX_SPEED_FOR_STATIONARY_MPS and np.hypot(*delta_m) < MAX_DISPLACEMENT_FOR_STATIONARY_M:
         return TrajectoryType.STATIONARY
     if abs(heading_diff_rad) < MAX_ABS_HEADING_DIFF_FOR_STRAIGHT_RAD:
         if abs(dy_m) < MAX_LATERAL_DISPLACEMENT_FOR_STRAIGHT_M:
             return TrajectoryType.STRAIGHT
-        return TrajectoryType.STRAIGHT_LEFT if dy_m > 0 else TrajectoryType.STRAIGHT_RIGHT
-    if heading_diff_rad < -MAX_ABS_HEADING_DIFF_FOR_STRAIGHT_RAD and dy_m < 0:
+        return TrajectoryType.STRAIGHT_RIGHT if dy_m < 0 else TrajectoryType.STRAIGHT_LEFT
+    if dy_m < 0:
         if dx_m < MIN_LONGITUDINAL_DISPLACEMENT_FOR_U_TURN_M:
             return TrajectoryType.RIGHT_U_TURN
         return TrajectoryType.RIGHT_TURN

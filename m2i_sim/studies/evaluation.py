@@ -13,7 +13,9 @@ Result keys (a nested dict that json-dumps as is; undefined numbers are None):
       `by_horizon` {"3s", "5s", "8s"} -> the same five plus `num_scenes` (scenes valid at that horizon).
   Also: num_scenes, num_skipped, num_interactive_scenes, split, dataset, checkpoint_dir, horizons_s,
       headline_horizon_s, num_joint_samples, missing, seconds.
-Metrics are those of `m2i_sim.metrics.motion`; overlap is tested against every other agent's ground-truth box.
+Metrics are those of `m2i_sim.metrics.motion` (the official WOMD op's definitions); the scores it ranks are
+each method's sample probabilities (exp of its normalised log-probabilities); overlap is tested against the
+ground-truth box of every agent valid at the current step.
 """
 
 from __future__ import annotations
@@ -56,7 +58,6 @@ HEADLINE_HORIZON_S = 8.0
 METRICS = ("minADE", "minFDE", "MR", "OR", "mAP")
 REACTOR_METHODS = ("marginal", "conditional_gt", "conditional_p1")
 JOINT_METHODS = ("cv", "marginal", "joint", "m2i", "m2i_gt_relation")
-SCORE_FLOOR = -1e9  # MotionScene needs finite scores; a -inf (impossible) sample ranks last instead
 
 
 def _future_slice(scene: Scenario) -> np.ndarray:
@@ -67,7 +68,8 @@ def _future_slice(scene: Scenario) -> np.ndarray:
 def motion_scene(scene: Scenario, agents: Sequence[int], pred_xy_m: np.ndarray, log_probs: np.ndarray) -> MotionScene:
     """The metrics' view of a prediction of `agents` ((K, M, T_f, 2), (K,)) against the scene's ground truth.
 
-    Every agent outside `agents` is an "other" object for the overlap rate.
+    Every agent outside `agents` is an "other" object for the overlap rate. The scores are the samples'
+    probabilities (the op normalises confidences by their sum, which log-probabilities would turn upside down).
     """
     t = scene.tracks
     steps = _future_slice(scene)
@@ -76,11 +78,12 @@ def motion_scene(scene: Scenario, agents: Sequence[int], pred_xy_m: np.ndarray, 
     others = np.setdiff1d(np.arange(t.num_agents), rows)
     speed = t.speed_mps
     return MotionScene(
-        pred_xy_m=pred_xy_m, scores=np.maximum(np.asarray(log_probs, np.float64), SCORE_FLOOR),
+        pred_xy_m=pred_xy_m, scores=np.exp(np.asarray(log_probs, np.float64)),
         gt_xy_m=t.xy_m[rows][:, steps], gt_heading_rad=t.heading_rad[rows][:, steps],
         gt_speed_mps=speed[rows][:, steps], gt_valid=t.valid[rows][:, steps],
         current_xy_m=t.xy_m[rows, now], current_heading_rad=t.heading_rad[rows, now],
         current_speed_mps=speed[rows, now], length_m=t.length_m[rows], width_m=t.width_m[rows],
+        current_valid=t.valid[rows, now], others_current_valid=t.valid[others, now],
         others_xy_m=t.xy_m[others][:, steps], others_heading_rad=t.heading_rad[others][:, steps],
         others_length_m=t.length_m[others], others_width_m=t.width_m[others], others_valid=t.valid[others][:, steps])
 
