@@ -153,17 +153,39 @@ def test_refresh_driver_block_changes_one_agent_only(conflict_scene):
     assert "desired_speed_mps" not in names
 
 
-def test_scene_posterior_is_a_distribution_and_deterministic():
+def test_scene_posterior_counts_its_chain_and_is_deterministic():
     result = rc.scene_posterior(CONFLICT_SEED, resamples=6, verify=False)
     again = rc.scene_posterior(CONFLICT_SEED, resamples=6, verify=False)
-    np.testing.assert_array_equal(result.chain_counts, again.chain_counts)
+    for field in ("chain_counts", "chain_without_first"):
+        np.testing.assert_array_equal(getattr(result, field), getattr(again, field))
+    assert (result.proposed, result.accepted, result.rejections) == (again.proposed, again.accepted, again.rejections)
     assert result.chain_counts.sum() == 7 and result.chain_without_first.sum() == 6
-    assert result.chain_counts[rc.CLASSES.index(result.actual)] >= 1  # the scene's own state
-    shares = result.chain_counts / result.chain_counts.sum()
-    assert shares.sum() == pytest.approx(1.0)
-    assert 1 / 3 <= rc.max_share(result.chain_counts) <= 1.0
-    assert sum(result.proposed.values()) <= 6
-    assert result.proposed["fresh"] == 3 and len(result.fresh_counts) == len(set(rc.SWEEP_TOLERANCES_M) | {0.0})
+    # The first state is the scene's own: the two count vectors differ by one count of its label.
+    own = (np.array(rc.CLASSES) == result.actual).astype(np.int64)
+    np.testing.assert_array_equal(result.chain_counts - result.chain_without_first, own)
+    # Moves alternate fresh, field: three of each; every proposal is accepted or rejected, once.
+    assert result.proposed == {"fresh": 3, "field": 3}
+    assert sum(result.accepted.values()) + sum(result.rejections.values()) == 6
+    # A fresh proposal enters the chain exactly when it matches at the chain's tolerance (0 m), and a
+    # proposal within a tolerance is within every larger one.
+    assert sorted(result.fresh_counts) == sorted(set(rc.SWEEP_TOLERANCES_M) | {0.0})
+    assert result.fresh_counts[0.0].sum() == result.accepted["fresh"]
+    sizes = [int(result.fresh_counts[t].sum()) for t in sorted(result.fresh_counts)]
+    assert sizes == sorted(sizes) and sizes[-1] <= result.proposed["fresh"]
+    if sum(result.accepted.values()) == 0:  # a chain that never moves stays on the scene's label
+        np.testing.assert_array_equal(result.chain_counts, 7 * own)
+
+
+@pytest.mark.parametrize("counts, most, interacting", [
+    ([3, 1, 0], 3 / 4, 1.0),  # (FIRST, SECOND, NONE)
+    ([1, 1, 2], 2 / 4, 2 / 4),
+    ([0, 0, 5], 1.0, 1.0),
+    ([2, 2, 2], 1 / 3, 2 / 3),
+    ([1, 0, 3], 3 / 4, 3 / 4),
+])
+def test_shares_of_hand_counted_chains(counts, most, interacting):
+    assert rc.max_share(np.array(counts)) == pytest.approx(most)
+    assert rc.interaction_share(np.array(counts)) == pytest.approx(interacting)
 
 
 def test_summary_numbers():
