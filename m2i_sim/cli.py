@@ -193,7 +193,7 @@ DEMO_COLUMNS = (("delay", "delay s"), ("speed", "speed x"), ("status", "status")
                 ("oracle_passed_first", "oracle: first"), ("reactor_entry_s", "M2I enters s"),
                 ("oracle_reactor_entry_s", "oracle enters s"), ("pet_s", "PET s"), ("min_gap_m", "min gap m"),
                 ("reactor_collided", "collided"), ("oracle_reactor_collided", "oracle collided"),
-                ("fidelity_ade_m", "ADE vs oracle m"))
+                ("collision_unavoidable", "unavoidable"), ("fidelity_ade_m", "ADE vs oracle m"))
 
 
 def _demo(args: argparse.Namespace) -> int:
@@ -211,7 +211,8 @@ def _demo(args: argparse.Namespace) -> int:
         print(f"M2I against the oracle over {len(result.rows)} variants: who passes first agrees in "
               f"{'-' if agreement is None else f'{agreement:.0%}'}, mean distance "
               f"{'-' if ade is None else f'{ade:.2f}'} m")
-    print(f"report, tables and plots in {result.out_dir} (report.md, results.csv, plots/)")
+    print(f"report, tables and plots in {result.out_dir} (report.md: what each column means, and why each "
+          f"collision happened; results.csv, plots/)")
     if (Path(result.out_dir) / "sweep.rrd").is_file():
         print(f"open the recording with: m2i-sim view {Path(result.out_dir) / 'sweep.rrd'}   (add --web for a browser)")
     return 0

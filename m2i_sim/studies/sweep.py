@@ -31,8 +31,10 @@ the others; rerunning into a directory that holds another sweep is a `SpecError`
 Rows: `variant`, `index`, one column per axis, `perturbation`, `status` (ok / infeasible / error),
 `outcome`, `error`, `policy`, the reactor's scores (`score_rollout`: passed_first, pet_s, min_gap_m,
 min_ttc_s, reactor_collided, ..., fidelity_* against the oracle), its arrival at the pair's
-conflict area (`reactor_entry_s`, `influencer_entry_s`, seconds after now), and the oracle
-reactor's own scores prefixed `oracle_`.
+conflict area (`reactor_entry_s`, `influencer_entry_s`, seconds after now), the oracle
+reactor's own scores prefixed `oracle_`, and, where the reactor or the oracle reactor collided,
+whether any reactor could have escaped the influencer's plan (`collision_unavoidable`, `escape`:
+`studies.escape`; None where nobody collided).
 
 This module runs the sweep (grid, variants, chunks, backends, resume); `studies.sweep_outputs` writes
 its outputs. The names of both are importable from here.
@@ -85,6 +87,7 @@ from m2i_sim.sim.spec import load_spec, perturbation_context
 from m2i_sim.sim.types import Rollout, RolloutConfig
 from m2i_sim.sim.workers import load_predictor, one_torch_thread
 from m2i_sim.studies.drivable_area import scene_drivable_area
+from m2i_sim.studies.escape import check_escapes
 from m2i_sim.studies.scoring import path_ahead, score_rollout
 from m2i_sim.studies.suite import LEARNED
 from m2i_sim.studies.sweep_outputs import (
@@ -540,7 +543,7 @@ def outcome_of(row: Mapping[str, Any]) -> str:
     if row.get("status") != "ok":
         return str(row.get("status"))
     if row.get("reactor_collided"):
-        return "collision"
+        return "collision (unavoidable)" if row.get("collision_unavoidable") else "collision"
     return {"reactor": "reactor first", "influencer": "reactor yields"}.get(str(row.get("passed_first")),
                                                                             "no conflict")
 
@@ -625,6 +628,16 @@ def _scored(variant: Variant, scene: SimScene, result: Rollout, reference: Rollo
     return scores, rollouts
 
 
+def _escape_columns(scene: SimScene, row: Mapping[str, Any]) -> dict[str, Any]:
+    """`collision_unavoidable` and `escape` (the first escape that clears the influencer's plan) when
+    the reactor or the oracle reactor collided; None otherwise, or without a route to escape along."""
+    check = (check_escapes(scene) if row.get("reactor_collided") or row.get("oracle_reactor_collided")
+             else None)
+    if check is None:
+        return {"collision_unavoidable": None, "escape": None}
+    return {"collision_unavoidable": check.unavoidable, "escape": check.escape}
+
+
 def _run_chunk(task: ChunkTask) -> list[VariantOutcome]:
     config = task.config
     scene = load_spec(task.spec_path)
@@ -650,6 +663,7 @@ def _run_chunk(task: ChunkTask) -> list[VariantOutcome]:
                 scores, rollouts = _scored(variant, by_index[variant.index], result,
                                            reference if isinstance(reference, Rollout) else None, area)
                 row.update(scores)
+                row.update(_escape_columns(by_index[variant.index], row))
             except Exception as err:  # noqa: BLE001 - a failing variant is recorded, the sweep goes on
                 row["status"], row["error"], rollouts = "error", _error_text(err), {}
         row["outcome"] = outcome_of(row)

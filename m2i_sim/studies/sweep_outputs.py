@@ -225,6 +225,60 @@ def _md_cell(value: Any) -> str:
     return cell_text(value).replace("|", "\\|").replace("\n", " ")
 
 
+def _legend(oracle: bool) -> list[str]:
+    """What the report's columns mean (times in seconds after now)."""
+    lines = [
+        "How to read the table (times in seconds after now; '-': not defined):",
+        "- **first**: who entered the pair's *conflict area* first (where the two agents' swept paths overlap): "
+        "`reactor` (it went first) or `influencer` (the reactor let it pass).",
+        "- **PET s** (post-encroachment time): the time from the first agent leaving the conflict area to the "
+        "second entering it. Small is a close call; **0 or negative** means both were inside it at the same "
+        "time (a collision, or boxes passing within centimetres); '-' when the second never entered.",
+        "- **min gap m**: the smallest distance between the pair's boxes; **min TTC s**: the smallest "
+        "time to collision if both kept their velocity (0: touching).",
+        "- **collision**: the reactor's box overlapped another agent's at some step; **arrival s**: when the "
+        "reactor entered the conflict area.",
+        "- **status** `infeasible`: the perturbed plan asks more than a vehicle can do (see the error); not run.",
+    ]
+    if oracle:
+        lines.append("- **oracle ...**: the same for the oracle reactor, the true counterfactual response to the same "
+                     "influencer plan; **ADE vs oracle m**: mean distance between the two reactors' trajectories; "
+                     "**order = oracle**: whether the same agent passed first.")
+    return lines
+
+
+def _collision_notes(rows: Sequence[Mapping[str, Any]], axes: Sequence[SweptAxis], policy: str) -> list[str]:
+    """One line per variant in which a reactor collided: who, when, and whether any reactor could
+    have escaped the influencer's plan (`studies.escape`)."""
+    notes = []
+    for row in rows:
+        who = [(name, prefix) for name, prefix in ((f"the {policy} reactor", ""), ("the oracle reactor", "oracle_"))
+               if row.get(f"{prefix}reactor_collided")]
+        if row.get("status") != "ok" or not who:
+            continue
+        values = ", ".join(f"{a.name} {_value_text(row[a.name])}" for a in axes if row.get(a.name) is not None)
+        parts = []
+        for name, prefix in who:
+            first, pet = row.get(f"{prefix}passed_first"), row.get(f"{prefix}pet_s")
+            order = {"reactor": "it went first", "influencer": "it let the influencer go first"}.get(str(first), "")
+            parts.append(f"{name} collided" + (f" ({order}, PET {_md_cell(pet)} s)" if order else ""))
+        if row.get("collision_unavoidable"):
+            verdict = ("**unavoidable**: braking to a stop as hard as the controller allows, holding the speed and "
+                       "speeding up all run into the influencer's plan, which does not react")
+        elif row.get("escape"):
+            verdict = (f"avoidable (a {row['escape']} along the route stays clear of the influencer's plan), so it "
+                       "comes from the reactor's decision, not from the plan alone")
+            if row.get("oracle_reactor_collided") and row.get("oracle_passed_first") == "reactor":
+                verdict += ("; the oracle driver keeps a choice to go first once it is close to the conflict zone, "
+                            "and the scripted influencer does not give way")
+        else:
+            verdict = "not checked (the reactor has no route to escape along)"
+        notes.append(f"- {row['variant']} ({values}): {'; '.join(parts)}; {verdict}.")
+    if not notes:
+        return []
+    return ["", "## Collisions", "", *notes]
+
+
 def report_markdown(rows: Sequence[Mapping[str, Any]], axes: Sequence[SweptAxis], summary: Mapping[str, Any],
                     plots: Sequence[Path], root: Path) -> str:
     """report.md: what was swept, the counts, one table row per variant, the plots."""
@@ -243,14 +297,14 @@ def report_markdown(rows: Sequence[Mapping[str, Any]], axes: Sequence[SweptAxis]
         f = summary["fidelity"]
         lines.append(f"- against the oracle reactor: order agreement {_md_cell(f['order_agreement'])}, mean ADE "
                      f"{_md_cell(f['mean_ade_m'])} m, mean |dPET| {_md_cell(f['mean_pet_abs_difference_s'])} s")
-    lines += ["", ("Times in seconds after now; first: who entered the pair's conflict area first; arrival: when "
-              "the reactor entered it; '-': not defined (e.g. a PET whose second agent never arrived)."), ""]
+    lines += ["", *_legend(oracle), ""]
     lines += ["| " + " | ".join(h for _, h in columns) + " |", "|" + "---|" * len(columns)]
     axis_names = {a.name for a in axes}
     for row in rows:
         cells = [_value_text(row[k]) if k in axis_names and row.get(k) is not None else _md_cell(row.get(k))
                  for k, _ in columns]
         lines.append("| " + " | ".join(cells) + " |")
+    lines += _collision_notes(rows, axes, str(summary["policy"]))
     if "sweep.rrd" in summary.get("files", ()):
         lines += ["", ("Every variant's rollouts (and the oracle's, labelled `vNNNN-oracle`) are in `sweep.rrd` "
                   "(open it with `m2i-sim view sweep.rrd`).")]
