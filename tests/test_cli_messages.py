@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import json
 import tomllib
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import m2i_sim
@@ -42,6 +44,10 @@ def test_evaluate_says_when_the_limit_cuts(dataset, tmp_path, capsys):
     assert main(["evaluate", "--data", str(dataset), "--json", str(tmp_path / "e.json"), "--split", "all",
                  "--limit", "3"]) == 0
     assert f"evaluate: split all of {dataset}, 20 scenes, the first 3 eligible (--limit)" in capsys.readouterr().out
+    relation = json.loads((tmp_path / "e.json").read_text())["relation"]
+    families = relation["by_family"]
+    assert sum(f["num_scenes"] for f in families.values()) == relation["num_scenes"] == 3
+    assert np.sum([f["confusion"] for f in families.values()], axis=0).tolist() == relation["confusion"]
 
 
 def test_a_bad_split_lists_all_as_well(dataset, tmp_path, capsys):
@@ -79,3 +85,16 @@ def test_load_womd_of_a_missing_path_names_no_record(tmp_path):
     with pytest.raises(FormatError, match="no WOMD files found there") as empty:
         list(m2i_sim.load_womd(tmp_path))
     assert "record" not in str(empty.value)
+
+
+def test_relation_summary_by_hand():
+    from m2i_sim.studies.evaluation import _relation_summary
+
+    confusion = np.array([[3, 1, 0], [0, 2, 2], [1, 0, 1]])  # [true][predicted]: FIRST, SECOND, NONE
+    summary = _relation_summary(confusion)
+    assert summary["accuracy"] == pytest.approx(6 / 10) and summary["num_scenes"] == 10
+    assert summary["by_label"] == {"FIRST_INFLUENCES": {"num_scenes": 4, "recall": 0.75},
+                                   "SECOND_INFLUENCES": {"num_scenes": 4, "recall": 0.5},
+                                   "NONE": {"num_scenes": 2, "recall": 0.5}}
+    empty = _relation_summary(np.zeros((3, 3), np.int64))
+    assert empty["accuracy"] is None and empty["by_label"]["NONE"] == {"num_scenes": 0, "recall": None}

@@ -1,8 +1,9 @@
 """Evaluate M2I and its baselines on a dataset split: the paper's Table 1 (joint) and Table 3 (reactor).
 
 Result keys (a nested dict that json-dumps as is; undefined numbers are None):
-  relation.{accuracy, num_scenes, confusion, labels}: the relation model on every scene with a known
-      relation; confusion[true][predicted] in `RelationLabel` order.
+  relation.{accuracy, num_scenes, confusion, labels, by_label}: the relation model on every scene with a
+      known relation; confusion[true][predicted] in `RelationLabel` order; by_label.<LABEL>.{num_scenes,
+      recall}; relation.by_family.<family>: the same (but labels) for the scenes of one family.
   reactor.{marginal, conditional_gt, conditional_p1}: the ground-truth reactor of scenes with a
       non-NONE true relation, predicted by the marginal model, by the conditional model given the TRUE
       influencer future, and given the influencer's most likely marginal sample (the true relation).
@@ -110,6 +111,18 @@ def _summary(acc: MotionMetricsAccumulator) -> dict[str, Any]:
     return {**{name: headline[name] for name in METRICS}, "num_scenes": len(acc), "by_horizon": by_horizon}
 
 
+def _relation_summary(confusion: np.ndarray) -> dict[str, Any]:
+    """Accuracy, scene count and confusion ([true][predicted]) of a (3, 3) confusion matrix, and
+    `by_label`: per true label, its scene count and the share predicted right (recall)."""
+    known = int(confusion.sum())
+    by_label = {label.name: {"num_scenes": int(confusion[label].sum()),
+                             "recall": _number(confusion[label, label] / confusion[label].sum())
+                             if confusion[label].sum() else None}
+                for label in RelationLabel}
+    return {"accuracy": _number(np.trace(confusion) / known) if known else None, "num_scenes": known,
+            "confusion": confusion.tolist(), "by_label": by_label}
+
+
 class _Evaluator:
     """Holds the accumulators; `add_chunk` runs every model once per chunk of scenes."""
 
@@ -120,7 +133,8 @@ class _Evaluator:
         new = lambda: MotionMetricsAccumulator(metrics_config)
         self.reactor = {name: new() for name in REACTOR_METHODS}
         self.joint = {name: new() for name in JOINT_METHODS if name != "joint" or joint_baseline is not None}
-        self.confusion = np.zeros((3, 3), np.int64)
+        self.confusion = np.zeros((3, 3), np.int64)  # [true, predicted]
+        self.family_confusion: dict[str, np.ndarray] = {}  # family -> (3, 3) [true, predicted]
         self.num_scenes = 0
         self.num_interactive = 0
 
@@ -174,7 +188,9 @@ class _Evaluator:
             self.num_scenes += 1
             gt = truth[i]
             if gt is not None:
-                self.confusion[int(gt.label_for(a, b)), int(predicted[i].label_for(a, b))] += 1
+                cell = (int(gt.label_for(a, b)), int(predicted[i].label_for(a, b)))
+                self.confusion[cell] += 1
+                self.family_confusion.setdefault(scene.family, np.zeros((3, 3), np.int64))[cell] += 1
             self._add_joint("cv", scene, self.cv.predict_pair(scene, pairs[i]))
             self._add_joint("marginal", scene, combine_independent(pairs[i], marginals[i][a], marginals[i][b], k))
             self._add_joint("m2i", scene, joint_under(i, predicted[i], rel_lp[i]))
@@ -191,10 +207,9 @@ class _Evaluator:
                                   conditional[(i, gt.influencer, gt.reactor, influencer.best)])
 
     def result(self) -> dict[str, Any]:
-        known = int(self.confusion.sum())
-        relation = {"accuracy": _number(np.trace(self.confusion) / known) if known else None,
-                    "num_scenes": known, "confusion": self.confusion.tolist(),
-                    "labels": [label.name for label in RelationLabel]}
+        relation = {**_relation_summary(self.confusion), "labels": [label.name for label in RelationLabel],
+                    "by_family": {family: _relation_summary(confusion)
+                                  for family, confusion in sorted(self.family_confusion.items())}}
         joint: dict[str, Any] = {name: _summary(acc) for name, acc in self.joint.items()}
         joint.setdefault("joint", None)
         return {"relation": relation, "reactor": {name: _summary(acc) for name, acc in self.reactor.items()},
