@@ -43,7 +43,9 @@ def test_evaluate_names_the_split_and_how_many_scenes(dataset, tmp_path, capsys)
 def test_evaluate_says_when_the_limit_cuts(dataset, tmp_path, capsys):
     assert main(["evaluate", "--data", str(dataset), "--json", str(tmp_path / "e.json"), "--split", "all",
                  "--limit", "3"]) == 0
-    assert f"evaluate: split all of {dataset}, 20 scenes, the first 3 eligible (--limit)" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert f"evaluate: split all of {dataset}, 20 scenes, the first 3 eligible (--limit)" in printed
+    assert "  by family: " in printed and "  by true label (recall): FIRST_INFLUENCES " in printed
     relation = json.loads((tmp_path / "e.json").read_text())["relation"]
     families = relation["by_family"]
     assert sum(f["num_scenes"] for f in families.values()) == relation["num_scenes"] == 3

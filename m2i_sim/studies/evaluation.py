@@ -325,7 +325,11 @@ def format_tables(result: dict[str, Any]) -> str:
              f"({result['num_interactive_scenes']} with an interactive true relation, "
              f"{result.get('num_skipped', 0)} skipped); checkpoints {result.get('checkpoint_dir')}",
              f"relation accuracy: {_cell(rel['accuracy'], True)} on {rel['num_scenes']} scenes "
-             f"(confusion rows = true {'/'.join(rel['labels'])}: {rel['confusion']})", ""]
+             f"(confusion rows = true {'/'.join(rel['labels'])}: {rel['confusion']})",
+             "  by family: " + (", ".join(f"{family} {_cell(f['accuracy'], True)} of {f['num_scenes']}"
+                                          for family, f in rel.get("by_family", {}).items()) or "-"),
+             "  by true label (recall): " + ", ".join(f"{label} {_cell(v['recall'], True)} of {v['num_scenes']}"
+                                                      for label, v in rel.get("by_label", {}).items()), ""]
     lines += _table("reactor (scenes with a true influencer; paper Table 3)", result["reactor"],
                     ("minADE", "minFDE", "MR", "OR", "mAP"))
     lines.append("")
