@@ -286,14 +286,17 @@ def _write_outputs(model: nn.Module, kind: str, optimizer: torch.optim.Optimizer
                    scheduler: torch.optim.lr_scheduler.LRScheduler, epoch: int, history: list[dict[str, Any]],
                    train_config: TrainConfig, meta: dict[str, Any], last_path: Path, ckpt_path: Path,
                    history_path: Path, best: bool = True) -> None:
-    """Write `last.pt` and the history every epoch; `<kind>.pt` only when the epoch is the best so far."""
-    state = {"state_version": STATE_VERSION, "kind": kind, "epoch": epoch,
-             "model": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
-             "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(), "history": history,
-             "train_config": train_config.to_dict(), "meta": meta}
-    write_atomically(last_path, lambda f: torch.save(state, f))
+    """Write `last.pt` and the history every epoch; `<kind>.pt` only when the epoch is the best so far.
+
+    `last.pt` is written last: a run killed between the writes resumes from the previous epoch, whose
+    best checkpoint is on disk (written first, `<kind>.pt` of an epoch that resume recomputes is the same)."""
     extra = {**meta, "epoch": epoch, "val": dict(history[-1]["val"]) if history else {},
              "train_config": train_config.to_dict()}
     if best or not ckpt_path.exists():
         save_checkpoint(ckpt_path, model, kind, model.config, extra)
     write_atomically(history_path, lambda f: f.write(json.dumps(history, indent=1) + "\n"), mode="w")
+    state = {"state_version": STATE_VERSION, "kind": kind, "epoch": epoch,
+             "model": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
+             "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(), "history": history,
+             "train_config": train_config.to_dict(), "meta": meta}
+    write_atomically(last_path, lambda f: torch.save(state, f))
