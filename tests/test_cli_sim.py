@@ -6,9 +6,15 @@ import json
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
+from test_closed_loop import _forced_truth
 
 from m2i_sim.cli import main
+from m2i_sim.sim.rollout import rollout
+from m2i_sim.sim.scene import PolicyKind
+from m2i_sim.sim.scene_policies import make_policies
+from m2i_sim.sim.spec import load_spec
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
 
@@ -24,12 +30,43 @@ def test_rollout_prints_the_table_and_writes_json(tmp_path, capsys):
         assert key in data["metrics"]
 
 
-def test_rollout_of_the_oracle_agrees_with_itself(tmp_path, capsys):
+def _rollout_metrics(tmp_path, spec: str, *options: str) -> dict:
     out = tmp_path / "r.json"
-    assert main(["rollout", str(SCENARIOS / "braking_lead.toml"), "--policy", "oracle", "--json", str(out)]) == 0
-    metrics = json.loads(out.read_text())["metrics"]
-    assert metrics["fidelity_ade_m"] == 0.0 and metrics["order_agrees"] is True
-    assert metrics["reactor_collided"] is False
+    assert main(["rollout", str(SCENARIOS / f"{spec}.toml"), *options, "--json", str(out)]) == 0
+    return json.loads(out.read_text())["metrics"]
+
+
+# The closed-loop oracle replans from the state it has reached, so even tracking its plans perfectly it
+# drifts from the generator's own run of the same counterfactual: 0.02 m on the braking lead
+# (test_closed_loop bounds it by 0.3 m over three scenes). 0.05 m is well below what another reactor
+# changes: the controller's lag alone takes 0.67 m off the gap, a non-reacting one all 12 m.
+ORACLE_DRIFT_M = 0.05
+
+
+def test_rollout_of_the_oracle_is_the_generators_counterfactual(tmp_path):
+    """The oracle reactor of `m2i-sim rollout` keeps the gap the generator's route-space oracle keeps
+    behind the braking lead (that run does not go through the closed loop at all)."""
+    scene = load_spec(SCENARIOS / "braking_lead.toml")
+    truth = _forced_truth(scene)  # (A, T, 2): both on one straight lane, one behind the other
+    lead, follower = scene.influencer, scene.reactor
+    length = scene.context.length_m
+    gap = np.linalg.norm(truth[lead] - truth[follower], axis=-1) - (length[lead] + length[follower]) / 2
+    metrics = _rollout_metrics(tmp_path, "braking_lead", "--policy", "oracle", "--perfect-tracking")
+    assert metrics["min_gap_m"] == pytest.approx(float(gap[scene.current_index:].min()), abs=ORACLE_DRIFT_M)
+    assert metrics["reactor_collided"] is False and metrics["passed_first"] == "influencer"
+
+
+def test_rollout_scores_fidelity_against_the_oracle(tmp_path):
+    """A reactor's fidelity is its distance from the oracle reactor's rollout under the same plan."""
+    scene = load_spec(SCENARIOS / "braking_lead.toml")
+    cv, oracle = (rollout(scene, make_policies(scene, kind)) for kind in (PolicyKind.CV, PolicyKind.ORACLE))
+    now = scene.current_index
+    distance = np.linalg.norm(cv.xy_m[scene.reactor, now:] - oracle.xy_m[scene.reactor, now:], axis=-1)
+    metrics = _rollout_metrics(tmp_path, "braking_lead", "--policy", "cv")
+    assert metrics["fidelity_ade_m"] == pytest.approx(float(distance.mean()), rel=1e-9)
+    assert metrics["fidelity_fde_m"] == pytest.approx(float(distance[-1]), rel=1e-9)
+    assert metrics["fidelity_ade_m"] > 5.0  # it rams the lead the oracle stops behind
+    assert metrics["reactor_collided"] is True and metrics["order_agrees"] is True
 
 
 def test_rollout_prints_the_reactors_fallbacks_and_yields(capsys):
@@ -62,9 +99,19 @@ def test_suite_writes_per_policy_rates(tmp_path, capsys):
     for name in ("cv", "oracle"):
         for key in ("collision_rate", "order_agreement", "fidelity_ade"):
             assert key in data["policies"][name]
-    oracle = data["policies"]["oracle"]
-    assert oracle["fidelity_ade"] == 0.0 and oracle["order_agreement"] == 1.0 and oracle["collision_rate"] == 0.0
     assert "collision rate" in capsys.readouterr().out
+    # Each spec's first variant is its own plan: the suite's rows are what `m2i-sim rollout` scores for
+    # it (the oracle's own rollout, and cv against that oracle, not against itself).
+    for spec in ("braking_lead", "four_way_crossing"):
+        name = load_spec(SCENARIOS / f"{spec}.toml").name
+        for policy in ("cv", "oracle"):
+            row = next(r for r in data["rollouts"] if (r["spec"], r["variant"], r["policy"]) == (name, 0, policy))
+            assert row["perturbation"] == "identity"
+            alone = _rollout_metrics(tmp_path, spec, "--policy", policy)
+            for key in ("fidelity_ade_m", "min_gap_m", "reactor_collided", "passed_first", "oracle_passed_first"):
+                assert row[key] == alone[key], (spec, policy, key)  # the same rollouts on one machine: exact
+    cv_rows = [r for r in data["rollouts"] if r["policy"] == "cv"]
+    assert all(r["fidelity_ade_m"] > 1.0 for r in cv_rows)  # it never brakes; the oracle reactor does
     # The same seed draws the same plans.
     again = tmp_path / "again.json"
     assert main(args[:4] + [str(again)] + args[5:]) == 0
