@@ -4,11 +4,11 @@
 and not the README's held-out set 1,000,000-1,000,999; no other test uses them), 28 of them with an
 influencer. Measured on them:
 
-| model                                   | relation accuracy | reactor minFDE@8s, conditional on the true influencer future |
-|-----------------------------------------|-------------------|-----------------------------------------------------------|
-| shipped checkpoints                     | 0.700             | 4.27 m                                                    |
-| random init, same configs (torch 0-5)   | 0.200-0.400       | 57.7-79.2 m                                               |
-| best constant answer / constant velocity| 0.400             | 23.8 m                                                    |
+| model                                  | relation accuracy | reactor minFDE@8s (conditional, true future) |
+|----------------------------------------|-------------------|----------------------------------------------|
+| shipped checkpoints                    | 0.700             | 4.27 m                                       |
+| random init, same configs (torch 0-5)  | 0.200-0.400       | 57.7-79.2 m                                  |
+| best constant answer, const. velocity  | 0.400             | 23.8 m                                       |
 
 The floors lie between, with margin both ways (6 of 40 scenes for the accuracy, about 2x for minFDE).
 The metrics are the evaluation's (`studies.evaluation.motion_scene` into `MotionMetricsAccumulator`).
