@@ -15,10 +15,11 @@ Problems (seeded): 91-step 10 Hz tracks of 2-6 vehicles moving in mixed ways (pa
 speeding up, braking, left and right turns, U-turns, lane changes) near each other so that boxes
 overlap; invalid steps (gaps, tracks that end early or start after the current step, now and then
 a predicted agent invalid at the horizon or at the current step), padded the tf.Example way (-1 in
-every field); K = 6 samples of graded noise around the truth, their scores often tied (rounded,
-or all equal), now and then all zero or negative (log-probabilities). Four sets: joint (2 agents) and marginal (1 agent), each at 10 Hz (80 predicted
-steps; horizons at steps 29/49/79) and at 2 Hz (16 steps; 5/9/15), the ground truth at 10 Hz for
-both. Every set is scored by the op (all problems in one call, and one call per problem) and by
+every field); K = 6 samples of graded noise around the truth (easy and hard problems), their scores
+often tied (rounded, or all equal), now and then all zero or negative (log-probabilities).
+Four sets: joint (2 agents) and marginal (1 agent), each at 10 Hz (80 predicted steps; horizons at
+steps 29/49/79) and at 2 Hz (16 steps; 5/9/15), the ground truth at 10 Hz for both. Every set is
+scored by the op (all problems in one call, and one call per problem) and by
 `MotionMetricsAccumulator` with `MotionMetricsConfig.womd_10hz()` / `womd_2hz()`.
 
 Reported per set and horizon: both values of each metric and their difference, the relative
@@ -119,15 +120,15 @@ def _scores(rng: np.random.Generator) -> np.ndarray:
     return scores.astype(np.float32)
 
 
-def _samples(rng: np.random.Generator, truth: np.ndarray) -> np.ndarray:
-    """K predictions (K, 80, 2) around one agent's true future (80, 7), of graded noise."""
+def _samples(rng: np.random.Generator, truth: np.ndarray, difficulty: float) -> np.ndarray:
+    """K predictions (K, 80, 2) around one agent's true future (80, 7), of graded noise times `difficulty`."""
     t = np.arange(1, NUM_STEPS - CURRENT) * DT_S  # (80,)
     heading = truth[CURRENT + 1:, 4]
     forward = np.stack([np.cos(heading), np.sin(heading)], -1)
     left = np.stack([-np.sin(heading), np.cos(heading)], -1)
     out = []
     for _ in range(NUM_SAMPLES):
-        level = rng.choice([0.0, 0.3, 1.0, 2.5, 5.0, 8.0], p=[0.1, 0.2, 0.2, 0.2, 0.2, 0.1])
+        level = difficulty * rng.choice([0.0, 0.3, 1.0, 2.5, 5.0, 8.0], p=[0.1, 0.2, 0.2, 0.2, 0.2, 0.1])
         along = level * (rng.normal() * t + rng.normal() * t ** 2 / 4)
         across = level * (rng.normal() * t + 0.2 * rng.normal(size=t.size).cumsum() * DT_S)
         out.append(truth[CURRENT + 1:, :2] + along[:, None] * forward + across[:, None] * left)
@@ -139,7 +140,8 @@ def make_problem(rng: np.random.Generator, num_predicted: int) -> dict[str, np.n
     num_agents = int(rng.integers(max(2, num_predicted), 7))
     truth = np.stack([_track(rng, str(rng.choice(MOTIONS))) for _ in range(num_agents)])  # (A, T, 7)
     valid = np.stack([_validity(rng, a < num_predicted) for a in range(num_agents)])  # (A, T)
-    pred = np.stack([_samples(rng, truth[a]) for a in range(num_predicted)], axis=1)  # (K, N, 80, 2)
+    difficulty = rng.choice([0.2, 1.0])  # easy problems (mostly hits) and hard ones (mostly misses)
+    pred = np.stack([_samples(rng, truth[a], difficulty) for a in range(num_predicted)], axis=1)  # (K, N, 80, 2)
     gt = np.where(valid[..., None], truth, -1.0)  # tf.Example padding
     return dict(gt=gt.astype(np.float32), valid=valid, pred=pred.astype(np.float32), scores=_scores(rng))
 
@@ -173,13 +175,15 @@ def op_inputs(problems: list[dict[str, np.ndarray]], num_predicted: int, config:
         valid[b, : p["gt"].shape[0]] = p["valid"]
     pred = np.stack([p["pred"][:, :, steps_per_prediction - 1:: steps_per_prediction] for p in problems])[:, None]
     return dict(
-        prediction_trajectory=pred.astype(np.float32), prediction_score=np.stack([p["scores"] for p in problems])[:, None],
+        prediction_trajectory=pred.astype(np.float32),
+        prediction_score=np.stack([p["scores"] for p in problems])[:, None],
         ground_truth_trajectory=gt, ground_truth_is_valid=valid,
         prediction_ground_truth_indices=np.broadcast_to(np.arange(num_predicted), (batch, 1, num_predicted)).copy(),
         prediction_ground_truth_indices_mask=np.ones((batch, 1, num_predicted), bool),
         object_type=np.ones((batch, num_agents), np.int64),
         prediction_steps_per_second=np.array(round(1.0 / config.dt_s)),
-        measurement_steps=np.array(config.horizon_steps), lateral_miss_threshold=np.array(config.lateral_miss_threshold_m),
+        measurement_steps=np.array(config.horizon_steps),
+        lateral_miss_threshold=np.array(config.lateral_miss_threshold_m),
         longitudinal_miss_threshold=np.array(config.longitudinal_miss_threshold_m), per_scene=np.array(True))
 
 
@@ -222,8 +226,9 @@ def compare(problems: list[dict[str, np.ndarray]], num_predicted: int, config: M
         row = {
             "num_problems": len(rows), "num_evaluable": len(evaluable),
             "ours": {k: ours[k] for k in ("minADE", "minFDE", "MR", "OR", "mAP")},
-            "op": {"minADE": float(op["min_ade"][i]), "minFDE": float(op["min_fde"][i]), "MR": float(op["miss_rate"][i]),
-                   "OR": float(op["overlap_rate"][i]), "mAP": float(op["mean_average_precision"][i])},
+            "op": {"minADE": float(op["min_ade"][i]), "minFDE": float(op["min_fde"][i]),
+                   "MR": float(op["miss_rate"][i]), "OR": float(op["overlap_rate"][i]),
+                   "mAP": float(op["mean_average_precision"][i])},
             "misses": {"ours": int(miss[defined_miss].sum()), "op": round(float(op["miss_rate"][i]) * len(evaluable))},
             "overlaps": {"ours": int(overlap.sum()), "op": round(float(op["overlap_rate"][i]) * len(rows))},
             "disagreeing_problems": {

@@ -639,7 +639,8 @@ def _line(y_m: float) -> np.ndarray:
 def _parked(xy_m: tuple[float, float], num_steps: int, size: tuple[float, float] = (4.0, 2.0),
             current_valid: bool = True) -> dict[str, np.ndarray]:
     """others_* for one parked object, valid at every future step."""
-    return dict(others_xy_m=np.broadcast_to(xy_m, (1, num_steps, 2)).copy(), others_heading_rad=np.zeros((1, num_steps)),
+    return dict(others_xy_m=np.broadcast_to(xy_m, (1, num_steps, 2)).copy(),
+                others_heading_rad=np.zeros((1, num_steps)),
                 others_length_m=np.array([size[0]]), others_width_m=np.array([size[1]]),
                 others_valid=np.ones((1, num_steps), bool), others_current_valid=np.array([current_valid]))
 

@@ -59,7 +59,9 @@ The op's definitions, one per point where a reasonable implementation could diff
   POSITIVES FIRST ON EQUAL SCORES; recall counts one positive per scene that has a miss result;
   AP is the area under the precision envelope (VOC, every sample); mAP is the mean over non-empty
   buckets. Scores are compared across scenes, so feed one kind of score everywhere.
-Reporting (not a definition): an undefined mean is NaN here where the op reports 0.
+Reporting (not a definition): an undefined mean is NaN here where the op reports 0. The op also
+reports each object type apart (a joint pair under its agents' highest-priority type: cyclist,
+pedestrian, vehicle); this module has no object types, so keep one type per accumulator.
 """
 
 from __future__ import annotations
