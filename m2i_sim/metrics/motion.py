@@ -709,8 +709,7 @@ def scene_bucket(scene: MotionScene) -> TrajectoryType | None:
 
 
 def _overlap_targets(scene: MotionScene, rows: np.ndarray) -> GroundTruthBoxes:
-    """Every object's ground-truth box at the predicted steps: the other objects, then the agents."""
-    tp = rows.size
+    """Every object's ground-truth box at the predicted steps (rows (TP,)): the other objects, then the agents."""
     return GroundTruthBoxes(
         xy_m=_f32(np.concatenate([scene.others_xy_m[:, rows], scene.gt_xy_m[:, rows]])),
         heading_rad=_f32(np.concatenate([scene.others_heading_rad[:, rows], scene.gt_heading_rad[:, rows]])),
@@ -719,7 +718,7 @@ def _overlap_targets(scene: MotionScene, rows: np.ndarray) -> GroundTruthBoxes:
         width_m=_f32(np.concatenate([_per_step(scene.others_width_m, scene.num_gt_steps)[:, rows],
                                      _per_step(scene.width_m, scene.num_gt_steps)[:, rows]])),
         present=np.concatenate([scene.others_valid[:, rows] & scene.others_current_valid[:, None],
-                                scene.gt_valid[:, rows] & scene.current_valid[:, None]]).reshape(-1, tp),
+                                scene.gt_valid[:, rows] & scene.current_valid[:, None]]),
         agent_row=np.concatenate([np.full(scene.others_valid.shape[0], -1), np.arange(scene.num_agents)]))
 
 
