@@ -42,7 +42,7 @@ from m2i_sim.sim.scene import PolicyKind, SimScene
 from m2i_sim.sim.scene_policies import make_policies
 from m2i_sim.sim.spec import load_spec
 from m2i_sim.sim.types import EventKind, Rollout, RolloutConfig
-from m2i_sim.sim.workers import load_predictor, one_torch_thread
+from m2i_sim.sim.workers import load_predictor, one_torch_thread, single_torch_thread
 from m2i_sim.studies.drivable_area import scene_drivable_area
 from m2i_sim.studies.scoring import score_rollout
 
@@ -179,8 +179,10 @@ def run_suite(directory: Path, config: SuiteConfig,
     counter = _RolloutCounter(total, progress)
     counter.add(0)
     if config.workers == 1:
-        predictor = load_predictor(config.checkpoints) if any(p in LEARNED for p in config.policies) else None
-        results = [run_spec(_SpecTask(str(f), i, config, finished=counter), predictor) for i, f in enumerate(files)]
+        with single_torch_thread():
+            predictor = load_predictor(config.checkpoints) if any(p in LEARNED for p in config.policies) else None
+            results = [run_spec(_SpecTask(str(f), i, config, finished=counter), predictor)
+                       for i, f in enumerate(files)]
     else:
         ctx = multiprocessing.get_context("spawn")
         with ctx.Manager() as manager, ProcessPoolExecutor(min(config.workers, len(files), os.cpu_count() or 1),

@@ -42,7 +42,6 @@ its outputs. The names of both are importable from here.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import enum
 import hashlib
@@ -85,7 +84,7 @@ from m2i_sim.sim.scene import REACTOR_POLICIES, PolicyKind, SimScene
 from m2i_sim.sim.scene_policies import make_policies
 from m2i_sim.sim.spec import load_spec, perturbation_context
 from m2i_sim.sim.types import Rollout, RolloutConfig
-from m2i_sim.sim.workers import load_predictor, one_torch_thread
+from m2i_sim.sim.workers import load_predictor, one_torch_thread, single_torch_thread
 from m2i_sim.studies.drivable_area import scene_drivable_area
 from m2i_sim.studies.escape import check_escapes
 from m2i_sim.studies.scoring import path_ahead, score_rollout
@@ -572,27 +571,13 @@ def _simulate(items: Sequence[tuple[int, SimScene]], kind: PolicyKind, config: S
     return out
 
 
-@contextlib.contextmanager
-def _one_torch_thread() -> Iterator[None]:
-    """One intra-op torch thread while a chunk runs (parallel workers share the cores; the same
-    thread count everywhere keeps results independent of the number of workers)."""
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
-
-
 def _load_predictor(config: SweepConfig) -> Any:
     return load_predictor(config.checkpoints) if config.learned_policy else None
 
 
 def run_chunk(task: ChunkTask) -> list[VariantOutcome]:
     """Run one chunk of variants (in this process): plans, rollouts (batched), oracle rollouts, rows."""
-    with _one_torch_thread():
+    with single_torch_thread():
         return _run_chunk(task)
 
 
