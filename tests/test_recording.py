@@ -5,6 +5,8 @@ relation, derived events, and equal content for the same rollouts."""
 from __future__ import annotations
 
 import dataclasses
+import os
+import types
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +14,7 @@ import pytest
 from rerun.chunk import RrdReader
 
 from m2i_sim.cli import main
+from m2i_sim.errors import SpecError
 from m2i_sim.predict.m2i import M2IPredictor
 from m2i_sim.sim.rollout import rollout
 from m2i_sim.sim.scene import PolicyKind
@@ -20,7 +23,9 @@ from m2i_sim.sim.spec import load_spec
 from m2i_sim.sim.types import RolloutConfig
 from m2i_sim.viz import recording
 from m2i_sim.metrics.rollout_events import fallback_events, yield_events
-from m2i_sim.viz.recording import events_of, part, recording_content, write_recording
+from m2i_sim.viz.overview import (SweepOverview, SweepPoint, colour_key_image, driven_since_now_m, pair_response,
+                                  scale_colour, sweep_overview)
+from m2i_sim.viz.recording import MAX_OVERLAID, events_of, part, recording_content, write_recording
 from m2i_sim.viz.viewer import BIND, viewer_command
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
@@ -89,7 +94,17 @@ def test_entity_tree_timeline_and_static_map(tmp_path, left_turn, runs):
     reader = RrdReader(path)
     assert [store.application_id for store in reader.recordings()] == ["m2i_sim"]
     assert len(reader.blueprints()) == 1  # the default blueprint travels in the file
-    assert not list(tmp_path.glob("*.partial"))
+    assert not any(name.startswith("/overview") for name in chunks)  # two variants share one map: no overview
+    assert [p.name for p in tmp_path.iterdir()] == ["left.rrd"]  # no temporary file left beside it
+
+
+def test_the_recording_is_written_with_the_umask_like_the_other_outputs(tmp_path, left_turn, runs):
+    previous = os.umask(0o022)
+    try:
+        path = write_recording(tmp_path / "mode.rrd", left_turn.context.road, {"cv": runs["cv"]})
+    finally:
+        os.umask(previous)
+    assert path.stat().st_mode & 0o777 == 0o644
 
 
 def test_m2i_reactor_logs_modes_with_scores_and_relation(tmp_path, left_turn, m2i_run):
@@ -187,3 +202,96 @@ def test_view_command_binds_to_localhost_and_reports_a_missing_file(tmp_path, ca
         assert ("--web-viewer" in command) is web
     assert main(["view", str(tmp_path / "missing.rrd")]) == 2
     assert "no such recording" in capsys.readouterr().err
+
+
+def _sweep_of(runs, n: int) -> dict:
+    """n variants (cv and oracle rollouts in turn) and their oracle references."""
+    out = {}
+    for k in range(n):
+        out[f"v{k}"] = runs["cv" if k % 2 else "oracle"]
+        out[f"v{k}-oracle"] = runs["oracle"]
+    return out
+
+
+def test_a_sweep_overview_colours_every_variant_by_its_swept_value(tmp_path, left_turn, runs):
+    sweep = _sweep_of(runs, 3)
+    delays = {"v0": -1.0, "v1": 0.5, "v2": 2.0}
+    points = {}
+    for v, d in delays.items():
+        points[v] = SweepPoint(d, "cv", f"{v}: delay {d:g}")
+        points[f"{v}-oracle"] = SweepPoint(d, "oracle", f"{v}: delay {d:g}, oracle", reference=True)
+    overview = SweepOverview("delay (s)", points)
+    content = recording_content(write_recording(tmp_path / "sweep.rrd", left_turn.context.road, sweep, overview=overview))
+    fan = [e for e in content if e.startswith("/overview/reactor/")]
+    assert sorted(fan) == ["/overview/reactor/v0", "/overview/reactor/v1", "/overview/reactor/v2"]  # no references
+    colours = [content[f"/overview/reactor/{v}"][0]["LineStrips2D:colors"][0] for v in delays]
+    assert colours[0] != colours[1] != colours[2]
+    rgba = [((c >> 24) & 255, (c >> 16) & 255, (c >> 8) & 255) for c in colours]
+    assert rgba[0] == scale_colour(-1.0, -1.0, 2.0) and rgba[2] == scale_colour(2.0, -1.0, 2.0)
+    assert rgba[0][2] > rgba[0][0] and rgba[2][0] > rgba[2][2]  # smallest delay blue, largest red
+    result = sweep["v1"]
+    progress = content["/overview/progress/v1"]
+    assert [row["step"] for row in progress] == list(range(result.current_index, result.num_steps))
+    np.testing.assert_allclose([row["Scalars:scalars"][0] for row in progress], driven_since_now_m(result), rtol=1e-6)
+    assert progress[0]["Scalars:scalars"][0] == 0.0 and np.all(np.diff(driven_since_now_m(result)) >= 0)
+    for entity in ("/overview/response/pet_s", "/overview/response/min_gap_m", "/overview/colour_key",
+                   "/overview/reactor_path/v0"):
+        assert len(content[entity]) == 1 and "step" not in content[entity][0]  # static, logged once
+    assert "/world/v2-oracle/agents/oncoming" in content  # each variant keeps its own part of the tree
+
+
+def test_pair_response_is_the_pet_and_gap_of_the_driven_future(four_way_cv):
+    result = four_way_cv
+    response = pair_response(result)
+    assert set(response) == {"pet_s", "min_gap_m"}
+    assert response["min_gap_m"] >= 0.0
+    shifted = dataclasses.replace(result, x_m=result.x_m + np.where(np.arange(result.num_agents) == result.reactor,
+                                                                     300.0, 0.0)[:, None])
+    far = pair_response(shifted)
+    assert far["min_gap_m"] > response["min_gap_m"] + 250.0  # the reactor 300 m away
+    assert np.isnan(far["pet_s"])  # no shared conflict area
+
+
+@pytest.fixture(scope="module")
+def four_way_cv():
+    scene = load_spec(SCENARIOS / "four_way_crossing.toml")
+    return rollout(scene, make_policies(scene, PolicyKind.CV), RolloutConfig(horizon_steps=10))
+
+
+def test_many_variants_without_sweep_values_get_an_overview_in_recording_order(tmp_path, left_turn, runs):
+    many = {f"run {k}": runs["cv" if k % 2 else "oracle"] for k in range(MAX_OVERLAID + 1)}
+    content = recording_content(write_recording(tmp_path / "many.rrd", left_turn.context.road, many))
+    assert sorted(e for e in content if e.startswith("/overview/reactor/")) == sorted(
+        f"/overview/reactor/{part(v)}" for v in many)
+
+
+def test_sweep_overview_from_rows_and_axes():
+    delay = types.SimpleNamespace(name="delay", values=(-1.0, 0.0, 1.0), label="delay (s)", categorical=False)
+    speed = types.SimpleNamespace(name="speed", values=(0.7, 1.3), label="speed (x)", categorical=False)
+    route = types.SimpleNamespace(name="route", values=("a",), label="route", categorical=True)
+    rows = [{"variant": f"v{k}", "status": "ok", "delay": d, "speed": s, "route": "a"}
+            for k, (d, s) in enumerate((d, s) for d in delay.values for s in speed.values)]
+    rows[1]["status"] = "infeasible"
+    overview = sweep_overview(rows, [delay, speed, route], "m2i")
+    assert overview.axis_label == "delay (s)"
+    assert "v1" not in overview.points and "v1-oracle" not in overview.points
+    assert overview.points["v3"] == SweepPoint(0.0, "m2i speed=1.3", "v3: delay 0, speed 1.3")
+    assert overview.points["v3-oracle"].reference and overview.points["v3-oracle"].series == "oracle speed=1.3"
+    assert overview.fan == ["v0", "v2", "v3", "v4", "v5"]
+    assert sweep_overview(rows, [route], "m2i") is None  # nothing swept
+    categorical = types.SimpleNamespace(name="route", values=("left", "straight"), label="route", categorical=True)
+    cat_rows = [{"variant": "v0", "status": "ok", "route": "straight"}]
+    cat = sweep_overview(cat_rows, [categorical], "cv")
+    assert cat.points["v0"].value == 1.0 and cat.x_ticks == ((0.0, "left"), (1.0, "straight"))
+
+
+def test_colour_key_and_bad_overviews():
+    overview = SweepOverview("delay (s)", {"a": SweepPoint(0.0, "s", "a"), "b": SweepPoint(3.0, "s", "b")})
+    key = colour_key_image(overview)
+    assert key.shape == (80, 560, 3) and key.dtype == np.uint8
+    bar = key[40, 30:531]  # (W, 3) along the scale
+    assert tuple(bar[0]) == scale_colour(0.0, 0.0, 3.0) and tuple(bar[-1]) == scale_colour(3.0, 0.0, 3.0)
+    with pytest.raises(SpecError, match="value must be finite"):
+        SweepPoint(float("nan"), "s", "a")
+    with pytest.raises(SpecError, match="points is empty"):
+        SweepOverview("delay (s)", {})

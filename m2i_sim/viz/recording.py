@@ -22,6 +22,10 @@ escaped with `rr.escape_entity_path_part`):
                                             the boxes would meet within 5 s only)
     events/<variant>                        TextLog: collision, yield / resume, relation change,
                                             influencer change, the reactor's fallback plans
+    overview/...                            a sweep's overview (more than MAX_OVERLAID variants, or an
+                                            explicit `SweepOverview`): the fan of every variant's
+                                            reactor coloured by the swept value, the response plots and
+                                            the colour key; its own tree is in `viz.overview`
 
 Time: one timeline, `step` (a sequence at 10 Hz: the index into the Rollout's arrays, 0 at the
 scene's first history step, `current_index` at "now"). No wall-clock or log-tick timeline and no
@@ -30,7 +34,7 @@ automatic recording properties, so the same rollouts give the same data.
 Yields, resumes and the reactor's fallback plans are events derived from the rollout
 (`metrics.rollout_events`), not the simulator's; relation changes are derived here.
 
-Determinism: rerun 0.41 cannot write byte-identical files for the same data: row and chunk ids are
+Determinism: rerun (0.41 to 0.47) cannot write byte-identical files for the same data: row and chunk ids are
 TUIDs (nanoseconds since the epoch plus a random per-thread counter), the SetStoreInfo message
 carries a fresh one, the Arrow metadata maps are serialised in hash-map order, and the blueprint
 store gets a random store id and random view ids. What is fixed: the recording's application and
@@ -38,16 +42,19 @@ store id (`m2i_sim` and a hash of the content), every entity, timeline value and
 and the chunking (the batcher never flushes on a timer). `recording_content` reads that content
 back for comparison.
 
-The default blueprint: map views (all variants overlaid, then one tab per variant, zoomed on the
-agents), the three metrics over time and the events log. The file is written under a temporary
-name and renamed, so a reader never sees half a recording.
+The default blueprint, for up to `MAX_OVERLAID` variants (a rollout beside its oracle): map views
+(all variants overlaid, then one tab per variant, zoomed on the agents), the three metrics over time
+(each line in its reactor's map colour, named in the view's title: no legend over the curves) and
+the events log. For a sweep: the overview tab first, then one map tab per variant (up to
+`MAX_VARIANT_TABS`), titled with its swept values; each variant's metrics and events stay in the
+entity tree (drag `metrics/<variant>` into a view to plot them). The file is written under a
+temporary name and renamed, so a reader never sees half a recording.
 """
 
 from __future__ import annotations
 
 import hashlib
 import os
-import tempfile
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
@@ -57,33 +64,28 @@ import rerun as rr
 import rerun.blueprint as rrb
 import shapely
 
+from m2i_sim.atomic_write import temporary_path
 from m2i_sim.metrics.compliance import time_to_collision_s
 from m2i_sim.metrics.rollout_events import fallback_events, yield_events
-from m2i_sim.scenario.geometry import box_corners
 from m2i_sim.scenario.types import RelationLabel, RoadMap, RoadType
 from m2i_sim.sim.types import EventKind, Replan, Rollout
+from m2i_sim.viz.entities import TIMELINE, closed_footprints, part, send_strips, variant_path
+from m2i_sim.viz.overview import SweepOverview, log_overview, order_overview, overview_view
 
 APPLICATION_ID = "m2i_sim"
-TIMELINE = "step"
 METRICS = {"reactor_speed_mps": "speed m/s", "gap_m": "gap m", "ttc_s": "TTC s"}  # entity name: view title
 TTC_HORIZON_S = 5.0
 
 INFLUENCER_COLOUR = (230, 120, 30)
 OTHER_COLOUR = (150, 150, 150)
 REACTOR_COLOURS = ((40, 140, 230), (60, 190, 110), (180, 90, 220), (220, 60, 90), (40, 190, 190), (200, 180, 40))
+REACTOR_COLOUR_NAMES = ("blue", "green", "purple", "red", "cyan", "yellow")  # in the time-series titles
+MAX_OVERLAID = 4  # up to this many variants share one map; more get the overview (`viz.overview`) instead
+MAX_VARIANT_TABS = 64  # a sweep's recording has a map tab for each of its first this many variants
 MAP_STYLE = {RoadType.LANE_CENTER: ("lanes", (70, 70, 70), 0.05), RoadType.ROAD_LINE: ("lines", (120, 120, 120), 0.05),
              RoadType.ROAD_EDGE: ("edges", (200, 200, 200), 0.10), RoadType.CROSSWALK: ("crosswalks", (110, 110, 60), 0.08)}
 # Draw order (higher on top): map, plans and modes, driven paths, footprints.
 ORDER_MAP, ORDER_MODES, ORDER_PLAN, ORDER_DRIVEN, ORDER_AGENT = 10.0, 20.0, 22.0, 24.0, 30.0
-
-
-def part(text: str) -> str:
-    """One entity-path part for a variant label or an agent name (slashes, spaces, ... escaped)."""
-    return rr.escape_entity_path_part(text)
-
-
-def variant_path(variant: str) -> str:
-    return f"world/{part(variant)}"
 
 
 def reactor_colour(index: int) -> tuple[int, int, int]:
@@ -104,24 +106,48 @@ def _bounds(rollouts: Iterable[Rollout], margin_m: float = 10.0) -> rrb.VisualBo
                               y_range=[float(y.min()) - margin_m, float(y.max()) + margin_m])
 
 
-def blueprint(variants: list[str], bounds: rrb.VisualBounds2D | None = None) -> rrb.Blueprint:
-    """Map views on top (all variants overlaid, then one per variant when there are several),
-    the reactor's speed, the gap and the TTC over time below, next to the events log."""
-    maps = [rrb.Spatial2DView(origin="world", name="map", visual_bounds=bounds)]
-    if len(variants) > 1:
-        maps += [rrb.Spatial2DView(origin="world", contents=["world/map/**", f"{variant_path(v)}/**"], name=f"map: {v}",
-                                   visual_bounds=bounds) for v in variants]
-    series = [rrb.TimeSeriesView(origin="metrics", contents=[f"metrics/{part(v)}/{metric}" for v in variants],
-                                 name=title) for metric, title in METRICS.items()]
-    return rrb.Blueprint(
-        rrb.Vertical(
+def series_views(variants: list[str], colour_index: Mapping[str, int]) -> list[rrb.TimeSeriesView]:
+    """The reactor's speed, the gap and the TTC over time, one line per variant in its reactor's map
+    colour. No legend to cover the curves: with several variants the title names the colours."""
+    overrides = {f"metrics/{part(v)}/{metric}": rr.SeriesLines(colors=[reactor_colour(colour_index[v])], names=[v])
+                 for v in variants for metric in METRICS}
+    key = ", ".join(f"{v} {REACTOR_COLOUR_NAMES[colour_index[v] % len(REACTOR_COLOUR_NAMES)]}" for v in variants)
+    return [rrb.TimeSeriesView(origin="metrics", contents=[f"metrics/{part(v)}/{metric}" for v in variants],
+                               name=title if len(variants) == 1 else f"{title}: {key}",
+                               overrides={k: o for k, o in overrides.items() if k.endswith(f"/{metric}")},
+                               plot_legend=rrb.PlotLegend(visible=False))
+            for metric, title in METRICS.items()]
+
+
+def variant_map(variant: str, bounds: rrb.VisualBounds2D | None, title: str) -> rrb.Spatial2DView:
+    """One variant's map (with the road), zoomed on the agents."""
+    return rrb.Spatial2DView(origin="world", contents=["world/map/**", f"{variant_path(variant)}/**"], name=title,
+                             visual_bounds=bounds)
+
+
+def blueprint(variants: list[str], bounds: rrb.VisualBounds2D | None = None,
+              overview: SweepOverview | None = None) -> rrb.Blueprint:
+    """Without `overview`: map views on top (all variants overlaid, then one per variant when there
+    are several), the metrics of all variants over time below, next to the events log. With it: the
+    overview tab first (`viz.overview`), then one map tab per variant (the first `MAX_VARIANT_TABS`),
+    titled with its swept values. One view per variant at most: the 0.47 viewer failed to load a
+    recording whose blueprint held 26 tabs of 5 views each ("data source finished without loading a
+    recording"), and loaded 53 tabs of one view."""
+    colour_index = {v: k for k, v in enumerate(variants)}
+    if overview is None:
+        maps = [rrb.Spatial2DView(origin="world", name="map", visual_bounds=bounds)]
+        if len(variants) > 1:
+            maps += [variant_map(v, bounds, f"map: {v}") for v in variants]
+        layout = rrb.Vertical(
             rrb.Tabs(*maps, active_tab=0),
-            rrb.Horizontal(*series, rrb.TextLogView(origin="events", name="events"), column_shares=[1, 1, 1, 2]),
-            row_shares=[3, 1],
-        ),
-        rrb.TimePanel(timeline=TIMELINE, state="collapsed"),
-        collapse_panels=True,
-    )
+            rrb.Horizontal(*series_views(variants, colour_index), rrb.TextLogView(origin="events", name="events"),
+                           column_shares=[1, 1, 1, 2]),
+            row_shares=[3, 1])
+    else:
+        titles = {v: overview.points[v].title if v in overview.points else v for v in variants}
+        layout = rrb.Tabs(overview_view(overview, bounds),
+                          *[variant_map(v, bounds, titles[v]) for v in variants[:MAX_VARIANT_TABS]], active_tab=0)
+    return rrb.Blueprint(layout, rrb.TimePanel(timeline=TIMELINE, state="collapsed"), collapse_panels=True)
 
 
 # ------------------------------------------------------------------------------------------ map
@@ -141,24 +167,10 @@ def _role_colour(result: Rollout, agent: int, index: int) -> tuple[int, int, int
     return reactor_colour(index) if agent == result.reactor else OTHER_COLOUR
 
 
-def send_strips(rec: rr.RecordingStream, path: str, steps: np.ndarray, strips: list[np.ndarray],
-                colour: tuple[int, ...], radius: float, draw_order: float, label: str | None = None) -> None:
-    """One line strip per step at `steps` (K,), all in one style: a single columnar send."""
-    if len(strips) == 0:
-        return
-    n = len(strips)
-    columns = rr.LineStrips2D.columns(strips=strips, colors=[colour] * n, radii=[radius] * n,
-                                      labels=None if label is None else [label] * n, draw_order=[draw_order] * n)
-    rec.send_columns(path, indexes=[rr.TimeColumn(TIMELINE, sequence=np.asarray(steps, dtype=np.int64))],
-                     columns=columns)
-
-
 def log_agents(rec: rr.RecordingStream, result: Rollout, variant: str, index: int = 0) -> None:
     """Every agent's oriented footprint at every step it is valid."""
     base = variant_path(variant)
-    corners = box_corners(result.x_m, result.y_m, result.heading_rad, result.length_m[:, None],
-                          result.width_m[:, None])  # (A, T, 4, 2)
-    closed = np.concatenate([corners, corners[:, :, :1]], axis=2)  # (A, T, 5, 2)
+    closed = closed_footprints(result)  # (A, T, 5, 2)
     for agent in range(result.num_agents):
         steps = np.flatnonzero(result.valid[agent])
         send_strips(rec, f"{base}/agents/{part(result.names[agent])}", steps, list(closed[agent, steps]),
@@ -351,28 +363,36 @@ def recording_id(rollouts: Mapping[str, Rollout]) -> str:
 
 
 def write_recording(path: str | Path, road: RoadMap, rollouts: Mapping[str, Rollout],
-                    application: str = APPLICATION_ID) -> Path:
-    """Write rollouts (variant label -> Rollout) of one scene to an .rrd file, atomically."""
+                    application: str = APPLICATION_ID, overview: SweepOverview | None = None) -> Path:
+    """Write rollouts (variant label -> Rollout) of one scene to an .rrd file, atomically, readable
+    like the other outputs (the process's umask, not a private temporary file's 0600). `overview`:
+    where each variant sits in a sweep (`viz.overview.sweep_overview`); without one, more than
+    `MAX_OVERLAID` variants get an overview in recording order."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    if overview is not None:
+        overview = overview.restricted(list(rollouts))
+    elif len(rollouts) > MAX_OVERLAID:
+        overview = order_overview(list(rollouts))
     rec = rr.RecordingStream(application, recording_id=recording_id(rollouts), send_properties=False,
                              batcher_config=rr.ChunkBatcherConfig.NEVER())
     rec.set_log_time_enabled(False)
     rec.set_log_tick_enabled(False)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
-    os.close(fd)
+    tmp = temporary_path(path)  # rerun creates it, like open(): mode 0666 less the umask
     try:
-        rec.save(tmp, default_blueprint=blueprint(list(rollouts), _bounds(rollouts.values())))
+        rec.save(str(tmp), default_blueprint=blueprint(list(rollouts), _bounds(rollouts.values()), overview))
         if rollouts:
             rec.send_recording_name(next(iter(rollouts.values())).scene_name)
         log_map(rec, road)
         for index, (variant, result) in enumerate(rollouts.items()):
             log_rollout(rec, result, variant, index)
+        if overview is not None:
+            log_overview(rec, rollouts, overview)
         rec.flush()
         rec.disconnect()
         os.replace(tmp, path)
     except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+        tmp.unlink(missing_ok=True)
         raise
     return path
 
