@@ -234,7 +234,7 @@ def _train(args: argparse.Namespace) -> int:
     from m2i_sim.training.train import train_kind
 
     result = train_kind(args.kind, args.data, args.out, preset=args.preset, train_config=_train_config(args),
-                        resume=args.resume, progress=not args.quiet)
+                        resume=args.resume, progress=not args.quiet, feature_cache=args.feature_cache)
     if result.history and os.environ.get("RANK", "0") == "0":
         last = result.history[-1]
         shown = ", ".join(f"{k} {v:.3f}" for k, v in last["val"].items())
@@ -301,6 +301,9 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--max-samples", type=int, help="use only the first N training samples")
     train.add_argument("--relation-both-orders", action="store_true",
                        help="relation: each labelled pair in both orders, its label swapped (twice the samples)")
+    train.add_argument("--feature-cache", type=Path, metavar="DIR",
+                       help="read the samples from memory-mapped caches in DIR (built there on first use, reused "
+                            "after; a cache of another dataset or feature config is an error)")
     train.add_argument("--resume", action="store_true", help="continue the run in --out from its last.pt")
     train.add_argument("--quiet", action="store_true", help="no progress bars")
     train.set_defaults(handler=_train)

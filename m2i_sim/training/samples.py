@@ -92,15 +92,7 @@ def _chunks(scenes: Iterable[Scenario], size: int) -> Iterator[list[Scenario]]:
         yield chunk
 
 
-def build_samples(scenes: Iterable[Scenario], kind: str, config: FeatureConfig, *, workers: int = 1,
-                  max_samples: int | None = None, progress: bool = True, desc: str | None = None,
-                  total: int | None = None, relation_both_orders: bool = False) -> list[Any]:
-    """Feature samples of `kind` for `scenes`, in scene order; at most `max_samples` (the first ones).
-    `relation_both_orders` (relation kind only): each pair in both orders (`relation_samples`).
-
-    `workers` > 1 builds chunks of scenes in that many spawned processes (at most 2 chunks per
-    worker in flight, so memory stays bounded); the result does not depend on `workers`.
-    """
+def _check_build_args(kind: str, config: FeatureConfig, workers: int, relation_both_orders: bool) -> str:
     kind = check_kind(kind)
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise SpecError(f"workers: expected a positive int, got {workers!r}")
@@ -110,41 +102,63 @@ def build_samples(scenes: Iterable[Scenario], kind: str, config: FeatureConfig, 
         raise SpecError(f"FeatureConfig.conditional: the {kind} kind needs a non-conditional feature config")
     if relation_both_orders and kind != "relation":
         raise SpecError(f"relation_both_orders: only for the relation kind, not {kind}")
+    return kind
+
+
+def iter_sample_chunks(scenes: Iterable[Scenario], kind: str, config: FeatureConfig, *, workers: int = 1,
+                       relation_both_orders: bool = False) -> Iterator[tuple[list[Any], int]]:
+    """(samples, number of scenes) of each chunk of `CHUNK_SCENES` scenes, in scene order.
+
+    `workers` > 1 builds chunks in that many spawned processes, at most 2 chunks per worker in flight,
+    so memory stays bounded however many scenes there are; closing the iterator early cancels the rest.
+    """
+    kind = _check_build_args(kind, config, workers, relation_both_orders)
+    if workers == 1:
+        for chunk in _chunks(scenes, CHUNK_SCENES):
+            yield _build_chunk(kind, config, chunk, relation_both_orders), len(chunk)
+        return
+    context = multiprocessing.get_context("spawn")
+    with concurrent.futures.ProcessPoolExecutor(workers, mp_context=context, initializer=_init_worker) as pool:
+        pending: deque[tuple[concurrent.futures.Future, int]] = deque()
+        chunks = _chunks(scenes, CHUNK_SCENES)
+        try:
+            while True:
+                while len(pending) < 2 * workers:
+                    chunk = next(chunks, None)
+                    if chunk is None:
+                        break
+                    pending.append((pool.submit(_build_chunk, kind, config, chunk, relation_both_orders), len(chunk)))
+                if not pending:
+                    break
+                future, count = pending.popleft()
+                yield future.result(), count
+        finally:
+            for future, _ in pending:
+                future.cancel()
+
+
+def build_samples(scenes: Iterable[Scenario], kind: str, config: FeatureConfig, *, workers: int = 1,
+                  max_samples: int | None = None, progress: bool = True, desc: str | None = None,
+                  total: int | None = None, relation_both_orders: bool = False) -> list[Any]:
+    """Feature samples of `kind` for `scenes`, in scene order; at most `max_samples` (the first ones).
+    `relation_both_orders` (relation kind only): each pair in both orders (`relation_samples`).
+
+    `workers` > 1 builds chunks of scenes in that many spawned processes (`iter_sample_chunks`);
+    the result does not depend on `workers`.
+    """
+    kind = _check_build_args(kind, config, workers, relation_both_orders)
     samples: list[Any] = []
     bar = tqdm(total=total, desc=desc or f"{kind} samples", unit="scene", disable=not progress, leave=False)
-
-    def take(built: list[Any], count: int) -> bool:
-        samples.extend(built)
-        bar.update(count)
-        bar.set_postfix(samples=len(samples))
-        return max_samples is not None and len(samples) >= max_samples
-
+    chunks = iter_sample_chunks(scenes, kind, config, workers=workers, relation_both_orders=relation_both_orders)
     try:
-        if workers == 1:
-            for chunk in _chunks(scenes, CHUNK_SCENES):
-                if take(_build_chunk(kind, config, chunk, relation_both_orders), len(chunk)):
-                    break
-        else:
-            context = multiprocessing.get_context("spawn")
-            with concurrent.futures.ProcessPoolExecutor(workers, mp_context=context,
-                                                        initializer=_init_worker) as pool:
-                pending: deque[tuple[concurrent.futures.Future, int]] = deque()
-                chunks = _chunks(scenes, CHUNK_SCENES)
-                done = False
-                while not done:
-                    while len(pending) < 2 * workers:
-                        chunk = next(chunks, None)
-                        if chunk is None:
-                            break
-                        pending.append((pool.submit(_build_chunk, kind, config, chunk, relation_both_orders),
-                                        len(chunk)))
-                    if not pending:
-                        break
-                    future, count = pending.popleft()
-                    done = take(future.result(), count)
-                for future, _ in pending:
-                    future.cancel()
+        for built, count in chunks:
+            samples.extend(built)
+            bar.update(count)
+            bar.set_postfix(samples=len(samples))
+            if max_samples is not None and len(samples) >= max_samples:
+                break
     finally:
+        chunks.close()
         bar.close()
     return samples[:max_samples] if max_samples is not None else samples
 

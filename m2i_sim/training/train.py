@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -41,11 +42,30 @@ def _dataset_identity(data_dir: Path) -> dict[str, Any]:
     return {"seed": manifest.seed, "episodes": manifest.episodes, "generator_version": manifest.generator_version}
 
 
+def _split_samples(data_dir: Path, split: str, kind: str, features: FeatureConfig, config: TrainConfig,
+                   max_samples: int | None, progress: bool, feature_cache: Path | None) -> Sequence[Any]:
+    """One split's samples: built into memory, or (with `feature_cache`) read from its memory-mapped cache."""
+    both = config.relation_both_orders
+    if feature_cache is None:
+        return load_split_samples(data_dir, split, kind, features, workers=config.num_workers,
+                                  max_samples=max_samples, progress=progress, relation_both_orders=both)
+    from m2i_sim.training.feature_cache import cached_split_samples
+
+    cached = cached_split_samples(data_dir, split, kind, features, feature_cache, workers=config.num_workers,
+                                  progress=progress, relation_both_orders=both)
+    return cached if max_samples is None else cached[:max_samples]
+
+
 def train_kind(kind: str, data_dir: str | Path, out_dir: str | Path, *, preset: str = "cpu",
-               train_config: TrainConfig | None = None, resume: bool = False, progress: bool = True) -> FitResult:
+               train_config: TrainConfig | None = None, resume: bool = False, progress: bool = True,
+               feature_cache: str | Path | None = None) -> FitResult:
     """Build the train / val samples of `kind` from `data_dir` and train a fresh (or resumed) model into
     `out_dir` (last.pt, <kind>.pt, history.json). Under torchrun (WORLD_SIZE > 1) it trains with
-    DistributedDataParallel on the gloo backend; only rank 0 writes files and shows progress."""
+    DistributedDataParallel on the gloo backend; only rank 0 writes files and shows progress.
+
+    `feature_cache`: a directory of memory-mapped sample caches (`training.feature_cache`): the splits'
+    samples are read from it, built there first when missing, instead of being built into memory; the
+    cache holds whole splits (`max_samples` takes the first ones), and the run is the same either way."""
     kind = check_kind(kind)
     data_dir = Path(data_dir)
     if not data_dir.is_dir():
@@ -57,14 +77,12 @@ def train_kind(kind: str, data_dir: str | Path, out_dir: str | Path, *, preset: 
         features = feature_config_for(kind, preset)
         show = progress and context.is_main
         limit = config.max_samples
-        both = config.relation_both_orders
-        train = load_split_samples(data_dir, "train", kind, features, workers=config.num_workers,
-                                   max_samples=limit, progress=show, relation_both_orders=both)
+        cache = None if feature_cache is None else Path(feature_cache)
+        train = _split_samples(data_dir, "train", kind, features, config, limit, show, cache)
         if not train:
             raise SpecError(f"data: {data_dir} has no {kind} training samples in its train split")
-        val = load_split_samples(data_dir, "val", kind, features, workers=config.num_workers,
-                                 max_samples=None if limit is None else max(1, limit // 4), progress=show,
-                                 relation_both_orders=both)
+        val = _split_samples(data_dir, "val", kind, features, config, None if limit is None else max(1, limit // 4),
+                             show, cache)
         model_config = model_config_for(features, preset)
         model = new_model(kind, model_config, config.seed)
         meta: dict[str, Any] = {"feature_config": feature_config_to_dict(features), "preset": preset, "kind": kind,
