@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import socket
 import subprocess
 import time
 import urllib.request
@@ -27,22 +26,10 @@ from m2i_sim.sim.spec import load_spec
 from m2i_sim.sim.types import RolloutConfig
 from m2i_sim.viz.recording import INFLUENCER_COLOUR, write_recording
 from m2i_sim.viz.viewer import BIND, viewer_command
+from test_viewer import free_port as _free_port, isolated_env as _isolated_env
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
 WINDOW = "640x450"  # logical points; Xvfb's DPI makes it 1280x900 pixels. Larger windows render slowly on llvmpipe.
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind((BIND, 0))
-        return s.getsockname()[1]
-
-
-def _isolated_env(tmp_path: Path) -> dict[str, str]:
-    """The viewer keeps state and analytics settings under HOME: give it a throwaway one."""
-    runtime = tmp_path / "xdg-runtime"
-    runtime.mkdir(mode=0o700)
-    return {**os.environ, "HOME": str(tmp_path), "XDG_RUNTIME_DIR": str(runtime)}
 
 
 @pytest.fixture(scope="module")
@@ -83,9 +70,13 @@ def test_web_viewer_listens_on_localhost_only(tmp_path, recording_file):
                 assert process.poll() is None, f"the viewer exited with {process.returncode}"
                 time.sleep(0.2)
         assert status == 200
-        tree = [psutil.Process(process.pid), *psutil.Process(process.pid).children(recursive=True)]
-        listening = {(c.laddr.ip, c.laddr.port) for p in tree for c in p.net_connections(kind="inet")
-                     if c.status == psutil.CONN_LISTEN}
+        listening = set()
+        for p in [psutil.Process(process.pid), *psutil.Process(process.pid).children(recursive=True)]:
+            try:  # the viewer's short-lived helper processes may be gone already
+                listening |= {(c.laddr.ip, c.laddr.port) for c in p.net_connections(kind="inet")
+                              if c.status == psutil.CONN_LISTEN}
+            except psutil.NoSuchProcess:
+                continue
         assert {(BIND, port), (BIND, web_port)} <= listening
         assert {ip for ip, _ in listening} == {BIND}, listening
     finally:
