@@ -44,7 +44,7 @@ back for comparison.
 
 The default blueprint, for up to `MAX_OVERLAID` variants (a rollout beside its oracle): map views
 (all variants overlaid, then one tab per variant, zoomed on the agents), the three metrics over time
-(each line in its reactor's map colour, named in the view's title: no legend over the curves) and
+(each line in its reactor's map colour, named in the overlaid map's title: no legend over the curves) and
 the events log. For a sweep: the overview tab first, then one map tab per variant (up to
 `MAX_VARIANT_TABS`), titled with its swept values; each variant's metrics and events stay in the
 entity tree (drag `metrics/<variant>` into a view to plot them). The file is written under a
@@ -106,15 +106,17 @@ def _bounds(rollouts: Iterable[Rollout], margin_m: float = 10.0) -> rrb.VisualBo
                               y_range=[float(y.min()) - margin_m, float(y.max()) + margin_m])
 
 
+def colour_key(variants: list[str], colour_index: Mapping[str, int]) -> str:
+    """Which variant is which colour, in words: "m2i blue, oracle green"."""
+    return ", ".join(f"{v} {REACTOR_COLOUR_NAMES[colour_index[v] % len(REACTOR_COLOUR_NAMES)]}" for v in variants)
+
+
 def series_views(variants: list[str], colour_index: Mapping[str, int]) -> list[rrb.TimeSeriesView]:
     """The reactor's speed, the gap and the TTC over time, one line per variant in its reactor's map
-    colour. No legend to cover the curves: with several variants the title names the colours."""
-    overrides = {f"metrics/{part(v)}/{metric}": rr.SeriesLines(colors=[reactor_colour(colour_index[v])], names=[v])
-                 for v in variants for metric in METRICS}
-    key = ", ".join(f"{v} {REACTOR_COLOUR_NAMES[colour_index[v] % len(REACTOR_COLOUR_NAMES)]}" for v in variants)
-    return [rrb.TimeSeriesView(origin="metrics", contents=[f"metrics/{part(v)}/{metric}" for v in variants],
-                               name=title if len(variants) == 1 else f"{title}: {key}",
-                               overrides={k: o for k, o in overrides.items() if k.endswith(f"/{metric}")},
+    colour (named on hover). No legend to cover the curves: the map's title names the colours."""
+    return [rrb.TimeSeriesView(origin="metrics", contents=[f"metrics/{part(v)}/{metric}" for v in variants], name=title,
+                               overrides={f"metrics/{part(v)}/{metric}": rr.SeriesLines(
+                                   colors=[reactor_colour(colour_index[v])], names=[v]) for v in variants},
                                plot_legend=rrb.PlotLegend(visible=False))
             for metric, title in METRICS.items()]
 
@@ -135,7 +137,8 @@ def blueprint(variants: list[str], bounds: rrb.VisualBounds2D | None = None,
     recording"), and loaded 53 tabs of one view."""
     colour_index = {v: k for k, v in enumerate(variants)}
     if overview is None:
-        maps = [rrb.Spatial2DView(origin="world", name="map", visual_bounds=bounds)]
+        name = "map" if len(variants) < 2 else f"map: {colour_key(variants, colour_index)} (reactors and the lines below)"
+        maps = [rrb.Spatial2DView(origin="world", name=name, visual_bounds=bounds)]
         if len(variants) > 1:
             maps += [variant_map(v, bounds, f"map: {v}") for v in variants]
         layout = rrb.Vertical(
