@@ -10,6 +10,7 @@ from m2i_sim.scenario.geometry import box_corners
 from m2i_sim.sim.types import Rollout
 
 TIMELINE = "step"
+MAP_BACKGROUND = (18, 18, 18)  # every map view's: the colours are chosen for it, in the web viewer's light theme too
 
 
 def part(text: str) -> str:

@@ -33,7 +33,7 @@ import rerun.blueprint as rrb
 from m2i_sim.errors import SpecError
 from m2i_sim.metrics.compliance import min_gap_m, post_encroachment
 from m2i_sim.sim.types import Rollout
-from m2i_sim.viz.entities import TIMELINE, closed_footprints, part, send_strips
+from m2i_sim.viz.entities import MAP_BACKGROUND, TIMELINE, closed_footprints, part, send_strips
 from m2i_sim.viz.plots import FONT, PALETTE_BGR, TEXT_BGR, Series, line_plot, nice_ticks
 
 RESPONSES = (("pet_s", "PET (s)"), ("min_gap_m", "minimum gap (m)"))  # metric: its axis label
@@ -241,7 +241,8 @@ def overview_view(overview: SweepOverview, bounds: rrb.VisualBounds2D | None) ->
              for v in overview.fan}
     fan = rrb.Spatial2DView(origin="/", contents=["world/map/**", "overview/reactor/**", "overview/reactor_path/**",
                                                    "overview/influencer/**"],
-                            name=f"all variants, coloured by {overview.axis_label}", visual_bounds=bounds)
+                            name=f"all variants, coloured by {overview.axis_label}", visual_bounds=bounds,
+                            background=MAP_BACKGROUND)
     progress = rrb.TimeSeriesView(origin="overview/progress", name="reactor: metres driven since now",
                                   overrides=lines, plot_legend=rrb.PlotLegend(visible=False))
     plots = [rrb.Spatial2DView(origin=f"overview/response/{metric}", name=label) for metric, label in RESPONSES]

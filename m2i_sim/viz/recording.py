@@ -69,7 +69,7 @@ from m2i_sim.metrics.compliance import time_to_collision_s
 from m2i_sim.metrics.rollout_events import fallback_events, yield_events
 from m2i_sim.scenario.types import RelationLabel, RoadMap, RoadType
 from m2i_sim.sim.types import EventKind, Replan, Rollout
-from m2i_sim.viz.entities import TIMELINE, closed_footprints, part, send_strips, variant_path
+from m2i_sim.viz.entities import MAP_BACKGROUND, TIMELINE, closed_footprints, part, send_strips, variant_path
 from m2i_sim.viz.overview import SweepOverview, log_overview, order_overview, overview_view
 
 APPLICATION_ID = "m2i_sim"
@@ -124,7 +124,7 @@ def series_views(variants: list[str], colour_index: Mapping[str, int]) -> list[r
 def variant_map(variant: str, bounds: rrb.VisualBounds2D | None, title: str) -> rrb.Spatial2DView:
     """One variant's map (with the road), zoomed on the agents."""
     return rrb.Spatial2DView(origin="world", contents=["world/map/**", f"{variant_path(variant)}/**"], name=title,
-                             visual_bounds=bounds)
+                             visual_bounds=bounds, background=MAP_BACKGROUND)
 
 
 def blueprint(variants: list[str], bounds: rrb.VisualBounds2D | None = None,
@@ -138,7 +138,7 @@ def blueprint(variants: list[str], bounds: rrb.VisualBounds2D | None = None,
     colour_index = {v: k for k, v in enumerate(variants)}
     if overview is None:
         name = "map" if len(variants) < 2 else f"map: {colour_key(variants, colour_index)} (reactors and the lines below)"
-        maps = [rrb.Spatial2DView(origin="world", name=name, visual_bounds=bounds)]
+        maps = [rrb.Spatial2DView(origin="world", name=name, visual_bounds=bounds, background=MAP_BACKGROUND)]
         if len(variants) > 1:
             maps += [variant_map(v, bounds, f"map: {v}") for v in variants]
         layout = rrb.Vertical(
