@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import rerun.blueprint as rrb
 from rerun.chunk import RrdReader
 
 from m2i_sim.cli import main
@@ -23,8 +24,8 @@ from m2i_sim.sim.spec import load_spec
 from m2i_sim.sim.types import RolloutConfig
 from m2i_sim.viz import recording
 from m2i_sim.metrics.rollout_events import fallback_events, yield_events
-from m2i_sim.viz.overview import (SweepOverview, SweepPoint, colour_key_image, driven_since_now_m, pair_response,
-                                  scale_colour, sweep_overview)
+from m2i_sim.viz.overview import (SweepOverview, SweepPoint, colour_key_image, driven_since_now_m, order_overview,
+                                  pair_response, scale_colour, sweep_overview)
 from m2i_sim.viz.recording import MAX_OVERLAID, events_of, part, recording_content, write_recording
 from m2i_sim.viz.viewer import BIND, viewer_command
 
@@ -295,3 +296,26 @@ def test_colour_key_and_bad_overviews():
         SweepPoint(float("nan"), "s", "a")
     with pytest.raises(SpecError, match="points is empty"):
         SweepOverview("delay (s)", {})
+
+
+def _views(item) -> list:
+    """The views under a blueprint container, depth first."""
+    if isinstance(item, rrb.Container):
+        return [view for child in item.contents for view in _views(child)]
+    return [item]
+
+
+def test_a_sweep_blueprint_is_the_overview_then_one_map_per_variant():
+    variants = [f"v{k}" for k in range(MAX_OVERLAID + 3)]
+    overview = order_overview(variants)
+    root = recording.blueprint(variants, None, overview).root_container
+    assert isinstance(root, rrb.Tabs)
+    overview_tab, *variant_tabs = root.contents
+    assert overview_tab.name == "overview" and len(_views(overview_tab)) == 5  # fan, key, progress, 2 responses
+    assert [tab.name for tab in variant_tabs] == variants
+    assert all(isinstance(tab, rrb.Spatial2DView) for tab in variant_tabs)  # one view a variant: the viewer copes
+    many = [f"v{k}" for k in range(recording.MAX_VARIANT_TABS + 5)]
+    assert len(recording.blueprint(many, None, order_overview(many)).root_container.contents) == \
+        1 + recording.MAX_VARIANT_TABS
+    few = _views(recording.blueprint(["cv", "oracle"]).root_container)
+    assert [v.name for v in few][0] == "map: cv blue, oracle green (reactors and the lines below)"
