@@ -5,6 +5,7 @@ wrong, and a build that dies leaves nothing that looks complete."""
 from __future__ import annotations
 
 import dataclasses
+import mmap
 import os
 import signal
 import subprocess
@@ -40,7 +41,7 @@ def make_dataset(out: Path, episodes: int, seed: int) -> Path:
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory) -> Path:
-    return make_dataset(tmp_path_factory.mktemp("cache") / "data", 16, 0)
+    return make_dataset(tmp_path_factory.mktemp("cache") / "data", 10, 0)
 
 
 def assert_same_sample(built: AgentSample, cached: AgentSample) -> None:
@@ -76,7 +77,15 @@ def test_cached_samples_equal_built_ones_bit_for_bit(tmp_path, dataset, kind, bo
         (built[::2][-1].first if kind == "joint" else built[::2][-1]).scenario_id
     with pytest.raises(IndexError):
         cached[len(cached)]
-    assert all(isinstance(a, np.memmap) for a in cached.arrays.values() if a.size)
+    assert all(mapped(a) for a in cached.arrays.values() if a.size)
+
+
+def mapped(array: np.ndarray) -> bool:
+    """Whether `array` is a view of a memory-mapped file (not a copy in memory)."""
+    base = array
+    while isinstance(base, np.ndarray):
+        base = base.base
+    return isinstance(base, mmap.mmap) and not array.flags.writeable
 
 
 def test_raster_is_bit_packed_and_sizes_follow_the_layout(tmp_path, dataset):

@@ -298,6 +298,12 @@ def _flatten(items: Sequence[Any], kind: str) -> list[AgentSample]:
     return [sample for pair in items for sample in (pair.first, pair.second)]
 
 
+def _ragged_of(offsets_name: str) -> str:
+    """The flat array whose rows `offsets_name` counts (any one of them: they share their rows)."""
+    rows = next(r for r, name in _RAGGED.items() if name == offsets_name)
+    return next(spec.name for spec in _LAYOUT if spec.rows == rows)
+
+
 def write_cache(directory: Path, key: CacheKey, chunks: Iterator[tuple[list[Any], int]], *,
                 progress: bool = True, total_scenes: int | None = None) -> dict[str, Any]:
     """Write the items of `chunks` ((items, scene count) pairs) as a cache of `key` into `directory`
@@ -331,12 +337,6 @@ def write_cache(directory: Path, key: CacheKey, chunks: Iterator[tuple[list[Any]
                 "build_seconds": round(time.perf_counter() - started, 3), "arrays": entries}
     write_json_atomically(directory / MANIFEST_NAME, manifest)
     return manifest
-
-
-def _ragged_of(offsets_name: str) -> str:
-    """The flat array whose rows `offsets_name` counts (any one of them: they share their rows)."""
-    rows = next(r for r, name in _RAGGED.items() if name == offsets_name)
-    return next(spec.name for spec in _LAYOUT if spec.rows == rows)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -448,7 +448,9 @@ def _map_array(directory: Path, path: Path, spec: _ArraySpec, entry: Any, rows: 
                            f"delete {directory} to rebuild it")
     if expected == 0:
         return np.zeros(shape, spec.dtype)
-    return np.memmap(file, dtype=spec.dtype, mode="r", shape=shape)
+    # a plain read-only ndarray over the mapping (it keeps the mmap alive): indexing an np.memmap costs
+    # ~7 us more per access in Python, a sixth of an item's read time
+    return np.asarray(np.memmap(file, dtype=spec.dtype, mode="r", shape=shape))
 
 
 def open_cache(directory: str | Path, key: CacheKey, *, verify: bool = True) -> CachedSamples:

@@ -3,7 +3,9 @@
 Samples are built once per training run and reused every epoch (rasters stay uint8 until
 `collate`). Scenes are read in this process, cut into chunks of `CHUNK_SCENES` and sent to a
 process pool ("spawn", one torch/OpenCV thread per worker); results are taken back in chunk order,
-so the sample list is the same for any number of workers.
+so the sample list is the same for any number of workers. `iter_sample_chunks` yields them chunk by
+chunk instead, for `feature_cache.py`, which writes them to memory-mapped files once and reads them
+back per batch, so that a run neither rebuilds them nor holds them all in memory.
 
 Kinds and their samples (features/training.py, features/pair.py):
   relation:    one sample per scene with a known relation (first interacting agent as target).
