@@ -162,10 +162,9 @@ def viewer_command(path: str | Path, *, web: bool = False, port: int | None = No
     return command + list(extra or [])
 
 
-def _die_with_parent(parent_pid: int) -> None:
+def _die_with_parent(libc: ctypes.CDLL, parent_pid: int) -> None:
     """In the forked child before exec (Linux): ask for SIGTERM when the parent dies; if it already
     has, go now."""
-    libc = ctypes.CDLL(None, use_errno=True)
     libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
     if os.getppid() != parent_pid:
         os._exit(1)
@@ -174,8 +173,8 @@ def _die_with_parent(parent_pid: int) -> None:
 def start_viewer(command: list[str], **popen: object) -> subprocess.Popen:
     """Start the viewer as a child that ends when this process ends (on Linux, even on SIGKILL)."""
     if sys.platform.startswith("linux"):
-        parent = os.getpid()
-        popen["preexec_fn"] = lambda: _die_with_parent(parent)
+        libc, parent = ctypes.CDLL(None, use_errno=True), os.getpid()  # loaded here: the child only calls it
+        popen["preexec_fn"] = lambda: _die_with_parent(libc, parent)
     return subprocess.Popen(command, **popen)  # type: ignore[call-overload]
 
 
