@@ -5,6 +5,7 @@ wrong, and a build that dies leaves nothing that looks complete."""
 from __future__ import annotations
 
 import dataclasses
+import fcntl
 import mmap
 import os
 import signal
@@ -21,7 +22,7 @@ from m2i_sim.cli import main
 from m2i_sim.errors import DatasetError
 from m2i_sim.features.builder import AgentSample
 from m2i_sim.features.pair import PairSample
-from m2i_sim.scenario.dataset import generate_dataset
+from m2i_sim.scenario.dataset import generate_dataset, iter_dataset
 from m2i_sim.scenario.synthetic.generator import GENERATOR_VERSION, SyntheticEpisodes
 from m2i_sim.training import feature_cache
 from m2i_sim.training.config import TrainConfig
@@ -171,8 +172,6 @@ def test_a_failed_build_leaves_nothing_behind(tmp_path, dataset):
     key = CacheKey.for_dataset(dataset, "train", "relation", features)
 
     def failing():
-        from m2i_sim.scenario.dataset import iter_dataset
-
         yield from iter_sample_chunks(list(iter_dataset(dataset, "train"))[:2], "relation", features)
         raise RuntimeError("worker died")
 
@@ -221,3 +220,44 @@ def test_a_killed_build_leaves_no_complete_cache_and_is_rebuilt(tmp_path, datase
     built = load_split_samples(dataset, "train", "relation", features, progress=False)
     assert len(cached) == len(built)
     assert_same_sample(built[-1], cached[-1])
+
+
+WAITING_READER = """
+import sys
+from m2i_sim.training import feature_cache
+from m2i_sim.training.samples import feature_config_for
+
+def no_build(*args, **kwargs):
+    raise SystemExit("built the cache instead of waiting for the lock")
+
+feature_cache.write_cache = no_build
+samples = feature_cache.cached_split_samples(sys.argv[1], "train", "relation", feature_config_for("relation"),
+                                             sys.argv[2], progress=False)
+print(len(samples), samples[0].scenario_id)
+"""
+
+
+def waiting_for_a_lock(pid: int) -> bool:
+    """Whether process `pid` is blocked on a file lock (Linux lists waiters as "-> " in /proc/locks)."""
+    return any(line.split()[1] == "->" and line.split()[5] == str(pid)
+               for line in Path("/proc/locks").read_text().splitlines())
+
+
+def test_a_second_process_waits_for_the_builder_and_reuses_its_cache(tmp_path, dataset):
+    features = feature_config_for("relation")
+    key = CacheKey.for_dataset(dataset, "train", "relation", features)
+    tmp_path.mkdir(exist_ok=True)
+    with open(tmp_path / ".relation-train.lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # as a builder holds it
+        child = subprocess.Popen([sys.executable, "-c", WAITING_READER, str(dataset), str(tmp_path)],
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        deadline = time.monotonic() + 60
+        while not waiting_for_a_lock(child.pid):  # the cache is built only once the child waits for it
+            assert child.poll() is None and time.monotonic() < deadline, "the reader did not wait for the lock"
+            time.sleep(0.05)
+        chunks = iter_sample_chunks(iter_dataset(dataset, "train"), "relation", features)
+        build_cache(tmp_path / "relation-train", key, chunks, progress=False)
+    out, err = child.communicate(timeout=60)
+    assert child.returncode == 0, err
+    built = load_split_samples(dataset, "train", "relation", features, progress=False)
+    assert out.split() == [str(len(built)), built[0].scenario_id]
