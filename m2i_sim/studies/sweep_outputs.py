@@ -325,10 +325,12 @@ def _read_rollouts(layout: SweepLayout, row: Mapping[str, Any]) -> dict[str, Rol
         return None
 
 
-def write_sweep_recording(layout: SweepLayout, scene: SimScene, rows: Sequence[Mapping[str, Any]]) -> tuple[Path | None,
-                                                                                                            list[str]]:
-    """sweep.rrd with every ok variant's rollouts; returns the path (None: nothing to record) and the
-    variants whose rollouts could not be read."""
+def write_sweep_recording(layout: SweepLayout, scene: SimScene, rows: Sequence[Mapping[str, Any]],
+                          axes: Sequence[SweptAxis], policy: str) -> tuple[Path | None, list[str]]:
+    """sweep.rrd with every ok variant's rollouts, and an overview coloured by the first swept axis
+    (`viz.overview`); returns the path (None: nothing to record) and the variants whose rollouts
+    could not be read."""
+    from m2i_sim.viz.overview import sweep_overview
     from m2i_sim.viz.recording import write_recording
 
     runs: dict[str, Rollout] = {}
@@ -343,7 +345,8 @@ def write_sweep_recording(layout: SweepLayout, scene: SimScene, rows: Sequence[M
         runs.update(rollouts)
     if not runs:
         return None, missing
-    return write_recording(layout.file("sweep.rrd"), scene.context.road, runs), missing
+    overview = sweep_overview(rows, axes, policy)
+    return write_recording(layout.file("sweep.rrd"), scene.context.road, runs, overview=overview), missing
 
 
 # ----------------------------------------------------------------------------------------------
@@ -364,7 +367,7 @@ def write_outputs(layout: SweepLayout, scene: SimScene, axes: Sequence[SweptAxis
     files = ["results.csv", "results.parquet", "summary.json", "report.md",
              *[p.relative_to(layout.root).as_posix() for p in plots]]
     if recording:
-        recorded, missing = write_sweep_recording(layout, scene, rows)
+        recorded, missing = write_sweep_recording(layout, scene, rows, axes, str(definition["policy"]))
         if recorded is not None:
             files.append("sweep.rrd")
         summary["recording_missing"] = missing
