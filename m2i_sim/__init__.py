@@ -13,7 +13,7 @@ from pathlib import Path
 import gymnasium
 
 from m2i_sim.errors import (CheckpointError, DatasetError, FormatError, M2ISimError, ScenarioError,
-                            SpecError)
+                            SpecError, ViewerError)
 from m2i_sim.scenario.types import AgentType, Relation, RelationLabel, RoadMap, RoadType, Scenario, Tracks
 
 __version__ = "0.1.0"
@@ -39,6 +39,6 @@ def load_womd(path: str | Path) -> Iterator[Scenario]:
 
 __all__ = [
     "ENV_ID", "AgentType", "CheckpointError", "DatasetError", "FormatError", "M2ISimError", "Relation",
-    "RelationLabel", "RoadMap", "RoadType", "Scenario", "ScenarioError", "SpecError", "Tracks",
+    "RelationLabel", "RoadMap", "RoadType", "Scenario", "ScenarioError", "SpecError", "Tracks", "ViewerError",
     "load_dataset", "load_womd",
 ]

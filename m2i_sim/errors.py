@@ -29,3 +29,7 @@ class DatasetError(FormatError):
 
 class CheckpointError(M2ISimError, ValueError):
     """A model checkpoint is damaged, of another format version, or built for another config."""
+
+
+class ViewerError(M2ISimError):
+    """The viewer cannot start here: no display, a port already taken, no rerun binary."""

@@ -21,9 +21,9 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from m2i_sim.cli import main
-from m2i_sim.errors import FormatError
+from m2i_sim.errors import FormatError, ViewerError
 from m2i_sim.viz import viewer
-from m2i_sim.viz.viewer import (BIND, TESTED_RERUN, ViewerError, check_display, check_port_free, check_recording,
+from m2i_sim.viz.viewer import (BIND, TESTED_RERUN, check_display, check_port_free, check_recording,
                                 recording_url, untested_version_note, web_viewer_url)
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -95,7 +95,7 @@ def test_check_recording_accepts_an_rrd_and_names_what_is_wrong_with_other_files
     rrb.Blueprint(rrb.Spatial2DView(origin="world")).save("m2i_sim_test", str(blueprint_only))
     with pytest.raises(FormatError, match="holds no recording"):
         check_recording(blueprint_only)
-    with pytest.raises(viewer.M2ISimError, match="no such recording"):
+    with pytest.raises(FormatError, match="no such recording"):
         check_recording(tmp_path / "missing.rrd")
 
 

@@ -34,7 +34,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from urllib.parse import quote
 
-from m2i_sim.errors import FormatError, M2ISimError
+from m2i_sim.errors import FormatError, ViewerError
 
 BIND = "127.0.0.1"
 DEFAULT_GRPC_PORT = 9876  # rerun's default
@@ -42,10 +42,6 @@ DEFAULT_WEB_PORT = 9090  # rerun's default
 TESTED_RERUN = ((0, 41), (0, 47))  # (major, minor) of the oldest and newest rerun-sdk the tests have run on
 RRD_MAGIC = b"RRF"  # an .rrd stream starts with a FourCC "RRF<n>" (0.41 - 0.47: "RRF2")
 PR_SET_PDEATHSIG = 1  # linux/prctl.h
-
-
-class ViewerError(M2ISimError):
-    """The viewer cannot start here: no display, a port already taken, no rerun binary."""
 
 
 # ------------------------------------------------------------------------------------------ addresses
@@ -99,7 +95,7 @@ def check_recording(path: str | Path) -> Path:
     """`path` if it is a readable .rrd with a recording in it; else a clear error naming the file."""
     path = Path(path)
     if not path.is_file():
-        raise M2ISimError(f"{path}: no such recording")
+        raise FormatError(f"{path}: no such recording")
     with open(path, "rb") as handle:
         head = handle.read(4)
     if len(head) < 4 or not head.startswith(RRD_MAGIC):
