@@ -12,6 +12,10 @@ import dataclasses
 
 import numpy as np
 
+from m2i_sim.features.pair_geometry import FEATURE_NAMES
+
+NUM_PAIR_FEATURES = len(FEATURE_NAMES)  # F of `FeatureBatch.pair_features`
+
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class FeatureBatch:
@@ -32,6 +36,9 @@ class FeatureBatch:
       influencer_future_m: (B, T_f, 2) float32, the influencer's future in this agent's frame, for the
                       conditional model (zeros and `has_influencer` False otherwise).
       has_influencer: (B,) bool.
+      pair_features:  (B, F) float32, `pair_geometry.pair_features` of the sample's ordered pair (agent, other)
+                      when the feature config has `relation_pair_features` (zeros otherwise, and for a
+                      sample without an other agent). Left out (None) it is filled with zeros.
     """
 
     vectors: np.ndarray
@@ -47,6 +54,11 @@ class FeatureBatch:
     relation_label: np.ndarray
     influencer_future_m: np.ndarray
     has_influencer: np.ndarray
+    pair_features: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.pair_features is None:  # a batch built without them: zeros, so every batch has the field
+            object.__setattr__(self, "pair_features", np.zeros((self.size, NUM_PAIR_FEATURES), np.float32))
 
     @property
     def size(self) -> int:

@@ -16,10 +16,11 @@ import numpy as np
 
 from m2i_sim.errors import ScenarioError, SpecError
 from m2i_sim.features import raster as raster_lib
-from m2i_sim.features.batch import FeatureBatch
+from m2i_sim.features.batch import NUM_PAIR_FEATURES, FeatureBatch
 from m2i_sim.features.config import NUM_HISTORY_STEPS, FeatureConfig
 from m2i_sim.features.frame import AgentFrame
 from m2i_sim.features.goals import goal_candidates, nearest_goal
+from m2i_sim.features.pair_geometry import pair_features
 from m2i_sim.features.vectors import (NUM_CHANNELS, ROLE_CONTEXT, ROLE_OTHER, ROLE_TARGET, agent_polylines,
                                       influencer_future_polyline, road_pieces, road_polylines)
 from m2i_sim.scenario.types import NUM_FUTURE_STEPS, Scenario
@@ -47,6 +48,8 @@ class AgentSample:
       has_influencer: whether the sample is conditioned.
       frame:          the `AgentFrame` (to map predictions back into the scene).
       scenario_id, agent, other: where the sample came from.
+      pair_features:  (F,) float32 `pair_geometry.pair_features(scene, agent, other)` when the config has
+                      `relation_pair_features` and the sample an `other`, else None (collate: zeros).
     """
 
     vectors: np.ndarray
@@ -65,6 +68,7 @@ class AgentSample:
     scenario_id: str
     agent: int
     other: int | None
+    pair_features: np.ndarray | None = None
 
 
 def _check_index(name: str, value: object, num_agents: int) -> int:
@@ -131,8 +135,11 @@ def build_sample(scene: Scenario, agent: int, config: FeatureConfig, *,
         config, influencer_future_xy_m=influencer_future_xy_m, influencer_future_valid=influencer_future_valid)
 
 
-def _unconditional(config: FeatureConfig) -> FeatureConfig:
-    return config if not config.conditional else dataclasses.replace(config, conditional=False)
+def _base_config(config: FeatureConfig) -> FeatureConfig:
+    """`config` without what `SampleBase.sample` adds (conditioning, pair features)."""
+    if not config.conditional and not config.relation_pair_features:
+        return config
+    return dataclasses.replace(config, conditional=False, relation_pair_features=False)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -140,12 +147,12 @@ class SampleBase:
     """Everything of an `AgentSample` of (scene, agent, other) but the influencer-future conditioning.
 
     `prepare_sample` makes it; `sample` finishes it, for its own config or for the same config with
-    `conditional` set (the relation and the conditional model of M2I read the same target agent of the
-    same window, so a closed-loop replan builds the geometry once for both). Arrays are read, never
-    written, by `sample`.
+    `conditional` or `relation_pair_features` set (the relation and the conditional model of M2I read the
+    same target agent of the same window, so a closed-loop replan builds the geometry once for both).
+    Arrays are read, never written, by `sample`.
     """
 
-    config: FeatureConfig  # unconditional: `sample` accepts it, or it with conditional=True
+    config: FeatureConfig  # neither conditional nor with pair features: `sample` accepts it or it with those set
     scene: Scenario
     agent: int
     other: int | None
@@ -165,15 +172,16 @@ class SampleBase:
     goal_target: int
 
     def fits(self, config: FeatureConfig) -> bool:
-        """Whether `sample` can finish this base for `config` (the same sizes, conditional or not)."""
-        return _unconditional(config) == self.config
+        """Whether `sample` can finish this base for `config` (the same sizes, conditional or not, with
+        pair features or not)."""
+        return _base_config(config) == self.config
 
     def sample(self, config: FeatureConfig, *, influencer_future_xy_m: np.ndarray | None = None,
                influencer_future_valid: np.ndarray | None = None) -> AgentSample:
         """The `AgentSample` for `config` (arguments as `build_sample`)."""
         if not self.fits(config):
             raise SpecError(f"config: this sample base was prepared for {self.config}, which differs from "
-                            f"{config} in more than `conditional`")
+                            f"{config} in more than `conditional` and `relation_pair_features`")
         has_influencer = influencer_future_xy_m is not None
         if has_influencer and not config.conditional:
             raise ScenarioError("influencer_future_xy_m: given, but FeatureConfig.conditional is False")
@@ -208,13 +216,16 @@ class SampleBase:
             self.scene_raster, config, influencer_local if has_influencer else None, influencer_valid,
             float(tracks.width_m[other]) if other is not None else 2.0)  # (R, H, W)
         now = int(self.scene.current_index)
+        pair = None
+        if config.relation_pair_features and other is not None:  # the same call for dataset and live windows
+            pair = pair_features(self.scene, self.agent, other).astype(np.float32)  # (F,)
         return AgentSample(
             vectors=vectors, vector_mask=vector_mask, polyline_agent=np.asarray(owners, np.int64), raster=raster,
             goals_m=self.goals_m, speed_mps=float(tracks.speed_mps[self.agent, now]), future_m=self.future_m,
             future_valid=self.future_valid, goal_target=self.goal_target,
             relation_label=_relation_label(self.scene, self.agent, other),
             influencer_future_m=influencer_local.astype(np.float32), has_influencer=has_influencer, frame=self.frame,
-            scenario_id=self.scene.scenario_id, agent=self.agent, other=other)
+            scenario_id=self.scene.scenario_id, agent=self.agent, other=other, pair_features=pair)
 
 
 def prepare_sample(scene: Scenario, agent: int, config: FeatureConfig, *, other: int | None = None) -> SampleBase:
@@ -226,7 +237,7 @@ def prepare_sample(scene: Scenario, agent: int, config: FeatureConfig, *, other:
         other = _check_index("other", other, num_agents)
         if other == agent:
             raise ScenarioError(f"other: must differ from agent, both are {agent}")
-    config = _unconditional(config)
+    config = _base_config(config)
     now = int(scene.current_index)
     if not tracks.valid[agent, now]:
         raise ScenarioError(f"agent: agent {agent} is not valid at the current step {now}")
@@ -301,6 +312,7 @@ def collate(samples: Sequence[AgentSample], config: FeatureConfig) -> FeatureBat
     goals = np.zeros((B, G, 2), np.float32)
     goal_mask = np.zeros((B, G), bool)
     raster = np.zeros((B, *raster_shape), np.float32)
+    pair = np.zeros((B, NUM_PAIR_FEATURES), np.float32)
     for b, s in enumerate(samples):
         p, v = s.vectors.shape[:2]
         if p > P or v != V or s.raster.shape != raster_shape or len(s.goals_m) > G:
@@ -312,6 +324,11 @@ def collate(samples: Sequence[AgentSample], config: FeatureConfig) -> FeatureBat
         raster[b] = s.raster
         goals[b, : len(s.goals_m)] = s.goals_m
         goal_mask[b, : len(s.goals_m)] = True
+        if config.relation_pair_features and s.pair_features is not None:
+            if s.pair_features.shape != (NUM_PAIR_FEATURES,):
+                raise SpecError(f"samples[{b}].pair_features: expected shape ({NUM_PAIR_FEATURES},), "
+                                f"got {s.pair_features.shape}")
+            pair[b] = s.pair_features
     return FeatureBatch(
         vectors=vectors,  # (B, P, V, C)
         vector_mask=vector_mask,  # (B, P, V)
@@ -326,4 +343,5 @@ def collate(samples: Sequence[AgentSample], config: FeatureConfig) -> FeatureBat
         relation_label=np.array([s.relation_label for s in samples], np.int64),  # (B,)
         influencer_future_m=np.stack([s.influencer_future_m for s in samples]),  # (B, T_f, 2)
         has_influencer=np.array([s.has_influencer for s in samples], bool),  # (B,)
+        pair_features=pair,  # (B, F)
     )

@@ -43,6 +43,10 @@ class FeatureConfig:
       max_goals: G, candidates after padding; the nearest ones are kept (deterministic).
       conditional: whether samples carry the influencer-future conditioning (the raster then has the
         extra influencer channels, and a sample may carry an influencer-future polyline).
+      relation_pair_features: whether a sample with an `other` agent carries the hand-made geometry of its
+        ordered pair, `pair_geometry.pair_features(scene, agent, other)` (lane paths and where they meet,
+        arc length and time to it, constant-velocity closest approach, kinematics; from the history and
+        the map only), for the relation model (issue 14). Off by default: the shipped models read none.
     """
 
     radius_m: float = 60.0
@@ -58,6 +62,7 @@ class FeatureConfig:
     goal_behind_m: float = 10.0
     max_goals: int = 1600  # 1 m lane points reach ~190 m ahead: the end of a fast 8 s cut-in
     conditional: bool = False
+    relation_pair_features: bool = False
 
     def __post_init__(self) -> None:
         def check(ok: bool, field: str, why: str) -> None:
@@ -79,6 +84,7 @@ class FeatureConfig:
         check(self.goal_radius_m > 0, "goal_radius_m", "must be positive")
         check(self.goal_behind_m >= 0, "goal_behind_m", "must be non-negative")
         check(self.max_goals >= 1, "max_goals", "must be at least 1")
+        check(isinstance(self.relation_pair_features, bool), "relation_pair_features", "must be a bool")
 
     @staticmethod
     def paper(conditional: bool = False) -> FeatureConfig:

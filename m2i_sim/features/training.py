@@ -1,7 +1,8 @@
 """The three kinds of training sample M2I needs, from one labelled dataset Scenario.
 
 - relation: target = first agent of `interacting`, other = second, label = the pair's `RelationLabel`
-  (optionally also the reverse order, target = second, its label swapped).
+  (optionally also the reverse order, target = second, its label swapped); with the config's
+  `relation_pair_features`, each carries `pair_geometry.pair_features` of its ordered pair.
 - marginal: each interacting agent as target (the other as `other`), no conditioning.
 - conditional: target = the reactor, conditioned on the influencer's ground-truth future (teacher
   forcing); only scenes with a known, non-NONE relation.
