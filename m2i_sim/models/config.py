@@ -41,6 +41,9 @@ class ModelConfig:
     # --- heads ---
     goal_scale_m: float = 50.0  # goal coordinates are divided by this before the goal MLP (O(1) inputs)
     relation_hidden: int = 128  # the relation head's one MLP layer (paper: 128)
+    # the relation head also reads an embedding of `FeatureBatch.pair_features` (the features must come
+    # from a FeatureConfig with relation_pair_features); off in every checkpoint saved before it existed
+    relation_pair_features: bool = False
     num_modes: int = 6  # N trajectory samples per agent (paper: 6)
     # NMS radius at the reference speed. 8 s futures are uncertain mostly along the lane, so the six
     # goals must spread far along it: on the synthetic validation split, minFDE@8s of the trained
@@ -62,6 +65,8 @@ class ModelConfig:
         if self.hidden % self.attention_heads:
             raise SpecError(f"ModelConfig.attention_heads: hidden {self.hidden} does not divide by "
                             f"{self.attention_heads} heads")
+        if not isinstance(self.relation_pair_features, bool):
+            raise SpecError(f"ModelConfig.relation_pair_features: expected a bool, got {self.relation_pair_features!r}")
         if self.raster_backbone not in RASTER_BACKBONES:
             raise SpecError(f"ModelConfig.raster_backbone: expected one of {RASTER_BACKBONES}, "
                             f"got {self.raster_backbone!r}")

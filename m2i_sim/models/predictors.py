@@ -2,7 +2,9 @@
 
 `RelationPredictor`: context encoder + relation head (Linear(2 hidden, 128) -> LayerNorm -> ReLU ->
 Linear(128, 3)) over the first agent's context and the second agent's polyline embedding,
-cross-entropy over `relation_label` (`RelationLabel` values, -1 ignored).
+cross-entropy over `relation_label` (`RelationLabel` values, -1 ignored). With the config's
+`relation_pair_features` the head also reads an embedding of the pair's hand-made geometry
+(`FeatureBatch.pair_features`; Linear(3 hidden, 128) then).
 `TrajectoryPredictor`: context encoder + DenseTNT head. The marginal and the conditional predictor
 are the same class; the conditional one's config has the influencer-future raster channels (and its
 features carry the influencer's future as an extra polyline).
@@ -28,14 +30,14 @@ import torch.nn.functional as F
 from torch import nn
 
 from m2i_sim.errors import SpecError
-from m2i_sim.features.batch import FeatureBatch
+from m2i_sim.features.batch import NUM_PAIR_FEATURES, FeatureBatch
 from m2i_sim.models.config import ModelConfig
 from m2i_sim.models.dense_tnt import DenseTNTHead
 from m2i_sim.models.encoder import ContextEncoder
 
 Batch = Union[FeatureBatch, dict[str, torch.Tensor]]
 
-_FLOAT = ("vectors", "raster", "goals_m", "speed_mps", "future_m", "influencer_future_m")
+_FLOAT = ("vectors", "raster", "goals_m", "speed_mps", "future_m", "influencer_future_m", "pair_features")
 _BOOL = ("vector_mask", "polyline_mask", "goal_mask", "future_valid", "has_influencer")
 _INT = ("goal_target", "relation_label")
 
@@ -57,7 +59,8 @@ def check_batch(batch: FeatureBatch, config: ModelConfig) -> None:
     R, S = config.raster_channels, config.raster_size_px
     expected = {"vector_mask": (B, P, V), "polyline_mask": (B, P), "raster": (B, R, S, S), "goal_mask": (B, G),
                 "speed_mps": (B,), "future_m": (B, T, 2), "future_valid": (B, T), "goal_target": (B,),
-                "relation_label": (B,), "influencer_future_m": (B, T, 2), "has_influencer": (B,)}
+                "relation_label": (B,), "influencer_future_m": (B, T, 2), "has_influencer": (B,),
+                "pair_features": (B, NUM_PAIR_FEATURES)}
     for field, shape in expected.items():
         value = getattr(batch, field)
         if value.shape != shape:
@@ -130,6 +133,15 @@ class _Predictor(nn.Module):
         return batch
 
 
+def standardise_pair_features(features: torch.Tensor) -> torch.Tensor:
+    """(..., F) pair features in metres, seconds, m/s, ... -> O(1) inputs: sign(x) log(1 + |x|).
+
+    A fixed map, no statistics to fit or store: the features span 0..1 (cosines, shares), a few m/s and
+    seconds, and distances up to `pair_geometry.FAR_M` = 200 m (-> 5.3); the log keeps the small values
+    that decide a relation (who is 1 s from the conflict point) apart and squashes the far ones."""
+    return torch.sign(features) * torch.log1p(features.abs())
+
+
 class RelationPredictor(_Predictor):
     """Relation of the sample's ordered pair: logits over `RelationLabel` (FIRST, SECOND influences, NONE)."""
 
@@ -138,8 +150,15 @@ class RelationPredictor(_Predictor):
         self.config = config
         self.encoder = ContextEncoder(config)
         # The head sees the first agent's fused context and the second agent's polyline embedding
-        # (polyline 1 by the feature builder's convention), so it can compare the two directly.
-        self.head = nn.Sequential(nn.Linear(2 * config.hidden, config.relation_hidden),
+        # (polyline 1 by the feature builder's convention), so it can compare the two directly; with
+        # `relation_pair_features` also the embedded pair geometry (only then does the module exist, so
+        # older checkpoints load unchanged).
+        inputs = 2
+        if config.relation_pair_features:
+            self.pair_embedding = nn.Sequential(nn.Linear(NUM_PAIR_FEATURES, config.hidden), nn.ReLU(),
+                                                nn.Linear(config.hidden, config.hidden))
+            inputs = 3
+        self.head = nn.Sequential(nn.Linear(inputs * config.hidden, config.relation_hidden),
                                   nn.LayerNorm(config.relation_hidden), nn.ReLU(),
                                   nn.Linear(config.relation_hidden, 3))
 
@@ -147,7 +166,10 @@ class RelationPredictor(_Predictor):
         t = self._tensors(batch)
         context, polylines, _ = self.encoder(t)  # (B, H), (B, P, H)
         other = polylines[:, 1] if polylines.shape[1] > 1 else torch.zeros_like(context)  # (B, H)
-        return self.head(torch.cat([context, other], dim=-1))  # (B, 3)
+        parts = [context, other]
+        if self.config.relation_pair_features:
+            parts.append(self.pair_embedding(standardise_pair_features(t["pair_features"])))  # (B, H)
+        return self.head(torch.cat(parts, dim=-1))  # (B, 3)
 
     def loss(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
         t = self._tensors(batch)
