@@ -223,8 +223,9 @@ def _train_config(args: argparse.Namespace):
 
     overrides = {name: getattr(args, name) for name in ("epochs", "num_workers", "max_samples", "seed")
                  if getattr(args, name, None) is not None}
-    if getattr(args, "relation_both_orders", False):
-        overrides["relation_both_orders"] = True
+    for flag in ("relation_both_orders", "relation_pair_features"):
+        if getattr(args, flag, False):
+            overrides[flag] = True
     return TrainConfig.preset(args.preset, **overrides)
 
 
@@ -301,6 +302,9 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--max-samples", type=int, help="use only the first N training samples")
     train.add_argument("--relation-both-orders", action="store_true",
                        help="relation: each labelled pair in both orders, its label swapped (twice the samples)")
+    train.add_argument("--relation-pair-features", action="store_true",
+                       help="relation: the model also reads the pair's hand-made geometry (lane paths, where they "
+                            "meet, time to get there; features/pair_geometry.py), issue 14's experiment")
     train.add_argument("--feature-cache", type=Path, metavar="DIR",
                        help="read the samples from memory-mapped caches in DIR (built there on first use, reused "
                             "after; a cache of another dataset or feature config is an error)")

@@ -36,6 +36,8 @@ class TrainConfig:
         max(1, N // 4). For smoke tests and benchmarks.
       relation_both_orders: relation kind only: each labelled pair in both orders, (a, b) and (b, a) with
         the label swapped, for training and validation (twice the samples from the same scenes).
+      relation_pair_features: relation kind only: the samples carry the pair's hand-made geometry
+        (`FeatureConfig.relation_pair_features`) and the model reads it (`ModelConfig.relation_pair_features`).
     """
 
     epochs: int = 8
@@ -47,14 +49,16 @@ class TrainConfig:
     num_workers: int = 2
     max_samples: int | None = None
     relation_both_orders: bool = False
+    relation_pair_features: bool = False
 
     def __post_init__(self) -> None:
         for name in ("epochs", "batch_size", "lr_decay_every_epochs", "num_workers"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise SpecError(f"TrainConfig.{name}: expected a positive int, got {value!r}")
-        if not isinstance(self.relation_both_orders, bool):
-            raise SpecError(f"TrainConfig.relation_both_orders: expected a bool, got {self.relation_both_orders!r}")
+        for flag in _OPTIONAL_FLAGS:
+            if not isinstance(getattr(self, flag), bool):
+                raise SpecError(f"TrainConfig.{flag}: expected a bool, got {getattr(self, flag)!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int):
             raise SpecError(f"TrainConfig.seed: expected an int, got {self.seed!r}")
         if not (isinstance(self.lr, (int, float)) and self.lr > 0):
@@ -88,9 +92,9 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, data: Any) -> TrainConfig:
-        """Inverse of `to_dict`: every field must be present (but `relation_both_orders`, False in runs
-        saved before it existed), none unknown."""
-        required = [f.name for f in dataclasses.fields(cls) if f.name != "relation_both_orders"]
+        """Inverse of `to_dict`: every field must be present (but the `_OPTIONAL_FLAGS`, False in runs
+        saved before they existed), none unknown."""
+        required = [f.name for f in dataclasses.fields(cls) if f.name not in _OPTIONAL_FLAGS]
         return cls(**dataclass_kwargs(cls, data, required=required))
 
     def differences(self, other: TrainConfig, ignore: tuple[str, ...] = ()) -> list[str]:
@@ -99,22 +103,29 @@ class TrainConfig:
 
 
 PRESETS = ("cpu", "paper")
-
-
-def _checked_fields(cls: type, data: Any) -> dict[str, Any]:
-    """`data` as constructor kwargs of dataclass `cls`: every field must be present, none unknown."""
-    return dataclass_kwargs(cls, data, required=[f.name for f in dataclasses.fields(cls)])
+_OPTIONAL_FLAGS = ("relation_both_orders", "relation_pair_features")  # TrainConfig fields added later
+_OPTIONAL_FEATURE_FIELDS = ("relation_pair_features",)  # FeatureConfig fields added later (default False)
 
 
 def feature_config_to_dict(config: FeatureConfig) -> dict[str, Any]:
-    """Every `FeatureConfig` field as plain types (what a checkpoint's extra["feature_config"] holds)."""
-    return dataclasses.asdict(config)
+    """Every `FeatureConfig` field as plain types (what a checkpoint's extra["feature_config"] holds); the
+    `_OPTIONAL_FEATURE_FIELDS` only when set, so that a default run writes (and resumes from) the same dict
+    as before they existed."""
+    out = dataclasses.asdict(config)
+    for name in _OPTIONAL_FEATURE_FIELDS:
+        if out[name] is False:
+            del out[name]
+    return out
 
 
 def feature_config_from_dict(data: Any) -> FeatureConfig:
-    """Inverse of `feature_config_to_dict`: every field must be present; an unknown, missing or
-    invalid field is a `SpecError` naming it."""
-    values = _checked_fields(FeatureConfig, data)
+    """Inverse of `feature_config_to_dict`: every field must be present (but `_OPTIONAL_FEATURE_FIELDS`,
+    which checkpoints saved before them lack: their defaults); an unknown, missing or invalid field is a
+    `SpecError` naming it."""
+    values = dataclass_kwargs(FeatureConfig, data, required=[f.name for f in dataclasses.fields(FeatureConfig)
+                                                             if f.name not in _OPTIONAL_FEATURE_FIELDS])
+    defaults = {f.name: f.default for f in dataclasses.fields(FeatureConfig)}
+    values = {**{name: defaults[name] for name in _OPTIONAL_FEATURE_FIELDS}, **values}
     for field in dataclasses.fields(FeatureConfig):
         value, default = values[field.name], field.default
         if isinstance(default, bool):

@@ -19,7 +19,8 @@ Ragged data (vectors, vector masks, polyline owners: one row per polyline; goal 
 per goal; scenario ids: one byte per row) is concatenated over samples, with an `*_offsets` array of
 length rows + 1, so that sample i owns `flat[offsets[i]:offsets[i + 1]]`. Rasters (0/1 uint8) are
 bit-packed along their last axis (`np.packbits`, 8x smaller). Scalars keep their exact values: speeds
-and frames as float64, indices as int64, `other` = -1 for None.
+and frames as float64, indices as int64, `other` = -1 for None. `pair_features` has F columns when the
+feature config has `relation_pair_features` (every sample then has an `other`), none otherwise.
 
 Building: scenes are turned into samples chunk by chunk by the worker pool of `samples.py`
 (`iter_sample_chunks`) and appended to the files of a temporary directory `.<name>.tmp-<pid>` next to
@@ -61,6 +62,7 @@ from tqdm import tqdm
 
 from m2i_sim.atomic_write import write_json_atomically
 from m2i_sim.errors import DatasetError, SpecError
+from m2i_sim.features.batch import NUM_PAIR_FEATURES
 from m2i_sim.features.builder import AgentSample
 from m2i_sim.features.config import FeatureConfig
 from m2i_sim.features.frame import AgentFrame
@@ -100,6 +102,10 @@ def _raster_bits_shape(config: FeatureConfig) -> tuple[int, ...]:
     return (config.raster_channels, config.raster_size_px, math.ceil(config.raster_size_px / 8))
 
 
+def _pair_features_shape(config: FeatureConfig) -> tuple[int, ...]:
+    return (NUM_PAIR_FEATURES if config.relation_pair_features else 0,)
+
+
 _LAYOUT: tuple[_ArraySpec, ...] = (
     _ArraySpec("polyline_offsets", "int64", _Rows.OFFSETS, lambda c: ()),
     _ArraySpec("vectors", "float32", _Rows.POLYLINE, lambda c: (c.max_vectors, NUM_CHANNELS)),
@@ -118,6 +124,7 @@ _LAYOUT: tuple[_ArraySpec, ...] = (
     _ArraySpec("relation_label", "int64", _Rows.SAMPLE, lambda c: ()),
     _ArraySpec("agent", "int64", _Rows.SAMPLE, lambda c: ()),
     _ArraySpec("other", "int64", _Rows.SAMPLE, lambda c: ()),
+    _ArraySpec("pair_features", "float32", _Rows.SAMPLE, _pair_features_shape),
     _ArraySpec("scenario_id_offsets", "int64", _Rows.OFFSETS, lambda c: ()),
     _ArraySpec("scenario_id_utf8", "uint8", _Rows.ID_BYTE, lambda c: ()),
 )
@@ -253,6 +260,9 @@ def _encode(samples: Sequence[AgentSample], config: FeatureConfig, first_row: in
         for name in ("goal_target", "relation_label", "agent"):
             rows[name].append(np.array([getattr(sample, name)], np.int64))
         rows["other"].append(np.array([_NO_OTHER if sample.other is None else sample.other], np.int64))
+        rows["pair_features"].append(
+            _checked(sample, where, "pair_features", "float32", (NUM_PAIR_FEATURES,))[None]
+            if config.relation_pair_features else np.zeros((1, 0), np.float32))
         rows["scenario_id_offsets"].append(np.array([len(identifier)], np.int64))
         rows["scenario_id_utf8"].append(identifier)
     out = {}
@@ -392,7 +402,8 @@ class CachedSamples(Sequence[Any]):
             influencer_future_m=np.array(a["influencer_future_m"][row]),
             has_influencer=bool(a["has_influencer"][row]), frame=AgentFrame((x_m, y_m), heading_rad),
             scenario_id=bytes(a["scenario_id_utf8"][s0:s1]).decode("utf-8"), agent=int(a["agent"][row]),
-            other=None if other == _NO_OTHER else other)
+            other=None if other == _NO_OTHER else other,
+            pair_features=np.array(a["pair_features"][row]) if config.relation_pair_features else None)
 
 
 def _read_manifest(path: Path) -> dict[str, Any]:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -25,7 +26,8 @@ def model_config_for(feature_config: FeatureConfig, preset: str = "cpu") -> Mode
     if preset not in PRESETS:
         raise SpecError(f"preset: expected one of {', '.join(PRESETS)}, got {preset!r}")
     make = ModelConfig.paper if preset == "paper" else ModelConfig.cpu
-    return make(vectors.NUM_CHANNELS, feature_config.raster_channels, raster_size_px=feature_config.raster_size_px)
+    return make(vectors.NUM_CHANNELS, feature_config.raster_channels, raster_size_px=feature_config.raster_size_px,
+                relation_pair_features=feature_config.relation_pair_features)
 
 
 def new_model(kind: str, config: ModelConfig, seed: int) -> torch.nn.Module:
@@ -75,6 +77,10 @@ def train_kind(kind: str, data_dir: str | Path, out_dir: str | Path, *, preset: 
     context = distributed.init_from_env()
     try:
         features = feature_config_for(kind, preset)
+        if config.relation_pair_features:
+            if kind != "relation":
+                raise SpecError(f"relation_pair_features: only for the relation kind, not {kind}")
+            features = dataclasses.replace(features, relation_pair_features=True)
         show = progress and context.is_main
         limit = config.max_samples
         cache = None if feature_cache is None else Path(feature_cache)
