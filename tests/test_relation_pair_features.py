@@ -168,3 +168,16 @@ def test_the_feature_cache_stores_the_vector_when_on(tmp_path: Path):
                 assert a.pair_features is None and b.pair_features is None
         assert cached.arrays["pair_features"].shape == (len(cached), NUM_PAIR_FEATURES if config.relation_pair_features
                                                         else 0)
+
+
+def test_a_model_and_features_that_disagree_on_the_option_are_refused():
+    from m2i_sim.features.vectors import NUM_CHANNELS
+    from m2i_sim.models.config import ModelConfig
+    from m2i_sim.predict.checkpoints import check_model_features
+
+    features = FeatureConfig(relation_pair_features=True)
+    model = ModelConfig(vector_channels=NUM_CHANNELS, raster_channels=features.raster_channels,
+                        raster_size_px=features.raster_size_px)
+    with pytest.raises(SpecError, match="relation_pair_features=False but its features give True"):
+        check_model_features(model, features, "config", conditional=False)
+    check_model_features(dataclasses.replace(model, relation_pair_features=True), features, "config", conditional=False)

@@ -36,7 +36,8 @@ def check_model_features(model_config: ModelConfig, features: FeatureConfig, whe
     checks = (("vector_channels", model_config.vector_channels, NUM_CHANNELS),
               ("raster_channels", model_config.raster_channels, features.raster_channels),
               ("raster_size_px", model_config.raster_size_px, features.raster_size_px),
-              ("future_steps", model_config.future_steps, NUM_FUTURE_STEPS))
+              ("future_steps", model_config.future_steps, NUM_FUTURE_STEPS),
+              ("relation_pair_features", model_config.relation_pair_features, features.relation_pair_features))
     for name, model_value, feature_value in checks:
         if model_value != feature_value:
             raise SpecError(f"{where}: model config {name}={model_value} but its features give {feature_value}")
