@@ -32,7 +32,6 @@ from m2i_sim.policies.route_tracking import RouteProgress
 from m2i_sim.policies.types import Observation, PolicyOutput, SceneContext
 from m2i_sim.predict.m2i import ConditionalQuery, M2IPredictor, MarginalQuery
 from m2i_sim.predict.types import MarginalPrediction
-from m2i_sim.scenario.geometry import boxes_overlap
 from m2i_sim.scenario.types import NUM_FUTURE_STEPS, Relation, RelationLabel, Scenario
 
 MIN_REPLAN_HZ, MAX_REPLAN_HZ = 1.0, 10.0
@@ -195,12 +194,9 @@ class LearnedPolicy:
         if influencer is None or influencer not in obs.plans or influencer == self.agent:
             return np.inf
         times = plan.t_s[1:]
-        other_plan = obs.plans[influencer]
-        other_xy, covered = other_plan.positions_at(times)
-        heading_o = np.interp(times, other_plan.t_s, other_plan.heading_rad)
-        hit = boxes_overlap(plan.xy_m[1:], plan.heading_rad[1:], c.length_m[self.agent] + 2 * clearance_m,
-                            c.width_m[self.agent] + clearance_m, other_xy, heading_o,
-                            c.length_m[influencer], c.width_m[influencer]) & covered
+        hit = obs.plans[influencer].hits_box(times, c.length_m[influencer], c.width_m[influencer], plan.xy_m[1:],
+                                             plan.heading_rad[1:], c.length_m[self.agent] + 2 * clearance_m,
+                                             c.width_m[self.agent] + clearance_m)
         return float(times[int(np.argmax(hit))] - obs.t_s) if hit.any() else np.inf
 
     def _clear_of_plans(self, obs: Observation, prediction: MarginalPrediction,

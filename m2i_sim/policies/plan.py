@@ -13,6 +13,7 @@ import dataclasses
 import numpy as np
 
 from m2i_sim.errors import SpecError
+from m2i_sim.scenario.geometry import boxes_overlap
 
 MIN_MOVING_SPEED_MPS = 0.3  # below this a plan's heading is held instead of derived from its positions
 
@@ -109,6 +110,16 @@ class Plan:
         xy = np.stack([np.interp(t, self.t_s, self.x_m), np.interp(t, self.t_s, self.y_m)], axis=-1)
         covered = (t >= self.t_s[0] - 1e-9) & (t <= self.t_s[-1] + 1e-9)
         return xy, covered
+
+    def hits_box(self, t_s: np.ndarray, length_m: float, width_m: float, box_xy_m: np.ndarray,
+                 box_heading_rad: np.ndarray, box_length_m: float, box_width_m: float) -> np.ndarray:
+        """(N,) whether this plan's footprint (`length_m` x `width_m`, at its interpolated pose) overlaps
+        another box (centres (N, 2), headings (N,)) at times `t_s` (N,); False where the plan does not
+        cover the time."""
+        xy, covered = self.positions_at(t_s)
+        heading = np.interp(t_s, self.t_s, self.heading_rad)
+        return boxes_overlap(box_xy_m, box_heading_rad, box_length_m, box_width_m, xy, heading,
+                             length_m, width_m) & covered
 
     def state_at(self, t_s: float) -> tuple[float, float, float, float]:
         """(x_m, y_m, heading_rad, speed_mps) at one time; speed 0 after the plan's end."""

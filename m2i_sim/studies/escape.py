@@ -17,7 +17,6 @@ import dataclasses
 
 import numpy as np
 
-from m2i_sim.scenario.geometry import boxes_overlap
 from m2i_sim.sim.controller import ControllerConfig
 from m2i_sim.sim.scene import SimScene
 
@@ -69,9 +68,6 @@ def check_escapes(scene: SimScene) -> EscapeCheck | None:
     dt = scene.dt_s
     times_s = dt * np.arange(1, scene.horizon_steps + 1)  # (T,) after now
     mid_s = times_s - 0.5 * dt  # (T,) the middle of each step
-    plan = scene.influencer_plan
-    other_xy, covered = plan.positions_at(times_s)  # (T, 2), (T,)
-    other_heading = np.interp(times_s, plan.t_s, plan.heading_rad)
     length, width = scene.context.length_m, scene.context.width_m
     hits = []
     for escape in ESCAPES:
@@ -79,7 +75,7 @@ def check_escapes(scene: SimScene) -> EscapeCheck | None:
         speed = np.clip(speed0 + escape.accel_mps2 * mid_s, 0.0, top_mps)  # (T,) over each step
         s = np.minimum(s0 + np.cumsum(speed * dt), route.length_m)  # (T,)
         x, y, heading = route.pose_at(s)
-        hit = boxes_overlap(np.stack([x, y], axis=-1), heading, length[r], width[r], other_xy, other_heading,
-                            length[i], width[i]) & covered
+        hit = scene.influencer_plan.hits_box(times_s, length[i], width[i], np.stack([x, y], axis=-1), heading,
+                                             length[r], width[r])  # (T,)
         hits.append(bool(hit.any()))
     return EscapeCheck(tuple(hits))
