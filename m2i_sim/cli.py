@@ -22,6 +22,10 @@ def _generate(args: argparse.Namespace) -> int:
 
     families = tuple(Family.parse(name) for name in args.families) if args.families else tuple(Family)
     maker = SyntheticEpisodes(families)
+    if args.counterfactual is not None:
+        from m2i_sim.scenario.synthetic.counterfactual import CounterfactualEpisodes
+
+        maker = CounterfactualEpisodes(families, variant=args.counterfactual)
     manifest = generate_dataset(
         args.out, args.episodes, args.seed, maker, shard_size=args.shard_size, workers=args.workers,
         resume=args.resume, config=maker.config(), generator_version=GENERATOR_VERSION,
@@ -66,18 +70,22 @@ def _evaluate(args: argparse.Namespace) -> int:
 
 
 def _learned_config(args: argparse.Namespace):
-    from m2i_sim.policies.learned import LearnedPolicyConfig, ModeChoice
+    from m2i_sim.policies.learned import LearnedPolicyConfig, ModeChoice, Reactor
 
     return LearnedPolicyConfig(replan_hz=getattr(args, "replan_hz", 2.0), seed=getattr(args, "seed_modes", 0),
-                               mode=ModeChoice(args.mode), gate_by_relation=not args.no_relation_gate)
+                               mode=ModeChoice(args.mode), gate_by_relation=not args.no_relation_gate,
+                               reactor=Reactor(args.reactor))
 
 
 def _add_learned_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mode", default="clear_of_plans", choices=("clear_of_plans", "most_likely", "sample"),
                         help="which predicted mode a learned reactor drives: the most likely one clear of the "
                              "influencer's plan (default), the most likely, or one sampled (seeded)")
+    parser.add_argument("--reactor", default="paper", choices=("paper", "plan_aware"),
+                        help="m2i: the paper's relation gate + conditional predictor (default), or the plan-aware "
+                             "reactor model (reactor.pt), one forward per replan")
     parser.add_argument("--no-relation-gate", action="store_true",
-                        help="m2i: always condition on the influencer (skip the relation predictor's gate)")
+                        help="m2i --reactor paper: always condition on the influencer (skip the relation gate)")
 
 
 def _rollout(args: argparse.Namespace) -> int:
@@ -235,7 +243,8 @@ def _train(args: argparse.Namespace) -> int:
     from m2i_sim.training.train import train_kind
 
     result = train_kind(args.kind, args.data, args.out, preset=args.preset, train_config=_train_config(args),
-                        resume=args.resume, progress=not args.quiet, feature_cache=args.feature_cache)
+                        resume=args.resume, progress=not args.quiet, feature_cache=args.feature_cache,
+                        counterfactual_data=args.counterfactual_data)
     if result.history and os.environ.get("RANK", "0") == "0":
         last = result.history[-1]
         shown = ", ".join(f"{k} {v:.3f}" for k, v in last["val"].items())
@@ -248,7 +257,8 @@ def _train_all(args: argparse.Namespace) -> int:
     from m2i_sim.training.train_all import train_all
 
     train_all(args.out, episodes=args.episodes, seed=args.seed, workers=args.workers, epochs=args.epochs,
-              preset=args.preset, max_samples=args.max_samples, ship=args.ship, progress=not args.quiet)
+              preset=args.preset, max_samples=args.max_samples, ship=args.ship, progress=not args.quiet,
+              counterfactual_variants=args.counterfactual_variants)
     return 0
 
 
@@ -264,6 +274,10 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--out", type=Path, required=True, help="dataset directory (new or empty, or one to --resume)")
     gen.add_argument("--families", nargs="+", metavar="FAMILY",
                      help="scene families (default: all of intersection roundabout merge cut_in)")
+    gen.add_argument("--counterfactual", type=int, metavar="K",
+                     help="write the K-th (>= 1) counterfactual variant of each scene instead: the same history, one "
+                          "of the pair's plans changed from now on, the oracle's response (training data of the "
+                          "plan-aware reactor; use the base dataset's --episodes and --seed)")
     gen.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
     gen.add_argument("--shard-size", type=int, default=256, help="scenes per shard (default 256)")
     gen.add_argument("--resume", action="store_true", help="finish an interrupted run in --out")
@@ -290,8 +304,9 @@ def build_parser() -> argparse.ArgumentParser:
     desc.add_argument("data", type=Path, help="dataset directory")
     desc.set_defaults(handler=_describe)
 
-    train = commands.add_parser("train", help="train one model (relation, marginal, conditional or joint) on a dataset")
-    train.add_argument("kind", choices=("relation", "marginal", "conditional", "joint"), help="which model")
+    train = commands.add_parser("train", help="train one model (relation, marginal, conditional, joint or reactor) on a dataset")
+    train.add_argument("kind", choices=("relation", "marginal", "conditional", "joint", "reactor"),
+                       help="which model (reactor: the plan-aware reactor)")
     train.add_argument("--data", type=Path, required=True, help="dataset directory (from `generate`)")
     train.add_argument("--out", type=Path, required=True, help="run directory: last.pt, <kind>.pt, history.json")
     train.add_argument("--preset", choices=("cpu", "paper"), default="cpu", help="model, feature and schedule sizes")
@@ -308,11 +323,14 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--feature-cache", type=Path, metavar="DIR",
                        help="read the samples from memory-mapped caches in DIR (built there on first use, reused "
                             "after; a cache of another dataset or feature config is an error)")
+    train.add_argument("--counterfactual-data", type=Path, nargs="+", metavar="DIR", default=(),
+                       help="reactor: also train on these counterfactual-variant datasets (`m2i-sim generate "
+                            "--counterfactual K` with the same --episodes and --seed as --data)")
     train.add_argument("--resume", action="store_true", help="continue the run in --out from its last.pt")
     train.add_argument("--quiet", action="store_true", help="no progress bars")
     train.set_defaults(handler=_train)
 
-    train_all = commands.add_parser("train-all", help="generate the default dataset and train all four models")
+    train_all = commands.add_parser("train-all", help="generate the default dataset and train every model (the paper's three, Baseline Joint, the plan-aware reactor)")
     train_all.add_argument("--out", type=Path, default=Path("runs/train-all"), help="default runs/train-all")
     train_all.add_argument("--episodes", type=int, default=4000, help="scenes to generate (default 4000)")
     train_all.add_argument("--seed", type=int, default=0, help="first episode seed (default 0)")
@@ -320,6 +338,8 @@ def build_parser() -> argparse.ArgumentParser:
     train_all.add_argument("--epochs", type=int, help="epochs per model (default: the preset's)")
     train_all.add_argument("--preset", choices=("cpu", "paper"), default="cpu", help="sizes (default cpu)")
     train_all.add_argument("--max-samples", type=int, help="use only the first N training samples per model")
+    train_all.add_argument("--counterfactual-variants", type=int, default=1, metavar="K",
+                           help="counterfactual variants per scene generated for the reactor model (default 1)")
     train_all.add_argument("--ship", action="store_true",
                            help="copy the checkpoints into the package (m2i_sim/checkpoints/, at most 25 MB)")
     train_all.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -328,7 +348,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev = commands.add_parser("evaluate", help="evaluate M2I and baselines on a dataset split (paper Tables 1 and 3)")
     ev.add_argument("--data", type=Path, required=True, help="dataset directory (from `m2i-sim generate`)")
     ev.add_argument("--checkpoints", type=Path, default=None,
-                    help="directory with relation.pt, marginal.pt, conditional.pt [, joint.pt] "
+                    help="directory with relation.pt, marginal.pt, conditional.pt [, joint.pt, reactor.pt] "
                          "(default: the shipped m2i_sim/checkpoints/)")
     ev.add_argument("--json", type=Path, required=True, help="where to write the metrics (JSON, written atomically)")
     ev.add_argument("--split", default="test", help="dataset split, or all (default test)")

@@ -19,16 +19,18 @@ from m2i_sim.studies.sweep import TIMING_KEYS
 from m2i_sim.viz.recording import recording_content
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
-# At the roundabout entry the reactor's most likely modes run into the circulating car's plan, so the
-# default mode choice (clear_of_plans) drives fallback plans there: the safety layer acts.
+# At the roundabout entry the paper reactor's most likely modes run into the circulating car's plan, so
+# the default mode choice (clear_of_plans) drives fallback plans there: the safety layer acts. (The
+# plan-aware reactor waits at the entry by itself; these tests are about the guard, so they name the
+# paper's reactor.)
 ROUNDABOUT = SCENARIOS / "roundabout_entry.toml"
 
 
 def _rollout(tmp_path: Path, name: str, *options: str) -> tuple[dict, dict[str, list[dict]]]:
-    """`m2i-sim rollout` of the roundabout with the m2i reactor: (its JSON, its recording's content)."""
+    """`m2i-sim rollout` of the roundabout with the paper's m2i reactor: (its JSON, its recording's content)."""
     out, rrd = tmp_path / f"{name}.json", tmp_path / f"{name}.rrd"
-    assert main(["rollout", str(ROUNDABOUT), "--policy", "m2i", "--json", str(out), "--rrd", str(rrd),
-                 *options]) == 0
+    assert main(["rollout", str(ROUNDABOUT), "--policy", "m2i", "--reactor", "paper", "--json", str(out),
+                 "--rrd", str(rrd), *options]) == 0
     return json.loads(out.read_text()), recording_content(rrd)
 
 

@@ -70,8 +70,8 @@ def test_rollout_scores_fidelity_against_the_oracle(tmp_path):
 
 
 def test_rollout_prints_the_reactors_fallbacks_and_yields(capsys):
-    # at the roundabout entry every predicted mode of the M2I reactor runs into the circulating car's plan
-    assert main(["rollout", str(SCENARIOS / "roundabout_entry.toml"), "--policy", "m2i"]) == 0
+    # at the roundabout entry every predicted mode of the paper's M2I reactor runs into the circulating car's plan
+    assert main(["rollout", str(SCENARIOS / "roundabout_entry.toml"), "--policy", "m2i", "--reactor", "paper"]) == 0
     printed = capsys.readouterr().out
     assert "fallback: no predicted mode of entering stays clear of circulating's plan" in printed
     assert "yield: entering slows below" in printed

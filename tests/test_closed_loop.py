@@ -11,7 +11,7 @@ import pytest
 from highway_env.vehicle.behavior import IDMVehicle
 
 from m2i_sim.errors import ScenarioError
-from m2i_sim.policies.learned import LearnedPolicyConfig, M2IReactorPolicy, ModeChoice
+from m2i_sim.policies.learned import LearnedPolicyConfig, M2IReactorPolicy, ModeChoice, Reactor
 from m2i_sim.policies.perturbations import StopAndWait
 from m2i_sim.policies.plan import Plan
 from m2i_sim.policies.route_tracking import RouteProgress
@@ -102,29 +102,37 @@ def _travelled(result, agent):
     return float(np.linalg.norm(np.diff(xy, axis=0), axis=1).sum())
 
 
-def test_m2i_rollouts_are_deterministic_and_batch_exactly(left_turn, predictor):
+@pytest.mark.parametrize("reactor", list(Reactor))
+def test_m2i_rollouts_are_deterministic_and_batch_exactly(left_turn, predictor, reactor):
     config = RolloutConfig(horizon_steps=30)
-    a = rollout(left_turn, make_policies(left_turn, PolicyKind.M2I, predictor=predictor), config)
-    b = rollout(left_turn, make_policies(left_turn, PolicyKind.M2I, predictor=predictor), config)
+    learned = LearnedPolicyConfig(reactor=reactor)
+
+    def policies(scene):
+        return make_policies(scene, PolicyKind.M2I, predictor=predictor, learned=learned)
+
+    a = rollout(left_turn, policies(left_turn), config)
+    b = rollout(left_turn, policies(left_turn), config)
     assert np.array_equal(a.x_m, b.x_m) and np.array_equal(a.y_m, b.y_m)
     other = left_turn.with_plan(StopAndWait(at_m=20.0, wait_s=3.0).apply(left_turn.influencer_plan))
-    single = rollout(other, make_policies(other, PolicyKind.M2I, predictor=predictor), config)
-    batched = rollout_batched([(left_turn, make_policies(left_turn, PolicyKind.M2I, predictor=predictor), config),
-                               (other, make_policies(other, PolicyKind.M2I, predictor=predictor), config)])
+    single = rollout(other, policies(other), config)
+    batched = rollout_batched([(left_turn, policies(left_turn), config), (other, policies(other), config)])
     assert np.allclose(batched[0].xy_m, a.xy_m, atol=1e-4)
     assert np.allclose(batched[1].xy_m, single.xy_m, atol=1e-4)
     replans = [r for r in a.replans if r.agent == left_turn.reactor]
     assert [r.step for r in replans] == list(range(CURRENT_INDEX, CURRENT_INDEX + 30, 5))  # 2 Hz
     assert all(r.influencer == left_turn.influencer and "relation" in r.debug for r in replans)
-    # The relation predictor gates the conditioning: it conditions exactly when it names the pair's
-    # influencer as the influencer.
     for r in replans:
         gated = r.debug["relation"] == f"Relation(influencer={left_turn.influencer}, reactor={left_turn.reactor})"
-        assert (r.debug["conditioned_on"] == left_turn.influencer) == gated
+        if reactor is Reactor.PAPER:
+            # The relation predictor gates the conditioning: it conditions exactly when it names the pair's
+            # influencer as the influencer.
+            assert (r.debug["conditioned_on"] == left_turn.influencer) == gated
+        else:  # the plan-aware reactor always reads the plan; its relation is an output, not a gate
+            assert r.debug["conditioned_on"] == left_turn.influencer and r.debug["relation_log_probs"].shape == (3,)
 
 
 def test_without_gating_the_reactor_always_conditions(left_turn, predictor):
-    learned = LearnedPolicyConfig(gate_by_relation=False, replan_hz=10.0)
+    learned = LearnedPolicyConfig(gate_by_relation=False, replan_hz=10.0, reactor=Reactor.PAPER)
     result = rollout(left_turn, make_policies(left_turn, PolicyKind.M2I, predictor=predictor, learned=learned),
                      RolloutConfig(horizon_steps=5))
     replans = [r for r in result.replans if r.agent == left_turn.reactor]
@@ -287,10 +295,11 @@ def test_graph_from_edges_breaks_the_weakest_edge_of_a_cycle():
 
 def test_the_score_counts_the_reactors_fallback_replans(predictor):
     scene = load_spec(SCENARIOS / "roundabout_entry.toml")
-    result = rollout(scene, make_policies(scene, PolicyKind.M2I, predictor=predictor))
+    paper = LearnedPolicyConfig(reactor=Reactor.PAPER)
+    result = rollout(scene, make_policies(scene, PolicyKind.M2I, predictor=predictor, learned=paper))
     choices = [rp.debug["fallback"] for rp in result.replans if rp.agent == scene.reactor]
     used = sum(choice is not None for choice in choices)
-    assert 0 < used < len(choices)  # at the entry every predicted mode runs into the circulating car
+    assert 0 < used < len(choices)  # at the entry every predicted mode of the paper reactor runs into the circulating car
     score = score_rollout(scene, result).as_dict()
     assert score["reactor_fallback_share"] == pytest.approx(used / len(choices))
     oracle = rollout(scene, make_policies(scene, PolicyKind.ORACLE))

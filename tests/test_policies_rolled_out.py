@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from m2i_sim.cli import main
-from m2i_sim.policies.learned import LearnedPolicyConfig
+from m2i_sim.policies.learned import LearnedPolicyConfig, Reactor
 from m2i_sim.policies.perturbations import StopAndWait
 from m2i_sim.predict.m2i import M2IPredictor
 from m2i_sim.sim.rollout import rollout, rollout_batched
@@ -101,7 +101,10 @@ def test_suite_runs_both_learned_reactors_as_single_rollouts_would(tmp_path, pre
     specs = tmp_path / "specs"
     specs.mkdir()
     shutil.copy(SCENARIOS / "roundabout_entry.toml", specs)
-    config = SuiteConfig(seed=2, variants_per_spec=2, policies=(PolicyKind.M2I, PolicyKind.MARGINAL, PolicyKind.ORACLE))
+    # the paper's reactor: at this entry its modes run into the circulating car, so the guard acts
+    paper = LearnedPolicyConfig(reactor=Reactor.PAPER)
+    config = SuiteConfig(seed=2, variants_per_spec=2, policies=(PolicyKind.M2I, PolicyKind.MARGINAL, PolicyKind.ORACLE),
+                         learned=paper)
     result = run_suite(specs, config)
     assert result["num_rollouts"] == 2 * 3
     rows = {(r["policy"], r["variant"]): r for r in result["rollouts"]}
@@ -111,7 +114,7 @@ def test_suite_runs_both_learned_reactors_as_single_rollouts_would(tmp_path, pre
     reference = rollout(scene, make_policies(scene, PolicyKind.ORACLE))
     area = scene_drivable_area(scene)
     for kind in (PolicyKind.M2I, PolicyKind.MARGINAL):
-        expected = score_rollout(scene, _roll(scene, kind, predictor), reference, area).as_dict()
+        expected = score_rollout(scene, _roll(scene, kind, predictor, paper), reference, area).as_dict()
         row = rows[(kind.value, 0)]
         for key in ("fidelity_ade_m", "min_gap_m", "reactor_fallback_share"):
             assert row[key] == pytest.approx(expected[key], abs=1e-4), (kind, key)

@@ -29,7 +29,7 @@ def tiny_config(features: FeatureConfig) -> ModelConfig:
 
 def write_checkpoints(directory, kinds=("relation", "marginal", "conditional"), seed=0):
     for i, kind in enumerate(kinds):
-        features = FeatureConfig.cpu(conditional=kind == "conditional")
+        features = FeatureConfig.cpu(conditional=kind in ("conditional", "reactor"))
         config = tiny_config(features)
         torch.manual_seed(seed + i)
         save_checkpoint(directory / f"{kind}.pt", build_model(kind, config), kind, config,

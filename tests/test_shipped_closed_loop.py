@@ -1,4 +1,5 @@
-"""The shipped M2I reactor in closed loop: on two bundled specs it drives like the oracle reactor.
+"""The shipped M2I reactors (the paper's, the default, and the plan-aware one) in closed loop: on two
+bundled specs each drives like the oracle reactor.
 
 For each case (a spec under its own influencer plan, and under a plan where the influencer stops
 short, so that the oracle reactor goes first) the shipped m2i reactor and the oracle reactor (the
@@ -6,8 +7,9 @@ true counterfactual response) are rolled out under the same plan and scored as t
 them (`studies.scoring.score_rollout`). The m2i reactor must not collide, must pass the conflict
 area in the oracle's order, and stay near the oracle's trajectory.
 
-Measured with the shipped checkpoints (mean distance to the oracle reactor): unprotected_left 2.03 m
-(own plan) and 2.57 m (stop); four_way_crossing 1.26 m and 2.27 m. Randomly initialised models of the
+Measured with the shipped checkpoints (mean distance to the oracle reactor), the paper's reactor:
+unprotected_left 2.03 m (own plan) and 2.57 m (stop); four_way_crossing 1.26 m and 2.27 m. Randomly
+initialised models of the
 same configs (torch seed 0): 33.8, 32.1, 27.6 and 13.5 m, and on both own plans the random reactor
 goes first where the oracle yields. The cases cover both orders, so neither "always yield" nor
 "always go" passes.
@@ -20,6 +22,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from m2i_sim.policies.learned import LearnedPolicyConfig, Reactor
 from m2i_sim.policies.perturbations import Compose, Perturbation, StopAndWait
 from m2i_sim.predict import M2IPredictor
 from m2i_sim.sim.rollout import rollout
@@ -44,14 +47,17 @@ def predictor() -> M2IPredictor:
     return M2IPredictor.from_checkpoints()
 
 
+@pytest.mark.parametrize("reactor", list(Reactor), ids=[r.value for r in Reactor])
 @pytest.mark.parametrize("spec, perturbation, oracle_first", CASES,
                          ids=[f"{spec}-{'own-plan' if p == Compose(()) else 'stop-short'}" for spec, p, _ in CASES])
 def test_shipped_m2i_reactor_passes_in_the_oracles_order(predictor: M2IPredictor, spec: str,
-                                                         perturbation: Perturbation, oracle_first: int) -> None:
+                                                         perturbation: Perturbation, oracle_first: int,
+                                                         reactor: Reactor) -> None:
     base = load_spec(SCENARIOS / f"{spec}.toml")
     scene = base.with_plan(perturbation.apply(base.influencer_plan))
     oracle = rollout(scene, make_policies(scene, PolicyKind.ORACLE))
-    learned = rollout(scene, make_policies(scene, PolicyKind.M2I, predictor=predictor))
+    learned = rollout(scene, make_policies(scene, PolicyKind.M2I, predictor=predictor,
+                                           learned=LearnedPolicyConfig(reactor=reactor)))
     area = scene_drivable_area(scene)
     assert not score_rollout(scene, oracle, None, area).reactor_collided
     score = score_rollout(scene, learned, oracle, area)

@@ -204,8 +204,11 @@ def test_train_all_end_to_end_and_ship(tmp_path, dataset, capsys):
     ship = tmp_path / "package_checkpoints"
     report = train_all(out, episodes=EPISODES, seed=SEED, workers=1, epochs=1, max_samples=2, ship=True,
                        ship_target=ship, progress=False)
-    kinds = ["relation", "marginal", "conditional", "joint"]
+    kinds = ["relation", "marginal", "conditional", "joint", "reactor"]
     assert set(report["val"]) == set(kinds) and report["seconds"]["total"] > 0
+    assert (out / "data-counterfactual-1" / "manifest.json").is_file()  # the reactor's variants
+    reactor_meta = load_checkpoint(out / "checkpoints" / "reactor.pt", expected_kind="reactor")[1]
+    assert reactor_meta["extra"]["counterfactual_data"][0]["episodes"] == EPISODES
     assert json.loads((out / "train_all.json").read_text())["samples"]["joint"]["train"] == 2
     for kind in kinds:
         load_checkpoint(out / "checkpoints" / f"{kind}.pt", expected_kind=kind)

@@ -6,6 +6,10 @@
 - marginal: each interacting agent as target (the other as `other`), no conditioning.
 - conditional: target = the reactor, conditioned on the influencer's ground-truth future (teacher
   forcing); only scenes with a known, non-NONE relation.
+- reactor (the plan-aware reactor, `models/reactor.py`): each interacting agent that the scene lists in
+  `tracks_to_predict` as target, conditioned on the other's ground-truth future, with the label of
+  the ordered pair (target, other); every scene with a known relation, NONE included. A counterfactual
+  variant lists only its responder (the agent that reacted to the changed plan).
 """
 
 from __future__ import annotations
@@ -56,3 +60,23 @@ def conditional_samples(scene: Scenario, config: FeatureConfig) -> list[AgentSam
     future, valid = ground_truth_future(scene, influencer)
     return [build_sample(scene, reactor, config, influencer_future_xy_m=future, influencer_future_valid=valid,
                          other=influencer)]
+
+
+def reactor_samples(scene: Scenario, config: FeatureConfig) -> list[AgentSample]:
+    """The plan-aware reactor's samples: each interacting agent in `tracks_to_predict` given the other's
+    true future (both agents of a base scene; a counterfactual variant's responder), or [] when the
+    relation is unknown."""
+    if not config.conditional:
+        raise SpecError("FeatureConfig.conditional: reactor samples need a conditional config")
+    if scene.relation is None:
+        return []
+    pair = [int(i) for i in scene.interacting]
+    listed = {int(i) for i in scene.tracks_to_predict}
+    samples = []
+    for target, other in ((pair[0], pair[1]), (pair[1], pair[0])):
+        if target not in listed:
+            continue
+        future, valid = ground_truth_future(scene, other)
+        samples.append(build_sample(scene, target, config, influencer_future_xy_m=future,
+                                    influencer_future_valid=valid, other=other))
+    return samples

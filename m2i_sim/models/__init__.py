@@ -13,8 +13,9 @@ from m2i_sim.models.checkpoint import (FORMAT_VERSION, ModelKind, build_model, l
 from m2i_sim.models.config import ModelConfig
 from m2i_sim.models.dense_tnt import nms_radius_m, select_goals_nms
 from m2i_sim.models.predictors import RelationPredictor, TrajectoryPredictor, check_batch, to_tensors
+from m2i_sim.models.reactor import ReactorPredictor
 
 __all__ = [
-    "FORMAT_VERSION", "ModelConfig", "ModelKind", "RelationPredictor", "TrajectoryPredictor", "build_model",
+    "FORMAT_VERSION", "ModelConfig", "ModelKind", "ReactorPredictor", "RelationPredictor", "TrajectoryPredictor", "build_model",
     "check_batch", "load_checkpoint", "nms_radius_m", "save_checkpoint", "select_goals_nms", "to_tensors",
 ]

@@ -1,7 +1,7 @@
 """Checkpoints: one torch file holding the weights with the config and kind that built them.
 
 Layout (plain types only, so `torch.load(weights_only=True)` reads it):
-  {"format_version": int, "kind": "relation" | "marginal" | "conditional" | "joint", "config": dict,
+  {"format_version": int, "kind": "relation" | "marginal" | "conditional" | "joint" | "reactor", "config": dict,
    "state_dict": {name: tensor}, "extra": dict}
 Written atomically (temporary file in the same folder, then `os.replace`): a crash never leaves a
 half-written checkpoint under the real name. Every problem on load is a `CheckpointError` naming
@@ -22,18 +22,20 @@ from m2i_sim.errors import CheckpointError, SpecError
 from m2i_sim.models.config import ModelConfig
 from m2i_sim.models.joint_baseline import JointBaselinePredictor
 from m2i_sim.models.predictors import RelationPredictor, TrajectoryPredictor
+from m2i_sim.models.reactor import ReactorPredictor
 
 FORMAT_VERSION = 1
 REQUIRED_KEYS = ("format_version", "kind", "config", "state_dict", "extra")
 
 
 class ModelKind(str, enum.Enum):
-    """Which of the three M2I predictors a checkpoint holds; stored by value."""
+    """Which model a checkpoint holds (the three M2I predictors, Baseline Joint, the plan-aware reactor); stored by value."""
 
     RELATION = "relation"
     MARGINAL = "marginal"
     CONDITIONAL = "conditional"
     JOINT = "joint"  # the Baseline Joint model (models/joint_baseline.py)
+    REACTOR = "reactor"  # the plan-aware reactor (models/reactor.py)
 
 
 def build_model(kind: ModelKind | str, config: ModelConfig) -> nn.Module:
@@ -41,6 +43,8 @@ def build_model(kind: ModelKind | str, config: ModelConfig) -> nn.Module:
     kind = ModelKind(kind)
     if kind is ModelKind.JOINT:
         return JointBaselinePredictor(config)
+    if kind is ModelKind.REACTOR:
+        return ReactorPredictor(config)
     return RelationPredictor(config) if kind is ModelKind.RELATION else TrajectoryPredictor(config)
 
 

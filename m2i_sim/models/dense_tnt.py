@@ -238,6 +238,12 @@ class DenseTNTHead(nn.Module):
 
     def loss(self, context: torch.Tensor, polylines: torch.Tensor, polyline_mask: torch.Tensor,
              t: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
+        loss, metrics, _ = self.loss_and_goal_log_probs(context, polylines, polyline_mask, t)
+        return loss, metrics
+
+    def loss_and_goal_log_probs(self, context: torch.Tensor, polylines: torch.Tensor, polyline_mask: torch.Tensor,
+                                t: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float], torch.Tensor]:
+        """`loss`, and the goal log-probs (B, G) it scored (for a caller that adds terms on predicted goals)."""
         log_probs = self.goal_log_probs(context, polylines, polyline_mask, t["goals_m"], t["goal_mask"])  # (B, G)
         target = t["goal_target"]  # (B,)
         has_goal = target >= 0  # (B,)
@@ -256,7 +262,7 @@ class DenseTNTHead(nn.Module):
             ade = (final * valid).sum() / valid.sum().clamp(min=1)
         metrics = {"goal_nll": float(goal_nll.detach()), "trajectory_smooth_l1": float(trajectory_loss.detach()),
                    "goal_top1": float(top1), "teacher_forced_ade_m": float(ade)}
-        return goal_nll + trajectory_loss, metrics
+        return goal_nll + trajectory_loss, metrics, log_probs
 
     @torch.inference_mode()
     def predict(self, context: torch.Tensor, polylines: torch.Tensor, polyline_mask: torch.Tensor,

@@ -7,9 +7,16 @@ and when none does, braking to a stop or holding the speed if that stays clear; 
 likely; or one sampled, seeded) and returns it as a `Plan`.
 
 The `m2i` reactor conditions on its influencer's current plan: the 80 future positions the plan
-says the influencer will take from now. By default the relation predictor runs first and decides
-whether to condition at all (if it calls the pair NONE, or names this agent the influencer, the
-reactor falls back to its marginal prediction, as M2I does for a NONE or swapped relation).
+says the influencer will take from now. Two reactors answer (`Reactor`):
+  - `PLAN_AWARE`: the plan-aware reactor model (`models/reactor.py`), one forward per replan,
+    conditioned on the plan in every case: it was trained to go first when the plan leaves room, to
+    yield when it does not, and to ignore a plan that does not touch it (not yet the default: it agrees
+    with the oracle more often on who passes first, but its trajectories are further from the oracle's;
+    README, Closed loop);
+  - `PAPER` (the default): the paper's models. By default the relation predictor runs first and decides whether to
+    condition at all (if it calls the pair NONE, or names this agent the influencer, the reactor falls
+    back to its marginal prediction, as M2I does for a NONE or swapped relation), then the
+    conditional predictor, which saw only reactors in training.
 
 Model calls are split up (`relation_item`, then `query`, then `finish` with the prediction) so that
 a simulator can gather the queries of many agents, or of many what-if variants, into one batched
@@ -21,10 +28,11 @@ from __future__ import annotations
 import dataclasses
 import enum
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 
-from m2i_sim.errors import SpecError
+from m2i_sim.errors import CheckpointError, SpecError
 from m2i_sim.features import SampleBase, prepare_sample, window_from_states
 from m2i_sim.policies.perturbations import along_path
 from m2i_sim.policies.plan import Plan
@@ -50,6 +58,13 @@ class ModeChoice(enum.Enum):
     CLEAR_OF_PLANS = "clear_of_plans"
 
 
+class Reactor(enum.Enum):
+    """Which model answers the m2i reactor's question "what do I do, given the influencer's plan?"."""
+
+    PAPER = "paper"  # the paper's relation gate, then the conditional (or the marginal) predictor
+    PLAN_AWARE = "plan_aware"  # the plan-aware reactor: one forward, conditioned in every case
+
+
 @dataclasses.dataclass(frozen=True)
 class LearnedPolicyConfig:
     """How a learned policy replans.
@@ -57,8 +72,9 @@ class LearnedPolicyConfig:
     replan_hz: replanning rate, 1 to 10 Hz (2 Hz: every 5 steps at 10 Hz).
     mode: which of the model's samples becomes the plan.
     seed: the generator for `ModeChoice.SAMPLE`.
-    gate_by_relation: m2i only: run the relation predictor first and condition only when it names
-      this agent's influencer as the influencer (else predict marginally).
+    reactor: m2i only: the paper's models (default) or the plan-aware reactor model.
+    gate_by_relation: m2i with the paper's reactor only: run the relation predictor first and condition
+      only when it names this agent's influencer as the influencer (else predict marginally).
     follow_route: where the agent has a known route, keep the model's progress over time (how far
       it drives by when: the interactive decision) and take the path from the route, so that
       prediction noise across the lane does not accumulate in the closed loop. False: the raw
@@ -70,12 +86,15 @@ class LearnedPolicyConfig:
     seed: int = 0
     gate_by_relation: bool = True
     follow_route: bool = True
+    reactor: Reactor = Reactor.PAPER
 
     def __post_init__(self) -> None:
         if not MIN_REPLAN_HZ <= float(self.replan_hz) <= MAX_REPLAN_HZ:
             raise SpecError(f"replan_hz: expected {MIN_REPLAN_HZ} to {MAX_REPLAN_HZ} Hz, got {self.replan_hz}")
         if not isinstance(self.mode, ModeChoice):
             raise SpecError(f"mode: expected a ModeChoice, got {self.mode!r}")
+        if not isinstance(self.reactor, Reactor):
+            raise SpecError(f"reactor: expected a Reactor, got {self.reactor!r}")
 
     def every_steps(self, dt_s: float) -> int:
         return max(1, round(1.0 / (self.replan_hz * dt_s)))
@@ -252,9 +271,17 @@ class MarginalPolicy(LearnedPolicy):
 
 
 class M2IReactorPolicy(LearnedPolicy):
-    """The M2I reactor: the conditional predictor given the influencer's plan."""
+    """The M2I reactor given the influencer's plan: the paper's relation gate and conditional predictor,
+    or the plan-aware reactor model (`LearnedPolicyConfig.reactor`)."""
 
     name = "m2i"
+
+    def __init__(self, predictor: M2IPredictor, config: LearnedPolicyConfig | None = None) -> None:
+        super().__init__(predictor, config)
+        if self.config.reactor is Reactor.PLAN_AWARE and not predictor.has_reactor:
+            where = predictor.checkpoint_dir if predictor.checkpoint_dir is not None else "the predictor"
+            raise CheckpointError(f"{where}: no plan-aware reactor (reactor.pt) for the m2i policy; train one "
+                                  f"with `m2i-sim train reactor`, or use the paper's reactor (--reactor paper)")
 
     def _conditioning(self, obs: Observation) -> int | None:
         """The influencer whose plan this reactor may condition on (None: predict marginally)."""
@@ -264,13 +291,13 @@ class M2IReactorPolicy(LearnedPolicy):
     def relation_item(self, obs: Observation) -> tuple[Scenario, tuple[int, int]] | None:
         """The (window, ordered pair) the relation gate asks about, or None when there is no gate."""
         influencer = self._conditioning(obs)
-        if influencer is None or not self.config.gate_by_relation:
+        if influencer is None or not self.config.gate_by_relation or self.config.reactor is Reactor.PLAN_AWARE:
             return None
         return self.window(obs, influencer), (self.agent, influencer)
 
     def query(self, obs: Observation, relation_log_probs: np.ndarray | None = None,
               window: Scenario | None = None, base: SampleBase | None = None
-              ) -> tuple[ConditionalQuery | MarginalQuery, dict]:
+              ) -> tuple[ConditionalQuery | PlanQuery | MarginalQuery, dict]:
         """The model query for this replan; with the gate on, `relation_log_probs` ((3,), the relation
         model's answer to `relation_item`, whose `window` is reused, and `base`, its prepared features,
         if given) decides whether to condition (computed here if not given)."""
@@ -280,6 +307,11 @@ class M2IReactorPolicy(LearnedPolicy):
             return MarginalQuery(self.window(obs, other), self.agent, other), {"conditioned_on": None}
         scene = window if window is not None else self.window(obs, influencer)
         debug: dict = {"conditioned_on": influencer}
+        dt = self.context.dt_s if self.context else 0.1
+        times = obs.t_s + dt * np.arange(1, NUM_FUTURE_STEPS + 1)
+        if self.config.reactor is Reactor.PLAN_AWARE:
+            future_xy, covered = obs.plans[influencer].positions_at(times)
+            return PlanQuery(ConditionalQuery(scene, self.agent, influencer, future_xy, covered, base)), debug
         if self.config.gate_by_relation:
             if relation_log_probs is None:
                 relation_log_probs = self.predictor.relation_log_probs([(scene, (self.agent, influencer))])[0]
@@ -289,8 +321,6 @@ class M2IReactorPolicy(LearnedPolicy):
             if relation.is_none or relation.reactor != self.agent:
                 debug["conditioned_on"] = None
                 return MarginalQuery(scene, self.agent, influencer, base), debug
-        dt = self.context.dt_s if self.context else 0.1
-        times = obs.t_s + dt * np.arange(1, NUM_FUTURE_STEPS + 1)
         future_xy, covered = obs.plans[influencer].positions_at(times)
         return ConditionalQuery(scene, self.agent, influencer, future_xy, covered, base), debug
 
@@ -298,9 +328,16 @@ class M2IReactorPolicy(LearnedPolicy):
         return act_batched([(self, observation)])[0]
 
 
+class PlanQuery(NamedTuple):
+    """A query for the plan-aware reactor model (the same fields as the paper's conditional query)."""
+
+    query: ConditionalQuery
+
+
 def act_batched(items: Sequence[tuple[LearnedPolicy, Observation]]) -> list[PolicyOutput]:
     """Replan many learned policies with one forward per model (they must share a predictor): one
-    relation forward for every gated reactor, then one conditional and one marginal forward."""
+    plan-aware reactor forward for every plan-aware reactor; for the paper's reactors one relation
+    forward for every gated one, then one conditional forward; one marginal forward."""
     if not items:
         return []
     predictor = items[0][0].predictor
@@ -319,11 +356,18 @@ def act_batched(items: Sequence[tuple[LearnedPolicy, Observation]]) -> list[Poli
         relation_lp[i] = lp
     queries = [policy.query(obs, relation_lp[i], asks[i][0] if asks[i] is not None else None,  # type: ignore[attr-defined]
                             bases[i]) for i, (policy, obs) in enumerate(items)]
+    plan_aware = [i for i, (q, _) in enumerate(queries) if isinstance(q, PlanQuery)]
     conditional = [i for i, (q, _) in enumerate(queries) if isinstance(q, ConditionalQuery)]
     marginal = [i for i, (q, _) in enumerate(queries) if isinstance(q, MarginalQuery)]
     predictions: list[MarginalPrediction | None] = [None] * len(items)
     for i, p in zip(conditional, predictor.conditionals([queries[i][0] for i in conditional])):
         predictions[i] = p
+    for i, response in zip(plan_aware, predictor.responses([queries[i][0].query for i in plan_aware])):
+        policy = items[i][0]
+        predictions[i] = response.prediction
+        relation = Relation.from_label(RelationLabel(int(np.argmax(response.relation_log_probs))), policy.agent,
+                                       queries[i][0].query.influencer)
+        queries[i][1].update(relation=str(relation), relation_log_probs=response.relation_log_probs)
     for i, p in zip(marginal, predictor.marginals([queries[i][0] for i in marginal])):
         predictions[i] = p
     return [policy.finish(obs, predictions[i], queries[i][1])  # type: ignore[arg-type]

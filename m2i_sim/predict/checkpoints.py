@@ -3,6 +3,7 @@
 Layout of a checkpoint directory (what `m2i-sim train-all` writes):
   relation.pt, marginal.pt, conditional.pt   required (`m2i_sim.models.save_checkpoint` files)
   joint.pt                                   optional, the Baseline Joint model
+  reactor.pt                                 optional, the plan-aware reactor (`m2i-sim train reactor`)
 Each file's `extra["feature_config"]` holds every `FeatureConfig` field as a plain dict; the models
 are only usable with features built by that config, so it is rebuilt here and checked against the
 model's own config (`m2i_sim.training.config.feature_config_from_dict`). The package's shipped
@@ -27,6 +28,7 @@ DEFAULT_CHECKPOINT_DIR = Path(__file__).resolve().parent.parent / "checkpoints"
 CHECKPOINT_FILES = {ModelKind.RELATION: "relation.pt", ModelKind.MARGINAL: "marginal.pt",
                     ModelKind.CONDITIONAL: "conditional.pt"}
 JOINT_FILE = "joint.pt"
+REACTOR_FILE = "reactor.pt"
 HOW_TO_GET = "pass --checkpoints DIR or run `m2i-sim train-all --ship`"
 
 

@@ -9,6 +9,11 @@ For an ordered pair (a, b) of a scene:
 `predict_pairs` does the same for many pairs with one forward per model for all of them, which is
 what evaluation and the closed loop use. The lower-level steps (`relation_log_probs`, `marginals`,
 `conditionals`, `combine_*`) are public so that evaluation can reuse every forward it needs.
+
+With a plan-aware reactor model (`reactor.pt`, `models/reactor.py`), `responses` answers "what does
+this agent do given the other's plan?" in one forward: the agent's samples and the pair's relation
+given the plan. The closed loop's default m2i reactor asks that; the paper's three models stay for
+joint prediction and as the `paper` reactor.
 """
 
 from __future__ import annotations
@@ -21,10 +26,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from m2i_sim.errors import ScenarioError, SpecError
+from m2i_sim.errors import CheckpointError, ScenarioError, SpecError
 from m2i_sim.features import AgentSample, FeatureConfig, SampleBase, build_sample, collate
-from m2i_sim.models import ModelKind, RelationPredictor, TrajectoryPredictor
-from m2i_sim.predict.checkpoints import (CHECKPOINT_FILES, check_model_features, checkpoint_dir,
+from m2i_sim.models import ModelKind, ReactorPredictor, RelationPredictor, TrajectoryPredictor
+from m2i_sim.predict.checkpoints import (CHECKPOINT_FILES, REACTOR_FILE, check_model_features, checkpoint_dir,
                                          load_model_and_features)
 from m2i_sim.predict.selector import select_joint, select_product
 from m2i_sim.predict.types import JointPrediction, MarginalPrediction
@@ -53,6 +58,14 @@ class ConditionalQuery(NamedTuple):
     influencer_future_xy_m: np.ndarray
     influencer_future_valid: np.ndarray | None = None
     base: SampleBase | None = None
+
+
+class ReactorResponse(NamedTuple):
+    """The plan-aware reactor's answer to a `ConditionalQuery`: the reactor's samples (scene frame) and
+    (3,) log-probs over `RelationLabel` of (reactor, influencer) given the influencer's future."""
+
+    prediction: MarginalPrediction
+    relation_log_probs: np.ndarray
 
 
 def sample_of(base: SampleBase | None, scene: Scenario, agent: int, config: FeatureConfig, other: int | None,
@@ -141,12 +154,15 @@ class M2IPredictor:
       max_batch: the most samples per model call (larger requests are split; pick it above the
         N * pairs of a typical request so that a pair's N conditional queries go in one forward).
       checkpoint_dir: where the models came from (reported by evaluation), if from disk.
+      reactor_model, reactor_features: the plan-aware reactor and its (conditional) feature config, or
+        None when there is none (then `responses` raises).
     """
 
     def __init__(self, relation_model: RelationPredictor, marginal_model: TrajectoryPredictor,
                  conditional_model: TrajectoryPredictor, relation_features: FeatureConfig,
                  marginal_features: FeatureConfig, conditional_features: FeatureConfig, *,
-                 num_joint_samples: int = 6, max_batch: int = 512, checkpoint_dir: Path | None = None) -> None:
+                 num_joint_samples: int = 6, max_batch: int = 512, checkpoint_dir: Path | None = None,
+                 reactor_model: ReactorPredictor | None = None, reactor_features: FeatureConfig | None = None) -> None:
         for name, model, cls in (("relation_model", relation_model, RelationPredictor),
                                  ("marginal_model", marginal_model, TrajectoryPredictor),
                                  ("conditional_model", conditional_model, TrajectoryPredictor)):
@@ -155,6 +171,12 @@ class M2IPredictor:
         check_model_features(relation_model.config, relation_features, "relation_features", conditional=False)
         check_model_features(marginal_model.config, marginal_features, "marginal_features", conditional=False)
         check_model_features(conditional_model.config, conditional_features, "conditional_features", conditional=True)
+        if (reactor_model is None) != (reactor_features is None):
+            raise SpecError("reactor_model, reactor_features: give both or neither")
+        if reactor_model is not None:
+            if not isinstance(reactor_model, ReactorPredictor):
+                raise SpecError(f"reactor_model: expected a ReactorPredictor, got {type(reactor_model).__name__}")
+            check_model_features(reactor_model.config, reactor_features, "reactor_features", conditional=True)
         for name, value in (("num_joint_samples", num_joint_samples), ("max_batch", max_batch)):
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise SpecError(f"{name}: expected a positive int, got {value!r}")
@@ -167,11 +189,19 @@ class M2IPredictor:
         self.num_joint_samples = num_joint_samples
         self.max_batch = max_batch
         self.checkpoint_dir = checkpoint_dir
+        self.reactor_model = reactor_model.eval() if reactor_model is not None else None
+        self.reactor_features = reactor_features
+
+    @property
+    def has_reactor(self) -> bool:
+        """Whether the plan-aware reactor model is loaded (`responses` works)."""
+        return self.reactor_model is not None
 
     @classmethod
     def from_checkpoints(cls, directory: str | Path | None = None, *, map_location: str = "cpu",
                          num_joint_samples: int = 6, max_batch: int = 512) -> M2IPredictor:
-        """Load relation.pt, marginal.pt and conditional.pt from `directory` (default: the shipped ones).
+        """Load relation.pt, marginal.pt and conditional.pt from `directory` (default: the shipped ones), and
+        reactor.pt, the plan-aware reactor, where the directory has one.
 
         Raises `CheckpointError` naming the directory or file when something is missing or does not fit.
         """
@@ -182,8 +212,12 @@ class M2IPredictor:
                                                          conditional=kind is ModelKind.CONDITIONAL)
             loaded[kind] = (model, features)
         (rel, rel_f), (mar, mar_f), (con, con_f) = (loaded[k] for k in CHECKPOINT_FILES)
+        reactor, reactor_f = None, None
+        if (directory / REACTOR_FILE).is_file():
+            reactor, reactor_f, _ = load_model_and_features(directory / REACTOR_FILE, ModelKind.REACTOR, map_location,
+                                                            conditional=True)
         return cls(rel, mar, con, rel_f, mar_f, con_f, num_joint_samples=num_joint_samples, max_batch=max_batch,
-                   checkpoint_dir=directory)
+                   checkpoint_dir=directory, reactor_model=reactor, reactor_features=reactor_f)
 
     # ------------------------------------------------------------------ the steps, batched
     @torch.inference_mode()
@@ -219,6 +253,34 @@ class M2IPredictor:
                              influencer_future_valid=q.influencer_future_valid)
                    for q in queries]
         return run_trajectory_model(self.conditional_model, self.conditional_features, samples, self.max_batch)
+
+    @torch.inference_mode()
+    def responses(self, queries: Sequence[ConditionalQuery]) -> list[ReactorResponse]:
+        """The plan-aware reactor's samples and relation for each query, one forward per max_batch."""
+        if not queries:
+            return []
+        if self.reactor_model is None or self.reactor_features is None:
+            where = self.checkpoint_dir if self.checkpoint_dir is not None else "this predictor"
+            raise CheckpointError(f"{where}: no plan-aware reactor ({REACTOR_FILE}); train one with `m2i-sim train "
+                                  f"reactor` and put it beside the other checkpoints, or use the paper's reactor "
+                                  f"(--reactor paper)")
+        config = self.reactor_features
+        samples = [sample_of(q.base, q.scene, q.reactor, config, q.influencer,
+                             influencer_future_xy_m=np.asarray(q.influencer_future_xy_m, np.float64),
+                             influencer_future_valid=q.influencer_future_valid)
+                   for q in queries]
+        out: list[ReactorResponse] = []
+        for start in range(0, len(samples), self.max_batch):
+            chunk = samples[start:start + self.max_batch]
+            trajectories, log_probs, relation = self.reactor_model.respond(collate(chunk, config))
+            trajectories = trajectories.cpu().numpy().astype(np.float64)  # (B, N, T_f, 2) agent frames
+            log_probs = log_probs.cpu().numpy().astype(np.float64)
+            relation = relation.cpu().numpy().astype(np.float64)  # (B, 3)
+            for sample, traj, lp, rel in zip(chunk, trajectories, log_probs, relation):
+                prediction = MarginalPrediction(agent=sample.agent, trajectories=sample.frame.points_to_scene(traj),
+                                                log_probs=lp)
+                out.append(ReactorResponse(prediction, rel))
+        return out
 
     # ------------------------------------------------------------------ joint prediction
     def predict_pair(self, scene: Scenario, pair: Sequence[int] | None = None, *,

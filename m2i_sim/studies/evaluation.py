@@ -6,7 +6,10 @@ Result keys (a nested dict that json-dumps as is; undefined numbers are None):
       recall}; relation.by_family.<family>: the same (but labels) for the scenes of one family.
   reactor.{marginal, conditional_gt, conditional_p1}: the ground-truth reactor of scenes with a
       non-NONE true relation, predicted by the marginal model, by the conditional model given the TRUE
-      influencer future, and given the influencer's most likely marginal sample (the true relation).
+      influencer future, and given the influencer's most likely marginal sample (the true relation);
+      reactor.plan_aware_gt (with a plan-aware reactor model): that model given the TRUE influencer future.
+  relation_given_future.{accuracy, num_samples, confusion} (with a plan-aware reactor model): its relation
+      head for both agents of every scene with a known relation, each given the other's TRUE future.
   joint.{cv, marginal, joint, m2i, m2i_gt_relation}: both agents of every scene as K joint samples:
       constant velocity, Baseline Marginal, Baseline Joint (None when unavailable, see `missing`), M2I
       with its predicted relation, and M2I with the true relation (an oracle upper bound of the relation step).
@@ -131,7 +134,10 @@ class _Evaluator:
         self.joint_baseline = joint_baseline
         self.cv = ConstantVelocityPredictor()
         new = lambda: MotionMetricsAccumulator(metrics_config)
-        self.reactor = {name: new() for name in REACTOR_METHODS}
+        self.plan_aware = bool(getattr(predictor, "has_reactor", False))  # a stand-in predictor may have none
+        methods = REACTOR_METHODS + (("plan_aware_gt",) if self.plan_aware else ())
+        self.reactor = {name: new() for name in methods}
+        self.plan_confusion = np.zeros((3, 3), np.int64)  # the plan-aware relation head, [true, predicted]
         self.joint = {name: new() for name in JOINT_METHODS if name != "joint" or joint_baseline is not None}
         self.confusion = np.zeros((3, 3), np.int64)  # [true, predicted]
         self.family_confusion: dict[str, np.ndarray] = {}  # family -> (3, 3) [true, predicted]
@@ -173,6 +179,20 @@ class _Evaluator:
                 keys.append((i, rel.influencer, rel.reactor, "gt"))
         conditional = dict(zip(keys, p.conditionals(queries)))
 
+        # one plan-aware reactor forward: both agents of every labelled scene given the other's true future
+        plan_keys, plan_queries = [], []
+        for i, rel in enumerate(truth if self.plan_aware else []):
+            if rel is None:
+                continue
+            for target, other in (pairs[i], pairs[i][::-1]):
+                future, valid = ground_truth_future(scenes[i], other)
+                plan_queries.append(ConditionalQuery(scenes[i], target, other, future, valid))
+                plan_keys.append((i, target))
+        plan_aware = dict(zip(plan_keys, p.responses(plan_queries))) if plan_queries else {}
+        for (i, target), response in plan_aware.items():
+            other = pairs[i][1] if target == pairs[i][0] else pairs[i][0]
+            self.plan_confusion[int(truth[i].label_for(target, other)), int(np.argmax(response.relation_log_probs))] += 1
+
         def joint_under(i: int, relation: Relation, lp: np.ndarray | None) -> JointPrediction:
             a, b = pairs[i]
             if relation.is_none:
@@ -205,6 +225,8 @@ class _Evaluator:
                 self._add_reactor("conditional_gt", scene, conditional[(i, gt.influencer, gt.reactor, "gt")])
                 self._add_reactor("conditional_p1", scene,
                                   conditional[(i, gt.influencer, gt.reactor, influencer.best)])
+                if (i, gt.reactor) in plan_aware:
+                    self._add_reactor("plan_aware_gt", scene, plan_aware[(i, gt.reactor)].prediction)
 
     def result(self) -> dict[str, Any]:
         relation = {**_relation_summary(self.confusion), "labels": [label.name for label in RelationLabel],
@@ -212,7 +234,13 @@ class _Evaluator:
                                   for family, confusion in sorted(self.family_confusion.items())}}
         joint: dict[str, Any] = {name: _summary(acc) for name, acc in self.joint.items()}
         joint.setdefault("joint", None)
-        return {"relation": relation, "reactor": {name: _summary(acc) for name, acc in self.reactor.items()},
+        out: dict[str, Any] = {}
+        if self.plan_aware:
+            total = int(self.plan_confusion.sum())
+            out["relation_given_future"] = {
+                "accuracy": _number(np.trace(self.plan_confusion) / total) if total else None,
+                "num_samples": total, "confusion": self.plan_confusion.tolist()}
+        return {**out, "relation": relation, "reactor": {name: _summary(acc) for name, acc in self.reactor.items()},
                 "joint": {name: joint[name] for name in JOINT_METHODS},
                 "num_scenes": self.num_scenes, "num_interactive_scenes": self.num_interactive}
 
@@ -330,6 +358,10 @@ def format_tables(result: dict[str, Any]) -> str:
                                           for family, f in rel.get("by_family", {}).items()) or "-"),
              "  by true label (recall): " + ", ".join(f"{label} {_cell(v['recall'], True)} of {v['num_scenes']}"
                                                       for label, v in rel.get("by_label", {}).items()), ""]
+    given = result.get("relation_given_future")
+    if given is not None:
+        lines.insert(-1, f"plan-aware reactor's relation given the other's true future: {_cell(given['accuracy'], True)} "
+                         f"on {given['num_samples']} agents (confusion rows = true: {given['confusion']})")
     lines += _table("reactor (scenes with a true influencer; paper Table 3)", result["reactor"],
                     ("minADE", "minFDE", "MR", "OR", "mAP"))
     lines.append("")

@@ -203,6 +203,8 @@ def run_suite(directory: Path, config: SuiteConfig,
     return {"seed": config.seed, "variants_per_spec": config.variants_per_spec,
             "specs": names, "num_rollouts": len(rows),
             "redrawn_unavoidable_collisions": unavoidable,
+            "learned": {"reactor": config.learned.reactor.value, "mode": config.learned.mode.value,
+                        "gate_by_relation": config.learned.gate_by_relation, "replan_hz": config.learned.replan_hz},
             "policies": summarise(rows, config.policies), "rollouts": rows}
 
 

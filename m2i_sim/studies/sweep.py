@@ -427,10 +427,11 @@ def _models_identity(config: SweepConfig) -> dict[str, Any] | None:
     directory are the same sweep."""
     if not config.learned_policy:
         return None
-    from m2i_sim.predict.checkpoints import CHECKPOINT_FILES, checkpoint_dir
+    from m2i_sim.predict.checkpoints import CHECKPOINT_FILES, REACTOR_FILE, checkpoint_dir
 
     directory = checkpoint_dir(config.checkpoints)
-    return {"sha256": {name: _sha256_file(directory / name) for name in sorted(CHECKPOINT_FILES.values())}}
+    names = sorted(CHECKPOINT_FILES.values()) + ([REACTOR_FILE] if (directory / REACTOR_FILE).is_file() else [])
+    return {"sha256": {name: _sha256_file(directory / name) for name in names}}
 
 
 def sweep_definition(spec_path: Path, scene: SimScene, axes: Sequence[GridAxis], config: SweepConfig) -> dict[str, Any]:

@@ -12,12 +12,16 @@ Kinds and their samples (features/training.py, features/pair.py):
   marginal:    two samples per scene, one per interacting agent.
   conditional: the reactor, teacher-forced on the influencer's ground-truth future (non-NONE scenes).
   joint:       one `PairSample` per scene (both interacting agents, `interacting` order).
+  reactor:     each interacting agent in `tracks_to_predict`, conditioned on the other's true future
+               (the plan-aware reactor; NONE scenes too).
 """
 
 from __future__ import annotations
 
+import bisect
 import concurrent.futures
 import functools
+import itertools
 import multiprocessing
 import sys
 from collections import deque
@@ -31,15 +35,16 @@ from m2i_sim.errors import SpecError
 from m2i_sim.features.builder import collate
 from m2i_sim.features.config import FeatureConfig
 from m2i_sim.features.pair import collate_pairs, joint_samples
-from m2i_sim.features.training import conditional_samples, marginal_samples, relation_samples
+from m2i_sim.features.training import conditional_samples, marginal_samples, reactor_samples, relation_samples
 from m2i_sim.scenario.types import Scenario
 
-KINDS = ("relation", "marginal", "conditional", "joint")
+KINDS = ("relation", "marginal", "conditional", "joint", "reactor")
+CONDITIONED_KINDS = ("conditional", "reactor")  # kinds whose samples carry the other agent's future
 CHUNK_SCENES = 32  # scenes per worker task
 
 _BUILDERS: dict[str, Callable[[Scenario, FeatureConfig], list[Any]]] = {
     "relation": relation_samples, "marginal": marginal_samples,
-    "conditional": conditional_samples, "joint": joint_samples,
+    "conditional": conditional_samples, "joint": joint_samples, "reactor": reactor_samples,
 }
 
 
@@ -51,11 +56,11 @@ def check_kind(kind: str) -> str:
 
 
 def feature_config_for(kind: str, preset: str = "cpu") -> FeatureConfig:
-    """The feature config a kind trains on: conditional for `conditional`, marginal otherwise."""
+    """The feature config a kind trains on: conditional for `conditional` and `reactor`, marginal otherwise."""
     kind = check_kind(kind)
     if preset not in ("cpu", "paper"):
         raise SpecError(f"preset: expected cpu or paper, got {preset!r}")
-    return getattr(FeatureConfig, preset)(conditional=kind == "conditional")
+    return getattr(FeatureConfig, preset)(conditional=kind in CONDITIONED_KINDS)
 
 
 def collate_fn_for(kind: str, config: FeatureConfig) -> Callable[[Sequence[Any]], Any]:
@@ -98,9 +103,9 @@ def _check_build_args(kind: str, config: FeatureConfig, workers: int, relation_b
     kind = check_kind(kind)
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise SpecError(f"workers: expected a positive int, got {workers!r}")
-    if kind == "conditional" and not config.conditional:
-        raise SpecError("FeatureConfig.conditional: the conditional kind needs a conditional feature config")
-    if kind != "conditional" and config.conditional:
+    if kind in CONDITIONED_KINDS and not config.conditional:
+        raise SpecError(f"FeatureConfig.conditional: the {kind} kind needs a conditional feature config")
+    if kind not in CONDITIONED_KINDS and config.conditional:
         raise SpecError(f"FeatureConfig.conditional: the {kind} kind needs a non-conditional feature config")
     if relation_both_orders and kind != "relation":
         raise SpecError(f"relation_both_orders: only for the relation kind, not {kind}")
@@ -177,3 +182,25 @@ def load_split_samples(data_dir: str | Path, split: str, kind: str, config: Feat
     return build_samples(iter_dataset(data_dir, split), kind, config, workers=workers, max_samples=max_samples,
                          progress=progress, desc=f"{kind} {split} samples", total=total,
                          relation_both_orders=relation_both_orders)
+
+
+class ChainedSamples(Sequence):
+    """Several sample sequences read as one (lists or memory-mapped caches): `len` and integer indexing;
+    `limit`: only the first `limit` samples of them all."""
+
+    def __init__(self, parts: Sequence[Sequence[Any]], limit: int | None = None) -> None:
+        self.parts = [part for part in parts if len(part)]
+        self.ends = list(itertools.accumulate(len(part) for part in self.parts))
+        if limit is not None and self.ends and self.ends[-1] > limit:
+            keep = bisect.bisect_left(self.ends, limit) + 1  # parts holding the first `limit` samples
+            self.parts, self.ends = self.parts[:keep], self.ends[:keep - 1] + [limit]
+
+    def __len__(self) -> int:
+        return self.ends[-1] if self.ends else 0
+
+    def __getitem__(self, index: int) -> Any:  # type: ignore[override]
+        if not -len(self) <= index < len(self):
+            raise IndexError(f"sample {index} out of range for {len(self)}")
+        index %= len(self)
+        part = bisect.bisect_right(self.ends, index)
+        return self.parts[part][index - (self.ends[part - 1] if part else 0)]

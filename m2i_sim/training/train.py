@@ -18,7 +18,8 @@ from m2i_sim.models.joint_baseline import JointBaselinePredictor
 from m2i_sim.training import distributed
 from m2i_sim.training.config import PRESETS, TrainConfig, feature_config_to_dict
 from m2i_sim.training.loop import FitResult, fit
-from m2i_sim.training.samples import check_kind, collate_fn_for, feature_config_for, load_split_samples
+from m2i_sim.training.samples import (ChainedSamples, check_kind, collate_fn_for, feature_config_for,
+                                     load_split_samples)
 
 
 def model_config_for(feature_config: FeatureConfig, preset: str = "cpu") -> ModelConfig:
@@ -58,22 +59,51 @@ def _split_samples(data_dir: Path, split: str, kind: str, features: FeatureConfi
     return cached if max_samples is None else cached[:max_samples]
 
 
+def _check_counterfactual_data(kind: str, data_dir: Path, extra: Sequence[Path]) -> list[Path]:
+    """The counterfactual datasets, checked to pair scene for scene with `data_dir` (same seed, episodes and
+    splits, so a variant trains only where its base scene trains) and to hold counterfactual variants."""
+    from m2i_sim.scenario.dataset import read_manifest
+
+    extra = [Path(d) for d in extra]
+    if extra and kind != "reactor":
+        raise SpecError(f"counterfactual_data: only for the reactor kind, not {kind}")
+    base = read_manifest(data_dir)
+    for directory in extra:
+        if not directory.is_dir():
+            raise SpecError(f"counterfactual_data: {directory} is not a dataset directory")
+        manifest = read_manifest(directory)
+        if "counterfactual_variant" not in manifest.config:
+            raise SpecError(f"counterfactual_data: {directory} holds no counterfactual variants "
+                            f"(make it with `m2i-sim generate --counterfactual K`)")
+        for field in ("seed", "episodes", "splits"):
+            if getattr(manifest, field) != getattr(base, field):
+                raise SpecError(f"counterfactual_data: {directory} has {field} {getattr(manifest, field)} but "
+                                f"{data_dir} has {getattr(base, field)}; generate it with the same --episodes "
+                                f"and --seed")
+    return extra
+
+
 def train_kind(kind: str, data_dir: str | Path, out_dir: str | Path, *, preset: str = "cpu",
                train_config: TrainConfig | None = None, resume: bool = False, progress: bool = True,
-               feature_cache: str | Path | None = None) -> FitResult:
+               feature_cache: str | Path | None = None,
+               counterfactual_data: Sequence[str | Path] = ()) -> FitResult:
     """Build the train / val samples of `kind` from `data_dir` and train a fresh (or resumed) model into
     `out_dir` (last.pt, <kind>.pt, history.json). Under torchrun (WORLD_SIZE > 1) it trains with
     DistributedDataParallel on the gloo backend; only rank 0 writes files and shows progress.
 
     `feature_cache`: a directory of memory-mapped sample caches (`training.feature_cache`): the splits'
     samples are read from it, built there first when missing, instead of being built into memory; the
-    cache holds whole splits (`max_samples` takes the first ones), and the run is the same either way."""
+    cache holds whole splits (`max_samples` takes the first ones), and the run is the same either way.
+
+    `counterfactual_data` (reactor only): datasets of counterfactual variants of `data_dir`'s scenes whose
+    train splits are added to the training samples (validation stays on `data_dir`'s val split)."""
     kind = check_kind(kind)
     data_dir = Path(data_dir)
     if not data_dir.is_dir():
         raise SpecError(f"data: {data_dir} is not a dataset directory (run `m2i-sim generate` first)")
     config = train_config or TrainConfig.preset(preset)
     identity = _dataset_identity(data_dir)
+    extra = _check_counterfactual_data(kind, data_dir, counterfactual_data)
     context = distributed.init_from_env()
     try:
         features = feature_config_for(kind, preset)
@@ -85,6 +115,11 @@ def train_kind(kind: str, data_dir: str | Path, out_dir: str | Path, *, preset: 
         limit = config.max_samples
         cache = None if feature_cache is None else Path(feature_cache)
         train = _split_samples(data_dir, "train", kind, features, config, limit, show, cache)
+        if extra:
+            train = ChainedSamples([train] + [
+                _split_samples(d, "train", kind, features, config, limit, show,
+                               None if cache is None else cache / f"counterfactual-{k}")
+                for k, d in enumerate(extra, start=1)], limit)
         if not train:
             raise SpecError(f"data: {data_dir} has no {kind} training samples in its train split")
         val = _split_samples(data_dir, "val", kind, features, config, None if limit is None else max(1, limit // 4),
@@ -94,6 +129,8 @@ def train_kind(kind: str, data_dir: str | Path, out_dir: str | Path, *, preset: 
         meta: dict[str, Any] = {"feature_config": feature_config_to_dict(features), "preset": preset, "kind": kind,
                                 "dataset": identity, "data_dir": str(data_dir.resolve()),
                                 "num_train_samples": len(train), "num_val_samples": len(val)}
+        if extra:
+            meta["counterfactual_data"] = [{"data_dir": str(d.resolve()), **_dataset_identity(d)} for d in extra]
         if isinstance(model, JointBaselinePredictor):
             meta["joint_top_k"] = model.top_k
         return fit(model, kind, train, val, collate_fn_for(kind, features), config, out_dir, resume=resume,

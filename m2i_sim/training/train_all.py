@@ -1,12 +1,14 @@
-"""`m2i-sim train-all`: generate the default synthetic dataset and train all four model kinds.
+"""`m2i-sim train-all`: generate the default synthetic dataset and train every model kind.
 
 Layout under `out_dir`:
   data/                      the dataset (all families; resumable: a rerun keeps finished shards)
+  data-counterfactual-<k>/   k = 1 .. `counterfactual_variants`: the k-th counterfactual variant of each
+                             scene of data/ (the plan-aware reactor's extra training data)
   train/<kind>/              each kind's run (last.pt, <kind>.pt, history.json; a rerun resumes)
   checkpoints/<kind>.pt      the final checkpoints
   train_all.json             seconds of every stage, sample counts and final validation metrics
                              (a rerun keeps the earlier runs' reports under "earlier_runs")
-`ship=True` then copies the four checkpoints into the package (`m2i_sim/checkpoints/`), refusing
+`ship=True` then copies the checkpoints into the package (`m2i_sim/checkpoints/`), refusing
 when they total more than `SHIP_LIMIT_BYTES`.
 """
 
@@ -24,6 +26,7 @@ from m2i_sim.training.samples import KINDS
 from m2i_sim.training.train import train_kind
 
 DEFAULT_EPISODES = 4000
+DEFAULT_COUNTERFACTUAL_VARIANTS = 1  # per scene, for the reactor kind
 SHIP_LIMIT_BYTES = 25 * 1024 * 1024
 PACKAGE_CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
 
@@ -48,10 +51,16 @@ def ship_checkpoints(checkpoints: dict[str, Path], target: Path = PACKAGE_CHECKP
 
 def train_all(out_dir: str | Path, *, episodes: int = DEFAULT_EPISODES, seed: int = 0, workers: int = 2,
               epochs: int | None = None, preset: str = "cpu", max_samples: int | None = None,
-              ship: bool = False, ship_target: Path = PACKAGE_CHECKPOINTS, progress: bool = True) -> dict[str, Any]:
+              ship: bool = False, ship_target: Path = PACKAGE_CHECKPOINTS, progress: bool = True,
+              counterfactual_variants: int = DEFAULT_COUNTERFACTUAL_VARIANTS) -> dict[str, Any]:
     """Run every stage (see the module docstring) and return the train_all.json report."""
     from m2i_sim.scenario.dataset import describe, generate_dataset
+    from m2i_sim.scenario.synthetic.counterfactual import CounterfactualEpisodes
     from m2i_sim.scenario.synthetic.generator import GENERATOR_VERSION, SyntheticEpisodes
+
+    if isinstance(counterfactual_variants, bool) or not isinstance(counterfactual_variants, int) \
+            or counterfactual_variants < 0:
+        raise SpecError(f"counterfactual_variants: expected an int >= 0, got {counterfactual_variants!r}")
 
     out_dir = Path(out_dir)
     overrides: dict[str, Any] = {"num_workers": workers, "max_samples": max_samples}
@@ -59,6 +68,7 @@ def train_all(out_dir: str | Path, *, episodes: int = DEFAULT_EPISODES, seed: in
         overrides["epochs"] = epochs
     config = TrainConfig.preset(preset, **overrides)
     report: dict[str, Any] = {"episodes": episodes, "seed": seed, "preset": preset, "workers": workers,
+                              "counterfactual_variants": counterfactual_variants,
                               "train_config": config.to_dict(), "seconds": {}, "samples": {}, "val": {}}
     started = time.perf_counter()
 
@@ -75,9 +85,18 @@ def train_all(out_dir: str | Path, *, episodes: int = DEFAULT_EPISODES, seed: in
 
     checkpoints: dict[str, Path] = {}
     for kind in KINDS:
+        extra: list[Path] = []
+        if kind == "reactor":
+            t = time.perf_counter()
+            for variant in range(1, counterfactual_variants + 1):
+                variants = CounterfactualEpisodes(variant=variant)
+                extra.append(out_dir / f"data-counterfactual-{variant}")
+                generate_dataset(extra[-1], episodes, seed, variants, workers=workers, resume=True,
+                                 config=variants.config(), generator_version=GENERATOR_VERSION, progress=progress)
+            stage("generate_counterfactual", time.perf_counter() - t)
         t = time.perf_counter()
         result = train_kind(kind, out_dir / "data", out_dir / "train" / kind, preset=preset, train_config=config,
-                            resume=True, progress=progress)
+                            resume=True, progress=progress, counterfactual_data=extra)
         destination = out_dir / "checkpoints" / f"{kind}.pt"
         destination.parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(result.checkpoint, destination)
