@@ -4,15 +4,22 @@
         [--replan-repeats 50] [--checkpoints DIR | --random-replan]
 
 First, what the closed loop pays per replan (medians over `--replan-repeats` calls, milliseconds):
+  plan-aware reactor, batch 1 (`Reactor.PLAN_AWARE`, `--reactor plan_aware`): features (`build_sample`
+      with the reactor's conditional feature config and the plan as the influencer future), model
+      (`reactor_model.respond` on the collated batch: samples and relation in one forward), total
+      (`M2IPredictor.responses([query])`: features, collate, respond, back to the scene frame), and
+      policy: the whole replan of a plan-aware `M2IReactorPolicy` through `act_batched` (window,
+      query, the forward, the mode check and the plan; spec scenes only, at their first step);
   conditional / marginal query, batch 1: `M2IPredictor.conditionals([query])` / `marginals([query])` on a
       live window (`window_from_scenario`; the influencer's true future is the plan), split into
       features (`build_sample`), model (`predict` on the collated batch) and the whole call (features,
-      collate, predict, back to the scene frame); and the gated replan the m2i policy makes
-      (`act_batched`): one `prepare_sample` of the reactor, the relation call and the conditional call
-      finished from it. The shipped checkpoints by default (their goal NMS is
-      that of a trained model); `--checkpoints DIR` for others, `--random-replan` for random weights
-      (the only choice with `--preset paper`). Scenes: the specs in scenarios/ when the sim layer
-      loads them, plus `--scenes` synthetic ones.
+      collate, predict, back to the scene frame); and gated, the paper reactor's replan
+      (`Reactor.PAPER`, as `act_batched` makes it): one `prepare_sample` of the reactor, the relation call
+      and the conditional call finished from it. The shipped checkpoints by default (their goal NMS is
+      that of a trained model); `--checkpoints DIR` for others (the plan-aware columns need its
+      reactor.pt, else they show "-"), `--random-replan` for random weights (a random plan-aware reactor
+      of the conditional model's size included; the only choice with `--preset paper`). Scenes: the
+      specs in scenarios/ when the sim layer loads them, plus `--scenes` synthetic ones.
 Then (p50 / p90 over repeats, milliseconds, random-init models):
   relation+conditional, with features: build the relation sample and the reactor's conditional sample
       (true influencer future), collate, both `predict` calls, batch 1 each.
@@ -27,8 +34,10 @@ from __future__ import annotations
 
 import argparse
 import glob
+import math
 import os
 import statistics
+from collections.abc import Callable
 from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -41,7 +50,9 @@ from m2i_sim.features import (FeatureConfig, build_sample, collate, prepare_samp
                               window_from_scenario)
 from m2i_sim.features.training import ground_truth_future  # noqa: E402
 from m2i_sim.features.vectors import NUM_CHANNELS  # noqa: E402
-from m2i_sim.models import ModelConfig, RelationPredictor, TrajectoryPredictor  # noqa: E402
+from m2i_sim.models import ModelConfig, ReactorPredictor, RelationPredictor, TrajectoryPredictor  # noqa: E402
+from m2i_sim.policies.learned import LearnedPolicyConfig, M2IReactorPolicy, Reactor, act_batched  # noqa: E402
+from m2i_sim.policies.types import Observation  # noqa: E402
 from m2i_sim.predict import M2IPredictor  # noqa: E402
 from m2i_sim.predict.m2i import ConditionalQuery, MarginalQuery  # noqa: E402
 from m2i_sim.scenario.synthetic.generator import generate_episode  # noqa: E402
@@ -58,9 +69,23 @@ def median_ms(samples_s: list[float]) -> float:
     return 1000.0 * statistics.median(samples_s)
 
 
-def spec_queries() -> list[tuple[str, ConditionalQuery, MarginalQuery]]:
-    """Live-window queries of the specs in scenarios/ (the reactor given the influencer's plan); [] when the
-    sim layer cannot load them here."""
+def policy_replan(predictor: M2IPredictor, spec: object) -> Callable[[], object]:
+    """One replan of a plan-aware m2i policy at the spec's first step, as the
+    closed loop makes it (`act_batched`); the observation holds the spec's history and influencer plan."""
+    h = spec.history
+    obs = Observation(spec.current_index, 0.0, h.x_m, h.y_m, h.heading_rad, h.vx_mps, h.vy_mps, h.valid,
+                      {spec.influencer: spec.influencer_plan}, spec.influencer)
+    policy = M2IReactorPolicy(predictor, LearnedPolicyConfig(reactor=Reactor.PLAN_AWARE))
+    policy.reset(spec.context, spec.reactor)
+    return lambda: act_batched([(policy, obs)])
+
+
+Query = tuple[str, ConditionalQuery, MarginalQuery, object]  # (name, conditional, marginal, the spec or None)
+
+
+def spec_queries() -> list[Query]:
+    """Live-window queries of the specs in scenarios/ (the reactor given the influencer's plan), with the
+    spec; [] when the sim layer cannot load them here."""
     try:
         from m2i_sim.sim.spec import load_spec
     except Exception as error:  # noqa: BLE001 (the sim layer is optional for this benchmark)
@@ -82,31 +107,39 @@ def spec_queries() -> list[tuple[str, ConditionalQuery, MarginalQuery]]:
                                     interacting=(spec.reactor, spec.influencer))
         future, covered = spec.influencer_plan.positions_at(0.1 * np.arange(1, NUM_FUTURE_STEPS + 1))
         out.append((Path(path).stem, ConditionalQuery(window, spec.reactor, spec.influencer, future, covered),
-                    MarginalQuery(window, spec.reactor, spec.influencer)))
+                    MarginalQuery(window, spec.reactor, spec.influencer), spec))
     return out
 
 
-def replan_costs(predictor: M2IPredictor, queries: list[tuple[str, ConditionalQuery, MarginalQuery]],
-                 repeats: int) -> None:
-    """Median ms per batch-1 call: features, model, whole call; conditional and marginal."""
-    cf, mf = predictor.conditional_features, predictor.marginal_features
+def replan_costs(predictor: M2IPredictor, queries: list[Query], repeats: int) -> None:
+    """Median ms per batch-1 call: the plan-aware reactor (features, model, whole call, policy replan), the
+    paper's conditional and marginal (features, model, whole call) and its gated replan."""
+    cf, mf, rf = predictor.conditional_features, predictor.marginal_features, predictor.reactor_features
     rows = []
-    for name, cq, mq in queries:
-        def cond_features(q: ConditionalQuery = cq) -> object:
-            return build_sample(q.scene, q.reactor, cf, influencer_future_xy_m=np.asarray(q.influencer_future_xy_m),
+    for name, cq, mq, spec in queries:
+        def cond_features(q: ConditionalQuery = cq, config: FeatureConfig | None = cf) -> object:
+            return build_sample(q.scene, q.reactor, config, influencer_future_xy_m=np.asarray(q.influencer_future_xy_m),
                                 influencer_future_valid=q.influencer_future_valid, other=q.influencer)
 
         def marg_features(q: MarginalQuery = mq) -> object:
             return build_sample(q.scene, q.agent, mf, other=q.other)
 
-        def gated(q: ConditionalQuery = cq) -> None:  # what the m2i policy's replan runs (act_batched)
+        def gated(q: ConditionalQuery = cq) -> None:  # what the paper reactor's replan runs (act_batched)
             base = prepare_sample(q.scene, q.reactor, predictor.relation_features, other=q.influencer)
             predictor.relation_log_probs([(q.scene, (q.reactor, q.influencer))], [base])
             predictor.conditionals([q._replace(base=base)])
 
+        plan_aware = [math.nan] * 4  # features, model, total, policy
+        if predictor.has_reactor:
+            reactor_batch = collate([cond_features(config=rf)], rf)
+            plan_aware[:3] = [median_ms(timed(lambda: cond_features(config=rf), repeats)),
+                              median_ms(timed(lambda b=reactor_batch: predictor.reactor_model.respond(b), repeats)),
+                              median_ms(timed(lambda q=cq: predictor.responses([q]), repeats))]
+            if spec is not None:
+                plan_aware[3] = median_ms(timed(policy_replan(predictor, spec), repeats))
         cond_batch, marg_batch = collate([cond_features()], cf), collate([marg_features()], mf)
         goals = int(cond_batch.goal_mask.sum())
-        rows.append((name, goals,
+        rows.append((name, goals, *plan_aware,
                      median_ms(timed(cond_features, repeats)),
                      median_ms(timed(lambda b=cond_batch: predictor.conditional_model.predict(b), repeats)),
                      median_ms(timed(lambda q=cq: predictor.conditionals([q]), repeats)),
@@ -114,18 +147,29 @@ def replan_costs(predictor: M2IPredictor, queries: list[tuple[str, ConditionalQu
                      median_ms(timed(lambda b=marg_batch: predictor.marginal_model.predict(b), repeats)),
                      median_ms(timed(lambda q=mq: predictor.marginals([q]), repeats)),
                      median_ms(timed(gated, repeats))))
-    print(f"closed-loop replan, batch 1, median ms over {repeats} calls "
-          f"(features = build_sample, model = predict, total = the whole M2IPredictor call; gated = relation +"
-          f" conditional on one prepared sample, as the m2i policy replans):")
-    print(f"  {'scene':30s} {'goals':>5s} | {'conditional: features':>21s} {'model':>6s} {'total':>6s} | "
+    print(f"closed-loop replan, batch 1, median ms over {repeats} calls (features = build_sample, model = the"
+          f" forward, total = the whole M2IPredictor call; plan-aware: model = reactor_model.respond, total ="
+          f" responses, policy = a default m2i policy's replan through act_batched; gated = the paper reactor's"
+          f" relation + conditional on one prepared sample):")
+    if not predictor.has_reactor:
+        print("  (no plan-aware reactor (reactor.pt) in these checkpoints: its columns show -)")
+
+    def cells(ms: list[float]) -> str:
+        widths = (20, 6, 6, 6, 21, 6, 6, 18, 6, 6, 6)  # under the headers below
+        c = [f"{v:{w}.2f}" if not math.isnan(v) else f"{'-':>{w}s}" for v, w in zip(ms, widths)]
+        return f"{' '.join(c[:4])} | {' '.join(c[4:7])} | {' '.join(c[7:10])} | {c[10]}"
+
+    print(f"  {'scene':30s} {'goals':>5s} | {'plan-aware: features':>20s} {'model':>6s} {'total':>6s} {'policy':>6s} | "
+          f"{'conditional: features':>21s} {'model':>6s} {'total':>6s} | "
           f"{'marginal: features':>18s} {'model':>6s} {'total':>6s} | {'gated':>6s}")
     for name, goals, *ms in rows:
-        print(f"  {name:30s} {goals:5d} | {ms[0]:21.2f} {ms[1]:6.2f} {ms[2]:6.2f} | "
-              f"{ms[3]:18.2f} {ms[4]:6.2f} {ms[5]:6.2f} | {ms[6]:6.2f}")
+        print(f"  {name:30s} {goals:5d} | {cells(ms)}")
     if len(rows) > 1:
-        med = [statistics.median(r[2 + i] for r in rows) for i in range(7)]
-        print(f"  {'median over scenes':30s} {'':5s} | {med[0]:21.2f} {med[1]:6.2f} {med[2]:6.2f} | "
-              f"{med[3]:18.2f} {med[4]:6.2f} {med[5]:6.2f} | {med[6]:6.2f}")
+        med = []
+        for i in range(11):
+            values = [r[2 + i] for r in rows if not math.isnan(r[2 + i])]
+            med.append(statistics.median(values) if values else math.nan)
+        print(f"  {'median over scenes':30s} {'':5s} | {cells(med)}")
 
 
 def main() -> None:
@@ -150,7 +194,9 @@ def main() -> None:
     relation = RelationPredictor(marginal_c).eval()
     marginal = TrajectoryPredictor(marginal_c).eval()
     conditional = TrajectoryPredictor(conditional_c).eval()
-    predictor = M2IPredictor(relation, marginal, conditional, marginal_f, marginal_f, conditional_f)
+    reactor = ReactorPredictor(conditional_c).eval()  # the plan-aware reactor: the conditional model's size
+    predictor = M2IPredictor(relation, marginal, conditional, marginal_f, marginal_f, conditional_f,
+                             reactor_model=reactor, reactor_features=conditional_f)
     params = sum(p.numel() for p in conditional.parameters())
     scenes = [generate_episode(seed) for seed in range(args.scenes)]
     print(f"preset {args.preset}: {params / 1e3:.0f}k parameters per trajectory model, {args.scenes} scenes, "
@@ -173,7 +219,7 @@ def main() -> None:
         future, valid = ground_truth_future(scene, inf)
         window = window_from_scenario(scene)
         queries.append((scene.source, ConditionalQuery(window, rea, inf, future, valid),
-                        MarginalQuery(window, rea, inf)))
+                        MarginalQuery(window, rea, inf), None))
     replan_costs(replan_predictor, queries, args.replan_repeats)
     print()
     counter = iter(range(10**9))
