@@ -187,15 +187,18 @@ def _chain_spec() -> dict:
     }
 
 
-def test_reactors_condition_in_topological_order(predictor):
+@pytest.mark.parametrize("reactor", list(Reactor))
+def test_reactors_condition_in_topological_order(predictor, reactor):
     scene = scene_from_spec(_chain_spec())
-    result = rollout(scene, make_policies(scene, predictor=predictor))
+    result = rollout(scene, make_policies(scene, predictor=predictor, learned=LearnedPolicyConfig(reactor=reactor)))
     first_step = [r for r in result.replans if r.step == CURRENT_INDEX]
     order = [r.agent for r in first_step]
     assert order.index(1) < order.index(2)  # the middle car plans before the one reacting to it
     last = [r for r in result.replans if r.agent == 2]
     assert all(r.influencer == 1 for r in last)
     assert all(r.debug["conditioned_on"] == 1 for r in last)
+    if reactor is Reactor.PLAN_AWARE:  # the chain's reactors were answered by the plan-aware model
+        assert all(r.debug["relation_log_probs"].shape == (3,) for r in result.replans if r.agent in (1, 2))
 
 
 def test_a_collision_is_an_event_and_scored(left_turn):
