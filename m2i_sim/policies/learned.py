@@ -32,7 +32,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from m2i_sim.errors import CheckpointError, SpecError
+from m2i_sim.errors import SpecError
 from m2i_sim.features import SampleBase, prepare_sample, window_from_states
 from m2i_sim.policies.perturbations import along_path
 from m2i_sim.policies.plan import Plan
@@ -278,10 +278,8 @@ class M2IReactorPolicy(LearnedPolicy):
 
     def __init__(self, predictor: M2IPredictor, config: LearnedPolicyConfig | None = None) -> None:
         super().__init__(predictor, config)
-        if self.config.reactor is Reactor.PLAN_AWARE and not predictor.has_reactor:
-            where = predictor.checkpoint_dir if predictor.checkpoint_dir is not None else "the predictor"
-            raise CheckpointError(f"{where}: no plan-aware reactor (reactor.pt) for the m2i policy; train one "
-                                  f"with `m2i-sim train reactor`, or use the paper's reactor (--reactor paper)")
+        if self.config.reactor is Reactor.PLAN_AWARE:
+            predictor.require_reactor()
 
     def _conditioning(self, obs: Observation) -> int | None:
         """The influencer whose plan this reactor may condition on (None: predict marginally)."""
@@ -307,11 +305,8 @@ class M2IReactorPolicy(LearnedPolicy):
             return MarginalQuery(self.window(obs, other), self.agent, other), {"conditioned_on": None}
         scene = window if window is not None else self.window(obs, influencer)
         debug: dict = {"conditioned_on": influencer}
-        dt = self.context.dt_s if self.context else 0.1
-        times = obs.t_s + dt * np.arange(1, NUM_FUTURE_STEPS + 1)
         if self.config.reactor is Reactor.PLAN_AWARE:
-            future_xy, covered = obs.plans[influencer].positions_at(times)
-            return PlanQuery(ConditionalQuery(scene, self.agent, influencer, future_xy, covered, base)), debug
+            return PlanQuery(self._conditional_query(obs, scene, influencer, base)), debug
         if self.config.gate_by_relation:
             if relation_log_probs is None:
                 relation_log_probs = self.predictor.relation_log_probs([(scene, (self.agent, influencer))])[0]
@@ -321,8 +316,15 @@ class M2IReactorPolicy(LearnedPolicy):
             if relation.is_none or relation.reactor != self.agent:
                 debug["conditioned_on"] = None
                 return MarginalQuery(scene, self.agent, influencer, base), debug
+        return self._conditional_query(obs, scene, influencer, base), debug
+
+    def _conditional_query(self, obs: Observation, scene: Scenario, influencer: int,
+                           base: SampleBase | None) -> ConditionalQuery:
+        """This agent given the 80 positions the influencer's current plan holds after now."""
+        dt = self.context.dt_s if self.context else 0.1
+        times = obs.t_s + dt * np.arange(1, NUM_FUTURE_STEPS + 1)
         future_xy, covered = obs.plans[influencer].positions_at(times)
-        return ConditionalQuery(scene, self.agent, influencer, future_xy, covered, base), debug
+        return ConditionalQuery(scene, self.agent, influencer, future_xy, covered, base)
 
     def act(self, observation: Observation) -> PolicyOutput:
         return act_batched([(self, observation)])[0]

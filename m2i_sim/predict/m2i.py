@@ -12,8 +12,8 @@ what evaluation and the closed loop use. The lower-level steps (`relation_log_pr
 
 With a plan-aware reactor model (`reactor.pt`, `models/reactor.py`), `responses` answers "what does
 this agent do given the other's plan?" in one forward: the agent's samples and the pair's relation
-given the plan. The closed loop's default m2i reactor asks that; the paper's three models stay for
-joint prediction and as the `paper` reactor.
+given the plan. The closed loop's m2i reactor asks that with `--reactor plan_aware`; the paper's three
+models stay for joint prediction and as the `paper` reactor (the default).
 """
 
 from __future__ import annotations
@@ -77,6 +77,14 @@ def sample_of(base: SampleBase | None, scene: Scenario, agent: int, config: Feat
             and base.fits(config)):
         return base.sample(config, **conditioning)
     return build_sample(scene, agent, config, other=other, **conditioning)
+
+
+def conditioned_samples(queries: Sequence[ConditionalQuery], config: FeatureConfig) -> list[AgentSample]:
+    """Each query's reactor sample given its influencer future (finished from its `base` when it has one)."""
+    return [sample_of(q.base, q.scene, q.reactor, config, q.influencer,
+                      influencer_future_xy_m=np.asarray(q.influencer_future_xy_m, np.float64),
+                      influencer_future_valid=q.influencer_future_valid)
+            for q in queries]
 
 
 def resolve_pair(scene: Scenario, pair: Sequence[int] | None) -> Pair:
@@ -197,6 +205,14 @@ class M2IPredictor:
         """Whether the plan-aware reactor model is loaded (`responses` works)."""
         return self.reactor_model is not None
 
+    def require_reactor(self) -> None:
+        """Raise `CheckpointError` (how to get one) when there is no plan-aware reactor model."""
+        if not self.has_reactor:
+            where = self.checkpoint_dir if self.checkpoint_dir is not None else "this predictor"
+            raise CheckpointError(f"{where}: no plan-aware reactor ({REACTOR_FILE}); train one with `m2i-sim train "
+                                  f"reactor` and put it beside the other checkpoints, or use the paper's reactor "
+                                  f"(--reactor paper)")
+
     @classmethod
     def from_checkpoints(cls, directory: str | Path | None = None, *, map_location: str = "cpu",
                          num_joint_samples: int = 6, max_batch: int = 512) -> M2IPredictor:
@@ -248,10 +264,7 @@ class M2IPredictor:
         """The reactor's samples given each query's influencer future (one conditional forward per max_batch)."""
         if not queries:
             return []
-        samples = [sample_of(q.base, q.scene, q.reactor, self.conditional_features, q.influencer,
-                             influencer_future_xy_m=np.asarray(q.influencer_future_xy_m, np.float64),
-                             influencer_future_valid=q.influencer_future_valid)
-                   for q in queries]
+        samples = conditioned_samples(queries, self.conditional_features)
         return run_trajectory_model(self.conditional_model, self.conditional_features, samples, self.max_batch)
 
     @torch.inference_mode()
@@ -259,16 +272,10 @@ class M2IPredictor:
         """The plan-aware reactor's samples and relation for each query, one forward per max_batch."""
         if not queries:
             return []
-        if self.reactor_model is None or self.reactor_features is None:
-            where = self.checkpoint_dir if self.checkpoint_dir is not None else "this predictor"
-            raise CheckpointError(f"{where}: no plan-aware reactor ({REACTOR_FILE}); train one with `m2i-sim train "
-                                  f"reactor` and put it beside the other checkpoints, or use the paper's reactor "
-                                  f"(--reactor paper)")
+        self.require_reactor()
+        assert self.reactor_model is not None and self.reactor_features is not None
         config = self.reactor_features
-        samples = [sample_of(q.base, q.scene, q.reactor, config, q.influencer,
-                             influencer_future_xy_m=np.asarray(q.influencer_future_xy_m, np.float64),
-                             influencer_future_valid=q.influencer_future_valid)
-                   for q in queries]
+        samples = conditioned_samples(queries, config)
         out: list[ReactorResponse] = []
         for start in range(0, len(samples), self.max_batch):
             chunk = samples[start:start + self.max_batch]

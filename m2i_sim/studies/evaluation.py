@@ -188,10 +188,11 @@ class _Evaluator:
                 future, valid = ground_truth_future(scenes[i], other)
                 plan_queries.append(ConditionalQuery(scenes[i], target, other, future, valid))
                 plan_keys.append((i, target))
-        plan_aware = dict(zip(plan_keys, p.responses(plan_queries))) if plan_queries else {}
-        for (i, target), response in plan_aware.items():
-            other = pairs[i][1] if target == pairs[i][0] else pairs[i][0]
-            self.plan_confusion[int(truth[i].label_for(target, other)), int(np.argmax(response.relation_log_probs))] += 1
+        responses = p.responses(plan_queries) if plan_queries else []  # a stand-in predictor has no responses
+        plan_aware = dict(zip(plan_keys, responses))
+        for (i, target), query, response in zip(plan_keys, plan_queries, responses):
+            self.plan_confusion[int(truth[i].label_for(target, query.influencer)),
+                                int(np.argmax(response.relation_log_probs))] += 1
 
         def joint_under(i: int, relation: Relation, lp: np.ndarray | None) -> JointPrediction:
             a, b = pairs[i]

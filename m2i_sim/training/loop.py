@@ -95,8 +95,8 @@ def displacement_sums(kind: str, model: nn.Module, batch: Any, sums: dict[str, l
     valid future steps) and minFDE (at 8 s, samples whose last step is valid) over the N predicted
     trajectories, in the agent's frame (distances do not depend on the frame). joint: the same
     over the K joint samples, each mode's error averaged over the two agents (FDE only where both
-    agents' last steps are valid). reactor: the trajectory metrics and the accuracy of its relation
-    head ("relation_accuracy").
+    agents' last steps are valid). reactor: the trajectory metrics (its loss metrics already carry
+    its relation head's accuracy, "relation_accuracy").
     """
     if kind == "relation":
         label = torch.as_tensor(batch.relation_label)
@@ -105,15 +105,7 @@ def displacement_sums(kind: str, model: nn.Module, batch: Any, sums: dict[str, l
             correct = (model.predict(batch).argmax(dim=1).cpu() == label)[known].float()
             _add(sums, "accuracy", float(correct.mean()), float(known.sum()))
         return
-    if kind == "reactor":
-        trajectories, _, relation_log_probs = model.respond(batch)
-        label = torch.as_tensor(batch.relation_label)
-        known = label >= 0
-        if bool(known.any()):
-            correct = (relation_log_probs.argmax(dim=1).cpu() == label)[known].float()
-            _add(sums, "relation_accuracy", float(correct.mean()), float(known.sum()))
-    else:
-        trajectories, _ = model.predict(batch)
+    trajectories, _ = model.predict(batch)
     trajectories = trajectories.cpu()
     if kind == "joint":  # (B, K, 2, T, 2) -> per agent
         future = torch.stack([torch.as_tensor(batch.first.future_m), torch.as_tensor(batch.second.future_m)], 1)

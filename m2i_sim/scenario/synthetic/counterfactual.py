@@ -152,9 +152,9 @@ def perturbed_simulation(setup: SceneSetup, tables: RouteTables, base: Simulatio
                          perturbation: CounterfactualPerturbation) -> Simulation:
     """Re-simulate from the current step with `condition`'s future changed; everybody else (the
     responder included) is driven by the oracle from the shared history on."""
-    history = Simulation(base.s_m[:NOW_STEP + 1].copy(), base.v_mps[:NOW_STEP + 1].copy())
     if perturbation.kind is PerturbationKind.NONE:
         return base
+    history = Simulation(base.s_m[:NOW_STEP + 1].copy(), base.v_mps[:NOW_STEP + 1].copy())
     if perturbation.kind is PerturbationKind.GAP_ACCEPTANCE:
         gaps = setup.driver.critical_gap_s.copy()
         gaps[condition] *= perturbation.value
