@@ -229,7 +229,7 @@ def _demo(args: argparse.Namespace) -> int:
 def _train_config(args: argparse.Namespace):
     from m2i_sim.training.config import TrainConfig
 
-    overrides = {name: getattr(args, name) for name in ("epochs", "num_workers", "max_samples", "seed")
+    overrides = {name: getattr(args, name) for name in ("epochs", "num_workers", "max_samples", "seed", "lr")
                  if getattr(args, name, None) is not None}
     for flag in ("relation_both_orders", "relation_pair_features"):
         if getattr(args, flag, False):
@@ -244,7 +244,7 @@ def _train(args: argparse.Namespace) -> int:
 
     result = train_kind(args.kind, args.data, args.out, preset=args.preset, train_config=_train_config(args),
                         resume=args.resume, progress=not args.quiet, feature_cache=args.feature_cache,
-                        counterfactual_data=args.counterfactual_data)
+                        counterfactual_data=args.counterfactual_data, init_from=args.init_from)
     if result.history and os.environ.get("RANK", "0") == "0":
         last = result.history[-1]
         shown = ", ".join(f"{k} {v:.3f}" for k, v in last["val"].items())
@@ -326,6 +326,10 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--counterfactual-data", type=Path, nargs="+", metavar="DIR", default=(),
                        help="reactor: also train on these counterfactual-variant datasets (`m2i-sim generate "
                             "--counterfactual K` with the same --episodes and --seed as --data)")
+    train.add_argument("--init-from", type=Path, metavar="CHECKPOINT",
+                       help="start from this checkpoint's weights instead of a fresh initialisation (same model "
+                            "config; e.g. the reactor from conditional.pt: its relation head starts fresh)")
+    train.add_argument("--lr", type=float, help="Adam's initial learning rate (default: the preset's, 1e-3)")
     train.add_argument("--resume", action="store_true", help="continue the run in --out from its last.pt")
     train.add_argument("--quiet", action="store_true", help="no progress bars")
     train.set_defaults(handler=_train)

@@ -25,6 +25,8 @@ from m2i_sim.scenario.synthetic.generator import (DEFAULT_FAMILIES, GENERATOR_VE
 from m2i_sim.scenario.synthetic.routes import route_tables
 from m2i_sim.scenario.types import CURRENT_INDEX, DT_S
 from m2i_sim.training.config import TrainConfig
+from m2i_sim.models import load_checkpoint
+from m2i_sim.training.samples import feature_config_for, load_split_samples
 from m2i_sim.training.train import train_kind
 
 NUM_HISTORY = CURRENT_INDEX + 1  # 11 steps, now included
@@ -242,7 +244,7 @@ def test_cli_generate_rejects_variant_zero(tmp_path, capsys):
     assert "variant" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("name, match", [("cf_seed", "seed"), ("cf_episodes", "episodes"),
+@pytest.mark.parametrize("name, match", [("cf_seed", "outside .* train seeds"),
                                          ("base", "no counterfactual variants")])
 def test_train_rejects_counterfactual_data_that_does_not_pair(datasets, tmp_path, name, match):
     config = TrainConfig.cpu(epochs=1, batch_size=4, num_workers=1, max_samples=4)
@@ -250,6 +252,19 @@ def test_train_rejects_counterfactual_data_that_does_not_pair(datasets, tmp_path
         train_kind("reactor", datasets / "base", tmp_path / "run", train_config=config, progress=False,
                    counterfactual_data=[datasets / name])
     assert not (tmp_path / "run" / "reactor.pt").exists()
+
+
+def test_train_takes_variants_of_the_first_scenes_of_a_larger_base(datasets, tmp_path):
+    """cf_episodes: variants of seeds 11-13 of the 6-scene base (seeds 11-16): its train seeds are the base's."""
+    config = TrainConfig.cpu(epochs=1, batch_size=4, num_workers=1, max_samples=64)
+    result = train_kind("reactor", datasets / "base", tmp_path / "run", train_config=config, progress=False,
+                        counterfactual_data=[datasets / "cf_episodes"])
+    _, meta = load_checkpoint(result.checkpoint)
+    listed = meta["extra"]["counterfactual_data"]
+    assert [(d["seed"], d["episodes"]) for d in listed] == [(11, 3)]
+    only_base = len(load_split_samples(datasets / "base", "train", "reactor", feature_config_for("reactor", "cpu"),
+                                       workers=1))
+    assert meta["extra"]["num_train_samples"] > only_base
 
 
 def test_train_rejects_counterfactual_data_for_other_kinds_and_missing_dirs(datasets, tmp_path):

@@ -17,6 +17,9 @@ from m2i_sim.features import FeatureConfig, build_sample, collate
 from m2i_sim.features.builder import POLYLINE_INFLUENCER_FUTURE
 from m2i_sim.features.training import reactor_samples
 from m2i_sim.models import ModelKind, ReactorPredictor, build_model, load_checkpoint, save_checkpoint
+from m2i_sim.models.checkpoint import initialise_from
+from m2i_sim.training.samples import feature_config_for
+from m2i_sim.training.train import model_config_for
 from m2i_sim.policies.learned import LearnedPolicyConfig, M2IReactorPolicy, Reactor
 from m2i_sim.predict import M2IPredictor, MarginalPrediction
 from m2i_sim.predict.m2i import ConditionalQuery, ReactorResponse
@@ -315,3 +318,55 @@ def test_cli_train_reactor_with_counterfactual_data(reactor_data, tmp_path, caps
     write_checkpoints(tmp_path / "ckpt", reactor=False)
     (tmp_path / "ckpt" / "reactor.pt").write_bytes((run / "reactor.pt").read_bytes())
     assert M2IPredictor.from_checkpoints(tmp_path / "ckpt").has_reactor
+
+
+# ---------------------------------------------------------------------------------------------- fine-tuning
+
+def test_initialise_from_copies_the_shared_weights_and_keeps_the_new_head_fresh(tmp_path):
+    conditional = build_model("conditional", tiny_config(FEATURES))
+    save_checkpoint(tmp_path / "conditional.pt", conditional, "conditional", conditional.config, {})
+    reactor = tiny_reactor(seed=5)
+    fresh_head = {k: v.clone() for k, v in reactor.relation_head.state_dict().items()}
+    summary = initialise_from(reactor, tmp_path / "conditional.pt")
+    assert summary["kind"] == "conditional"
+    assert summary["fresh_parameters"] == sorted(f"relation_head.{k}" for k in fresh_head)
+    for name, tensor in conditional.state_dict().items():
+        assert torch.equal(reactor.state_dict()[name], tensor), name
+    for name, tensor in reactor.relation_head.state_dict().items():
+        assert torch.equal(tensor, fresh_head[name]), name
+
+
+def test_initialise_from_refuses_what_does_not_fit(tmp_path):
+    reactor = tiny_reactor()
+    save_checkpoint(tmp_path / "reactor.pt", reactor, "reactor", reactor.config, {})
+    conditional = build_model("conditional", tiny_config(FEATURES))
+    with pytest.raises(CheckpointError, match="no parameter 'relation_head"):  # a head the model lacks
+        initialise_from(conditional, tmp_path / "reactor.pt")
+    wider = build_model("reactor", dataclasses.replace(tiny_config(FEATURES), hidden=32))
+    with pytest.raises(CheckpointError, match="config differs in \\['hidden'\\]"):
+        initialise_from(wider, tmp_path / "reactor.pt")
+    with pytest.raises(CheckpointError, match="no such checkpoint"):
+        initialise_from(reactor, tmp_path / "missing.pt")
+
+
+def test_cli_train_reactor_init_from_a_conditional_checkpoint(reactor_data, tmp_path):
+    features = feature_config_for("conditional", "cpu")
+    config = model_config_for(features, "cpu")
+    torch.manual_seed(3)
+    conditional = build_model("conditional", config)
+    save_checkpoint(tmp_path / "conditional.pt", conditional, "conditional", config,
+                    {"feature_config": dataclasses.asdict(features)})
+    run = tmp_path / "run"
+    # a learning rate so small that one epoch leaves the copied weights where they were (batch-norm
+    # statistics, buffers, move anyway)
+    assert main(["train", "reactor", "--data", str(reactor_data / "base"), "--out", str(run), "--epochs", "1",
+                 "--workers", "1", "--quiet", "--max-samples", "4", "--lr", "1e-12",
+                 "--init-from", str(tmp_path / "conditional.pt")]) == 0
+    model, meta = load_checkpoint(run / "reactor.pt", expected_kind=ModelKind.REACTOR)
+    assert meta["extra"]["init_from"]["kind"] == "conditional"
+    assert meta["extra"]["init_from"]["path"] == str((tmp_path / "conditional.pt").resolve())
+    assert all(name.startswith("relation_head.") for name in meta["extra"]["init_from"]["fresh_parameters"])
+    trained = dict(model.named_parameters())
+    for name, tensor in conditional.named_parameters():
+        assert torch.allclose(trained[name], tensor, atol=1e-6), name
+    assert meta["extra"]["train_config"]["lr"] == 1e-12

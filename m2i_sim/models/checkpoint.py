@@ -160,3 +160,32 @@ def load_checkpoint(path: str | Path, expected_kind: ModelKind | str | None = No
     model.to(map_location).eval()
     meta = {"format_version": version, "kind": kind, "config": config, "extra": payload["extra"]}
     return model, meta
+
+
+def initialise_from(model: nn.Module, path: str | Path) -> dict[str, Any]:
+    """Copy the weights of the checkpoint at `path` into a freshly built `model` (in place) -> a summary
+    for the run's metadata: {"path", "kind", "fresh_parameters"}.
+
+    Fine-tuning one kind from another: the plan-aware reactor from the conditional model (the same
+    encoder and trajectory head, plus a relation head the conditional model lacks). The checkpoint's
+    config must equal the model's, and every parameter it holds must exist in the model with the same
+    shape; the model's parameters it lacks keep their fresh initialisation and are listed. Raises
+    `CheckpointError` naming what does not fit.
+    """
+    source, meta = load_checkpoint(path)
+    config = getattr(model, "config", None)
+    if config is not None and meta["config"] != config:
+        raise CheckpointError(f"{path}: cannot initialise from it: its config differs in "
+                              f"{meta['config'].differences(config)}")
+    own, state = model.state_dict(), source.state_dict()
+    foreign = sorted(set(state) - set(own))
+    if foreign:
+        raise CheckpointError(f"{path}: cannot initialise a {type(model).__name__} from it: the model has no "
+                              f"parameter {foreign[0]!r} ({len(foreign)} such)")
+    for name, tensor in state.items():
+        if own[name].shape != tensor.shape:
+            raise CheckpointError(f"{path}: parameter {name!r} has shape {tuple(tensor.shape)}, the model's is "
+                                  f"{tuple(own[name].shape)}")
+    model.load_state_dict({**own, **state})
+    return {"path": str(Path(path).resolve()), "kind": meta["kind"].value,
+            "fresh_parameters": sorted(set(own) - set(state))}

@@ -12,7 +12,7 @@ import torch
 from m2i_sim.errors import SpecError
 from m2i_sim.features import vectors
 from m2i_sim.features.config import FeatureConfig
-from m2i_sim.models.checkpoint import build_model
+from m2i_sim.models.checkpoint import build_model, initialise_from
 from m2i_sim.models.config import ModelConfig
 from m2i_sim.models.joint_baseline import JointBaselinePredictor
 from m2i_sim.training import distributed
@@ -60,14 +60,17 @@ def _split_samples(data_dir: Path, split: str, kind: str, features: FeatureConfi
 
 
 def _check_counterfactual_data(kind: str, data_dir: Path, extra: Sequence[Path]) -> list[Path]:
-    """The counterfactual datasets, checked to pair scene for scene with `data_dir` (same seed, episodes and
-    splits, so a variant trains only where its base scene trains) and to hold counterfactual variants."""
+    """The counterfactual datasets, checked to hold counterfactual variants whose train split lies inside
+    `data_dir`'s train split (its seeds are base scenes that train: a variant never trains where its base
+    scene validates). A variant dataset made with the base's own --episodes and --seed pairs scene for scene;
+    one made for the first scenes of a larger base (the same --seed, fewer --episodes) fits too, where its
+    train seeds stay inside the base's."""
     from m2i_sim.scenario.dataset import read_manifest
 
     extra = [Path(d) for d in extra]
     if extra and kind != "reactor":
         raise SpecError(f"counterfactual_data: only for the reactor kind, not {kind}")
-    base = read_manifest(data_dir)
+    base = _train_range(read_manifest(data_dir), data_dir)
     for directory in extra:
         if not directory.is_dir():
             raise SpecError(f"counterfactual_data: {directory} is not a dataset directory")
@@ -75,18 +78,25 @@ def _check_counterfactual_data(kind: str, data_dir: Path, extra: Sequence[Path])
         if "counterfactual_variant" not in manifest.config:
             raise SpecError(f"counterfactual_data: {directory} holds no counterfactual variants "
                             f"(make it with `m2i-sim generate --counterfactual K`)")
-        for field in ("seed", "episodes", "splits"):
-            if getattr(manifest, field) != getattr(base, field):
-                raise SpecError(f"counterfactual_data: {directory} has {field} {getattr(manifest, field)} but "
-                                f"{data_dir} has {getattr(base, field)}; generate it with the same --episodes "
-                                f"and --seed")
+        train = _train_range(manifest, directory)
+        if train.num_scenes and not base.first_seed <= train.first_seed <= train.end_seed <= base.end_seed:
+            raise SpecError(f"counterfactual_data: {directory}'s train split holds seeds [{train.first_seed}, "
+                            f"{train.end_seed}), outside {data_dir}'s train seeds [{base.first_seed}, "
+                            f"{base.end_seed}); generate it with the base's --seed and --episodes")
     return extra
+
+
+def _train_range(manifest: Any, directory: Path) -> Any:
+    for split in manifest.split_ranges:
+        if split.name == "train":
+            return split
+    raise SpecError(f"data: {directory} has no train split")
 
 
 def train_kind(kind: str, data_dir: str | Path, out_dir: str | Path, *, preset: str = "cpu",
                train_config: TrainConfig | None = None, resume: bool = False, progress: bool = True,
                feature_cache: str | Path | None = None,
-               counterfactual_data: Sequence[str | Path] = ()) -> FitResult:
+               counterfactual_data: Sequence[str | Path] = (), init_from: str | Path | None = None) -> FitResult:
     """Build the train / val samples of `kind` from `data_dir` and train a fresh (or resumed) model into
     `out_dir` (last.pt, <kind>.pt, history.json). Under torchrun (WORLD_SIZE > 1) it trains with
     DistributedDataParallel on the gloo backend; only rank 0 writes files and shows progress.
@@ -96,7 +106,11 @@ def train_kind(kind: str, data_dir: str | Path, out_dir: str | Path, *, preset: 
     cache holds whole splits (`max_samples` takes the first ones), and the run is the same either way.
 
     `counterfactual_data` (reactor only): datasets of counterfactual variants of `data_dir`'s scenes whose
-    train splits are added to the training samples (validation stays on `data_dir`'s val split)."""
+    train splits are added to the training samples (validation stays on `data_dir`'s val split).
+
+    `init_from`: a checkpoint whose weights start the run instead of a fresh initialisation (the plan-aware
+    reactor fine-tuned from the conditional model: `models.checkpoint.initialise_from`); a resumed run
+    continues from its last.pt, as always."""
     kind = check_kind(kind)
     data_dir = Path(data_dir)
     if not data_dir.is_dir():
@@ -126,11 +140,14 @@ def train_kind(kind: str, data_dir: str | Path, out_dir: str | Path, *, preset: 
                              show, cache)
         model_config = model_config_for(features, preset)
         model = new_model(kind, model_config, config.seed)
+        initialised = None if init_from is None else initialise_from(model, init_from)
         meta: dict[str, Any] = {"feature_config": feature_config_to_dict(features), "preset": preset, "kind": kind,
                                 "dataset": identity, "data_dir": str(data_dir.resolve()),
                                 "num_train_samples": len(train), "num_val_samples": len(val)}
         if extra:
             meta["counterfactual_data"] = [{"data_dir": str(d.resolve()), **_dataset_identity(d)} for d in extra]
+        if initialised is not None:
+            meta["init_from"] = initialised
         if isinstance(model, JointBaselinePredictor):
             meta["joint_top_k"] = model.top_k
         return fit(model, kind, train, val, collate_fn_for(kind, features), config, out_dir, resume=resume,
