@@ -209,6 +209,7 @@ def test_train_all_end_to_end_and_ship(tmp_path, dataset, capsys):
     assert (out / "data-counterfactual-1" / "manifest.json").is_file()  # the reactor's variants
     reactor_meta = load_checkpoint(out / "checkpoints" / "reactor.pt", expected_kind="reactor")[1]
     assert reactor_meta["extra"]["counterfactual_data"][0]["episodes"] == EPISODES
+    assert reactor_meta["extra"]["init_from"]["path"] == str((out / "checkpoints" / "conditional.pt").resolve())
     assert json.loads((out / "train_all.json").read_text())["samples"]["joint"]["train"] == 2
     for kind in kinds:
         load_checkpoint(out / "checkpoints" / f"{kind}.pt", expected_kind=kind)

@@ -4,7 +4,8 @@ Layout under `out_dir`:
   data/                      the dataset (all families; resumable: a rerun keeps finished shards)
   data-counterfactual-<k>/   k = 1 .. `counterfactual_variants`: the k-th counterfactual variant of each
                              scene of data/ (the plan-aware reactor's extra training data)
-  train/<kind>/              each kind's run (last.pt, <kind>.pt, history.json; a rerun resumes)
+  train/<kind>/              each kind's run (last.pt, <kind>.pt, history.json; a rerun resumes); the
+                             reactor's starts from the conditional model's weights (`train --init-from`)
   checkpoints/<kind>.pt      the final checkpoints
   train_all.json             seconds of every stage, sample counts and final validation metrics
                              (a rerun keeps the earlier runs' reports under "earlier_runs")
@@ -95,8 +96,10 @@ def train_all(out_dir: str | Path, *, episodes: int = DEFAULT_EPISODES, seed: in
                                  config=variants.config(), generator_version=GENERATOR_VERSION, progress=progress)
             stage("generate_counterfactual", time.perf_counter() - t)
         t = time.perf_counter()
+        # the plan-aware reactor starts from the conditional model just trained (same encoder and head)
+        init_from = checkpoints["conditional"] if kind == "reactor" else None
         result = train_kind(kind, out_dir / "data", out_dir / "train" / kind, preset=preset, train_config=config,
-                            resume=True, progress=progress, counterfactual_data=extra)
+                            resume=True, progress=progress, counterfactual_data=extra, init_from=init_from)
         destination = out_dir / "checkpoints" / f"{kind}.pt"
         destination.parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(result.checkpoint, destination)
