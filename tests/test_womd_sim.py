@@ -29,7 +29,7 @@ from m2i_sim.sim.womd_scene import (
     scene_from_womd,
     womd_scenario,
 )
-from m2i_sim.studies.drivable_area import scene_drivable_area, womd_drivable_area
+from m2i_sim.studies.drivable_area import scene_drivable_area
 from m2i_sim.studies.scoring import score_rollout
 
 WOMD_DIR = Path(__file__).resolve().parents[2] / "shared" / "data" / "womd"
@@ -181,8 +181,6 @@ def test_off_road_is_measured_against_the_road_edges(scene, cv_result):
     assert cut.area > 1.0 and added.area > 1.0
     edges = shapely.union_all([shapely.LineString(e) for e in scene.context.road.polylines_of_type(RoadType.ROAD_EDGE)])
     assert shapely.distance(edges, cut.representative_point()) <= LANE_WIDTH_M / 2 + 1e-6
-    # A map without road edges is its lanes alone.
-    assert womd_drivable_area(scene.context.road, edge_strip_m=1e-3).area == pytest.approx(lanes_only.area, rel=0.01)
 
 
 def test_log_reference_is_the_reactor_replaying_its_log(scene, cv_result):

@@ -1,7 +1,7 @@
 """The drivable area of a scene's map, for the off-road check.
 
-Synthetic scenes: every lane centre widened to a lane. Real (WOMD) scenes: the lanes cut back at
-the road edges and widened up to them (`womd_drivable_area`).
+Synthetic scenes: every lane centre widened to a lane. Real (WOMD) scenes: the region the road
+edges bound, the lanes where no edge is near (`womd_drivable_area`).
 """
 
 from __future__ import annotations
@@ -11,18 +11,20 @@ import shapely
 
 from m2i_sim.errors import SpecError
 from m2i_sim.metrics.compliance import drivable_area
+from m2i_sim.metrics.road_edges import RoadEdges
 from m2i_sim.scenario.synthetic import layouts
 from m2i_sim.scenario.types import RoadMap, RoadType
 from m2i_sim.sim.scene import SimScene
-from m2i_sim.sim.womd_scene import DUPLICATE_POINT_M, LANE_WIDTH_M, clean_polyline
+from m2i_sim.sim.womd_scene import LANE_WIDTH_M, clean_polyline
 
-EDGE_STRIP_M = LANE_WIDTH_M / 2  # how far either side of a road edge the edge decides (see womd_drivable_area)
-EDGE_ORIENT_RADIUS_M = 8.0  # lane points this close to an edge vote on which side of it the road is
+EDGE_REACH_M = 25.0  # within this distance of a road edge the nearest edge decides; farther, the lanes do
+EDGE_ORIENT_RADIUS_M = 8.0  # lane points this close to their nearest edge vote on which side of it the road is
+LANE_SAMPLE_M = 2.0  # lane centres are resampled this finely for the vote
 
 
 def scene_drivable_area(scene: SimScene) -> shapely.Geometry:
     """The drivable area. Synthetic scenes: every lane centre of the map widened to a lane. Real scenes
-    (no synthetic routes): those lanes cut back at the road edges and widened up to them
+    (no synthetic routes): the road side of the road edges, and the lanes far from every edge
     (`womd_drivable_area`; the lanes alone where the map has no road edge)."""
     if scene.context.synthetic is None:
         return womd_drivable_area(scene.context.road)
@@ -30,54 +32,41 @@ def scene_drivable_area(scene: SimScene) -> shapely.Geometry:
     return drivable_area(lanes, layouts.LANE_WIDTH_M / 2)
 
 
+def oriented_edges(edges: list[np.ndarray], lanes: list[np.ndarray]) -> list[np.ndarray]:
+    """The edges with the road on their left: WOMD's convention (its Sim Agents off-road metric relies on
+    it), kept unless the lane centre points whose nearest edge this one is, within
+    `EDGE_ORIENT_RADIUS_M`, lie mostly on its right (then it is reversed: a converted map may orient its
+    edges otherwise). Only the points nearest to an edge vote on it, so lanes across a median vote on
+    their own side's edge, not on the far one."""
+    if not edges or not lanes:
+        return list(edges)
+    lane_xy = np.concatenate([_resampled(lane, LANE_SAMPLE_M) for lane in lanes])
+    road = RoadEdges.from_polylines(edges)
+    _, segment, signed = road.nearest(lane_xy, EDGE_ORIENT_RADIUS_M)
+    votes_left = np.bincount(road.edge[segment], weights=signed < 0, minlength=len(edges))
+    votes_right = np.bincount(road.edge[segment], weights=signed > 0, minlength=len(edges))
+    return [e[::-1] if votes_right[k] > votes_left[k] else e for k, e in enumerate(edges)]
 
-def _oriented_edge(edge: np.ndarray, lane_points: shapely.STRtree, lane_xy: np.ndarray) -> np.ndarray:
-    """The edge with the road on its left: WOMD's convention, kept unless the lane points within
-    `EDGE_ORIENT_RADIUS_M` lie mostly on its right (then it is reversed)."""
-    line = shapely.linestrings(edge)
-    near = lane_points.query(line, predicate="dwithin", distance=EDGE_ORIENT_RADIUS_M)
-    if not len(near):
-        return edge
-    points = shapely.points(lane_xy[near])
-    s = shapely.line_locate_point(line, points)
-    ahead = shapely.get_coordinates(shapely.line_interpolate_point(line, s + 0.1))
-    behind = shapely.get_coordinates(shapely.line_interpolate_point(line, np.maximum(s - 0.1, 0.0)))
-    direction, offset = ahead - behind, lane_xy[near] - behind
-    cross = direction[:, 0] * offset[:, 1] - direction[:, 1] * offset[:, 0]
-    return edge[::-1] if (cross < 0).sum() > (cross > 0).sum() else edge
 
-
-def _edge_strips(edge: np.ndarray, width_m: float) -> tuple[shapely.Geometry, shapely.Geometry]:
-    """The `width_m` strips on the left (road) and the right (off-road) side of an edge.
-
-    A closed edge (an island, a median, a block's outline) is split into its inside and outside
-    bands instead (GEOS's single-sided buffer of a closed line covers both sides): counter-clockwise
-    rings have the road inside, clockwise ones outside.
-    """
-    line = shapely.linestrings(edge)
-    if len(edge) >= 4 and np.linalg.norm(edge[0] - edge[-1]) <= DUPLICATE_POINT_M:
-        band = shapely.buffer(line, width_m, cap_style="flat")
-        inside = shapely.make_valid(shapely.polygons(edge))
-        inner, outer = shapely.intersection(band, inside), shapely.difference(band, inside)
-        return (inner, outer) if shapely.is_ccw(shapely.linearrings(edge)) else (outer, inner)
-    return (shapely.buffer(line, width_m, single_sided=True), shapely.buffer(line, -width_m, single_sided=True))
+def _resampled(polyline: np.ndarray, step_m: float) -> np.ndarray:
+    """The polyline's points every `step_m` of arc length (its ends included)."""
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(polyline, axis=0), axis=1))])
+    at = np.append(np.arange(0.0, s[-1], step_m), s[-1])
+    return np.stack([np.interp(at, s, polyline[:, 0]), np.interp(at, s, polyline[:, 1])], axis=1)
 
 
 def womd_drivable_area(road: RoadMap, lane_width_m: float = LANE_WIDTH_M,
-                       edge_strip_m: float = EDGE_STRIP_M) -> shapely.Geometry:
-    """The drivable area of a real map, with its road edges as the limit:
+                       edge_reach_m: float = EDGE_REACH_M) -> shapely.Geometry:
+    """The drivable area of a real map, bounded by its road edges:
 
-        area = (lanes - off_strips) | on_strips
+        area = road_side(edges, edge_reach_m) | (lanes - within edge_reach_m of an edge)
 
-    lanes: every lane centre widened to `lane_width_m` (`metrics.compliance.drivable_area`);
-    on_strips / off_strips: the `edge_strip_m` wide strips on the road side and on the other side of
-    every road edge. WOMD orients road edges with the road on their left (port side), the convention
-    of its Sim Agents off-road metric; an edge whose nearby lane centres lie mostly on its right is
-    reversed first. So within a strip of an edge, the edge decides (a lane widened past a curb is cut
-    back there, the shoulder up to the curb is added); farther from every edge, the lanes decide;
-    where two strips overlap (a narrow median between two carriageways) the road side wins. The
-    strips end flat at the edge's end points, so a gap in the edges (a driveway, the map's crop)
-    leaves the lanes in charge there. A map without road edges is its lanes alone.
+    Within `edge_reach_m` of a road edge, a point is road when it lies on the road side (the left, WOMD's
+    convention; see `oriented_edges`) of its nearest edge (`metrics.road_edges.RoadEdges.road_side`): the
+    region the edges bound, shoulders, parking lanes and wide lanes included, islands and medians cut out,
+    as Waymo's Sim Agents metric sees it. Farther from every edge (the middle of a very wide road, a gap
+    in the edges, past the map's crop) the lanes decide: every lane centre widened to `lane_width_m`. A
+    map without road edges is its lanes alone.
     """
     lanes = [pts for pts in (clean_polyline(p) for p in road.polylines_of_type(RoadType.LANE_CENTER))
              if pts is not None]
@@ -87,11 +76,9 @@ def womd_drivable_area(road: RoadMap, lane_width_m: float = LANE_WIDTH_M,
         raise SpecError("road: the map has no lane centre to drive on")
     area = drivable_area(lanes, lane_width_m / 2)
     if edges:
-        lane_xy = np.concatenate(lanes)
-        tree = shapely.STRtree(shapely.points(lane_xy))
-        strips = [_edge_strips(_oriented_edge(e, tree, lane_xy), edge_strip_m) for e in edges]
-        on = shapely.union_all([strip[0] for strip in strips])
-        off = shapely.union_all([strip[1] for strip in strips])
-        area = shapely.union(shapely.difference(area, off), on)
+        edges = oriented_edges(edges, lanes)
+        near = shapely.buffer(shapely.multilinestrings([shapely.linestrings(e) for e in edges]), edge_reach_m)
+        region = RoadEdges.from_polylines(edges).road_side(edge_reach_m)
+        area = shapely.union(region, shapely.difference(area, near))
     shapely.prepare(area)
     return area
