@@ -3,8 +3,6 @@ the edge orientation vote, and the real-map drivable area on the shared WOMD fil
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 import shapely
@@ -13,11 +11,9 @@ from m2i_sim.errors import ScenarioError
 from m2i_sim.metrics.compliance import drivable_area, off_road
 from m2i_sim.metrics.road_edges import RoadEdges, off_road_wosac
 from m2i_sim.scenario.types import AgentType, RoadMap, RoadType
-from m2i_sim.scenario.womd import iter_womd
 from m2i_sim.sim.womd_scene import LANE_WIDTH_M, clean_polyline
 from m2i_sim.studies.drivable_area import oriented_edges, womd_drivable_area
 
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "womd"
 
 # An edge along the x axis, heading +x: the road is on its left (y > 0).
 STRAIGHT = np.array([[0.0, 0.0], [10.0, 0.0], [20.0, 0.0]])
@@ -98,13 +94,6 @@ def test_the_orientation_vote_reverses_an_edge_only_against_its_own_lanes():
     np.testing.assert_array_equal(out[1], median_north)
     np.testing.assert_array_equal(out[2], median_south[::-1])
     np.testing.assert_array_equal(out[3], south_curb)
-
-
-@pytest.fixture(scope="module")
-def shared_scenes():
-    files = sorted(SHARED.glob("*.tfrecord"))
-    assert files, f"the shared WOMD test files are missing from {SHARED}"
-    return [scene for path in files for scene in iter_womd(path)]
 
 
 def test_logged_moving_vehicles_are_on_the_road_and_the_flags_agree_with_wosacs(shared_scenes):

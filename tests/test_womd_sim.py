@@ -115,6 +115,35 @@ def test_closest_lane_search_finds_the_lane_under_a_point(scenario):
 # ---------------------------------------------------------------------------------- the scene
 
 
+def test_every_vehicle_valid_now_has_a_route_its_log_follows(scene):
+    ci, log, routes = scene.current_index, scene.log, scene.context.routes
+    for agent, route in enumerate(routes):
+        routed = log.agent_type[agent] in (AgentType.VEHICLE, AgentType.CYCLIST) and log.valid[agent, ci]
+        assert (route is not None) == bool(routed), agent
+        if route is None:
+            continue
+        here = np.array([log.x_m[agent, ci], log.y_m[agent, ci]])
+        s_now, off_m = route.project(here)
+        assert off_m <= 2.0 and route.length_m - s_now >= 250.0 - 1.5  # it starts here and runs on
+        future = log.xy_m[agent, ci:][log.valid[agent, ci:]]
+        assert route.project(future)[1].mean() <= 2.0, route.spec.name  # the log follows it
+    reactor = routes[scene.reactor]
+    assert reactor.spec.origin == "lanes" and len(reactor.spec.lanes) > 1  # matched to the lane graph
+
+
+def test_idm_and_the_route_following_m2i_reactor_drive_a_real_scene(scenario):
+    long_scene = scene_from_womd(scenario, horizon_s=8.0)
+    area = scene_drivable_area(long_scene)
+    idm = rollout(long_scene, make_policies(long_scene, PolicyKind.IDM))
+    assert idm.policies[long_scene.reactor] == "idm" and np.isfinite(idm.xy_m[long_scene.reactor]).all()
+    m2i = rollout(long_scene, make_policies(long_scene, PolicyKind.M2I, predictor=M2IPredictor.from_checkpoints()))
+    reference = rollout(long_scene, make_policies(long_scene, PolicyKind.LOG))
+    score = score_rollout(long_scene, m2i, reference, area)
+    assert score.compliance.reactor_off_road_steps == 0
+    assert score.compliance.reactor_accel_ok and score.compliance.reactor_curvature_ok  # feasible
+    assert score.fidelity.ade_m < 3.0  # it keeps to the road its log drove (21.6 m before routes)
+
+
 def test_scene_from_womd_puts_the_interacting_pair_in_charge(scenario, scene):
     ci = scenario.current_index
     assert {int(scene.log.track_id[scene.influencer]), int(scene.log.track_id[scene.reactor])} == PAIR_IDS
@@ -123,7 +152,7 @@ def test_scene_from_womd_puts_the_interacting_pair_in_charge(scenario, scene):
     assert not label.is_none
     assert scene.log.track_id[scene.influencer] == scenario.tracks.track_id[label.influencer]
     assert scene.history.num_steps == ci + 1 and scene.log.num_steps == scenario.tracks.num_steps
-    assert scene.context.synthetic is None and all(route is None for route in scene.context.routes)
+    assert scene.context.synthetic is None
     assert scene.policies[scene.reactor] is PolicyKind.M2I
     assert all(kind is PolicyKind.LOG for a, kind in enumerate(scene.policies) if a != scene.reactor)
     assert scene.num_agents == int((scenario.tracks.valid.sum(axis=1) >= 2).sum())  # unreplayable agents dropped

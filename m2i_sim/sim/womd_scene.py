@@ -5,7 +5,7 @@ The road (`build_road`, `road_network`): one `PolyLaneFixedWidth` per lane-centr
 every lane is 4 m wide). A lane with id L runs from node "L:start" to node "L:end"; the map's
 `lane_successors` (L -> M) glue "L:end" and "M:start" into one node, named after the smallest
 (lane id, start/end) of the nodes glued together. Polylines highway-env cannot build (fewer than two
-distinct points, or shorter than `MIN_LANE_LENGTH_M`: its splines sample every metre) are skipped;
+distinct points, or shorter than `lane_graph.MIN_LANE_LENGTH_M`: its splines sample every metre) are skipped;
 a skipped lane still joins its predecessors to its successors (a zero-length connector), so
 connectivity survives it.
 
@@ -21,8 +21,13 @@ The scene (`scene_from_womd`):
 - every other agent replays its log (`PolicyKind.LOG`); the rollout marks it valid exactly at its
   logged valid steps, so agents appear, disappear and skip gaps as in the log. Agents with fewer
   than two valid steps in the whole log cannot be replayed and are left out of the scene;
-- routes: None for everyone (the m2i reactor follows its raw predicted positions); names
-  "<type>-<track id>" (e.g. "vehicle-625").
+- routes (`logged_routes`): every vehicle and cyclist valid "now" gets the route its log follows: the
+  lane sequence `scenario.lane_graph.LaneGraph.route_of` matches to its logged path when the logged
+  positions lie within `LANE_ROUTE_FIT_M` of it on average, else its logged path itself (smoothed);
+  either runs on straight along its last heading to `ROUTE_AHEAD_M` past "now". So `idm` and the
+  learned reactors (which keep the model's progress and take the path from the route) run on every
+  such agent; pedestrians and agents not valid now have none. Names "<type>-<track id>" (e.g.
+  "vehicle-625").
 
 The drivable area of such a scene (for the off-road check) is `studies.drivable_area.womd_drivable_area`.
 """
@@ -40,7 +45,11 @@ from highway_env.road.road import RoadNetwork
 from m2i_sim.errors import SpecError
 from m2i_sim.policies.plan import Plan
 from m2i_sim.policies.types import SceneContext
+from m2i_sim.scenario.lane_graph import LaneGraph, distances_to_polyline
+from m2i_sim.scenario.lane_graph import clean_lane as clean_polyline
 from m2i_sim.scenario.relation_labels import label_pair
+from m2i_sim.scenario.synthetic.layouts import Maneuver, RouteSpec
+from m2i_sim.scenario.synthetic.routes import Route, route_through
 from m2i_sim.scenario.types import (
     AgentType,
     Relation,
@@ -53,9 +62,13 @@ from m2i_sim.scenario.womd import iter_womd
 from m2i_sim.sim.scene import REACTOR_POLICIES, PolicyKind, SimScene
 
 LANE_WIDTH_M = 4.0
-MIN_LANE_LENGTH_M = 1.0  # highway-env's LinearSpline2D samples every 1 m and needs two samples
-DUPLICATE_POINT_M = 1e-3  # consecutive vertices closer than this are one vertex
 DEFAULT_HORIZON_S = 8.0
+ROUTE_AHEAD_M = 250.0  # a route runs at least this far past where its agent is now (8 s at 30 m/s, and more)
+ROUTE_BEHIND_M = 30.0  # ... and starts this far behind, where the lanes allow
+LANE_ROUTE_FIT_M = 1.5  # a matched lane sequence is the route when the log lies this close to it on average
+LOG_SMOOTHING_STEPS = 5  # a logged path is smoothed over this many steps before it becomes a route
+ROUTED_TYPES = (AgentType.VEHICLE, AgentType.CYCLIST)
+TURN_RAD = np.deg2rad(45.0)  # a route whose heading turns more than this is a left / right turn
 
 LaneIndex = tuple[str, str, int]
 
@@ -77,18 +90,6 @@ class WomdRoad:
     network: RoadNetwork
     lane_index: Mapping[int, LaneIndex]
     skipped: tuple[int, ...]
-
-
-def clean_polyline(points: np.ndarray) -> np.ndarray | None:
-    """The polyline without repeated consecutive vertices, or None when highway-env cannot build it."""
-    pts = np.asarray(points, np.float64)
-    if pts.shape[0] < 2:
-        return None
-    keep = np.concatenate([[True], np.linalg.norm(np.diff(pts, axis=0), axis=1) > DUPLICATE_POINT_M])
-    pts = pts[keep]
-    if pts.shape[0] < 2 or np.linalg.norm(np.diff(pts, axis=0), axis=1).sum() < MIN_LANE_LENGTH_M:
-        return None
-    return pts
 
 
 class _Nodes:
@@ -266,6 +267,72 @@ def _subset(tracks: Tracks, keep: np.ndarray, steps: slice = slice(None)) -> Tra
                               else getattr(tracks, f.name)[keep]) for f in dataclasses.fields(Tracks)})
 
 
+def _extended(points: np.ndarray, start: np.ndarray, ahead_m: float) -> np.ndarray:
+    """The polyline, run on straight along its last heading until it ends `ahead_m` past its point nearest
+    to `start` (measured along it)."""
+    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    k = int(np.argmin(np.linalg.norm(points - start, axis=1)))
+    missing = ahead_m - (s[-1] - s[k])
+    if missing <= 0:
+        return points
+    direction = points[-1] - points[-2]
+    direction = direction / max(float(np.linalg.norm(direction)), 1e-9)
+    return np.concatenate([points, points[-1] + missing * direction[None]])
+
+
+def _maneuver(points: np.ndarray) -> Maneuver:
+    d = np.diff(points, axis=0)
+    turn = float(np.sum(np.angle(np.exp(1j * np.diff(np.arctan2(d[:, 1], d[:, 0]))))))
+    return Maneuver.LEFT if turn > TURN_RAD else Maneuver.RIGHT if turn < -TURN_RAD else Maneuver.STRAIGHT
+
+
+def _logged_path(tracks: Tracks, agent: int, current_index: int) -> np.ndarray:
+    """(n, 2) the agent's logged positions at its valid steps (smoothed), or a 1 m stub along its heading now
+    for an agent that never moves."""
+    valid = tracks.valid[agent]
+    xy = np.stack([tracks.x_m[agent, valid], tracks.y_m[agent, valid]], axis=1).astype(np.float64)
+    if len(xy) >= LOG_SMOOTHING_STEPS:
+        kernel = np.ones(LOG_SMOOTHING_STEPS) / LOG_SMOOTHING_STEPS
+        pad = LOG_SMOOTHING_STEPS // 2
+        xy = np.stack([np.convolve(np.pad(xy[:, i], pad, mode="edge"), kernel, mode="valid") for i in (0, 1)], 1)
+    keep = np.concatenate([[True], np.linalg.norm(np.diff(xy, axis=0), axis=1) > 0.05])
+    xy = xy[keep]
+    if len(xy) >= 2 and np.linalg.norm(xy[-1] - xy[0]) >= 1.0:
+        return xy
+    heading = float(tracks.heading_rad[agent, current_index])
+    here = np.array([tracks.x_m[agent, current_index], tracks.y_m[agent, current_index]], np.float64)
+    return np.stack([here, here + [np.cos(heading), np.sin(heading)]])
+
+
+def logged_routes(tracks: Tracks, road: WomdRoad, graph: LaneGraph, current_index: int) -> tuple[Route | None, ...]:
+    """Each agent's route (see the module docstring): the matched lanes, else its logged path; None for
+    pedestrians and agents not valid now."""
+    ci = current_index
+    routes: list[Route | None] = []
+    for agent in range(tracks.num_agents):
+        if tracks.agent_type[agent] not in ROUTED_TYPES or not tracks.valid[agent, ci]:
+            routes.append(None)
+            continue
+        here = np.array([tracks.x_m[agent, ci], tracks.y_m[agent, ci]], np.float64)
+        heading = float(tracks.heading_rad[agent, ci])
+        future = np.stack([tracks.x_m[agent, ci:], tracks.y_m[agent, ci:]], axis=1)[tracks.valid[agent, ci:]]
+        past = np.stack([tracks.x_m[agent, :ci], tracks.y_m[agent, :ci]], axis=1)[tracks.valid[agent, :ci]]
+        lanes = graph.route_of(here, heading, future, past, ahead_m=ROUTE_AHEAD_M, behind_m=ROUTE_BEHIND_M)
+        lanes = tuple(lane for lane in lanes if lane in road.lane_index) if lanes else ()
+        points = graph.polyline(lanes) if lanes else None
+        if points is None or float(distances_to_polyline(future, points).mean()) > LANE_ROUTE_FIT_M:
+            points, origin = _logged_path(tracks, agent, ci), "log"
+            lane_indices = (road.network.get_closest_lane_index(here, heading),)
+        else:
+            origin, lane_indices = "lanes", tuple(road.lane_index[lane] for lane in lanes)
+        points = _extended(points, here, ROUTE_AHEAD_M)
+        spec = RouteSpec(name=f"{agent_name(tracks.agent_type[agent], tracks.track_id[agent])}-{origin}",
+                         lanes=lane_indices, maneuver=_maneuver(points), origin=origin)
+        routes.append(route_through(spec, points))
+    return tuple(routes)
+
+
 def scene_from_womd(scenario: Scenario, *, influencer: int | None = None, reactor: int | None = None,
                     horizon_s: float = DEFAULT_HORIZON_S, reactor_policy: PolicyKind = PolicyKind.M2I,
                     name: str | None = None, source: str | None = None) -> SimScene:
@@ -299,11 +366,13 @@ def scene_from_womd(scenario: Scenario, *, influencer: int | None = None, reacto
     policies = [PolicyKind.LOG] * num
     policies[where[rea]] = reactor_policy
     names = tuple(agent_name(t, i) for t, i in zip(log.agent_type, log.track_id))
+    road = build_road(scenario.road)
+    routes = logged_routes(log, road, LaneGraph.from_road(scenario.road), ci)
     context = SceneContext(road=scenario.road, length_m=log.length_m.astype(np.float32),
                            width_m=log.width_m.astype(np.float32), agent_type=log.agent_type.copy(),
-                           routes=(None,) * num, dt_s=dt, current_index=ci, synthetic=None)
+                           routes=routes, dt_s=dt, current_index=ci, synthetic=None)
     return SimScene(name=name or scenario.scenario_id, context=context,
-                    network=build_road(scenario.road).network, history=history,
+                    network=road.network, history=history,
                     influencer=where[inf], reactor=where[rea], influencer_plan=plan,
                     relations=(Relation(where[inf], where[rea]),), policies=tuple(policies), names=names,
                     horizon_steps=horizon_steps, log=log,

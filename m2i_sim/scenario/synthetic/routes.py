@@ -108,7 +108,13 @@ def build_route(layout: RoadLayout, spec: RouteSpec) -> Route:
         lane = layout.network.get_lane(index)
         s = np.linspace(0.0, float(lane.length), max(2, int(np.ceil(lane.length / 0.25)) + 1))
         dense.append(np.array([lane.position(float(si), 0.0) for si in s]))
-    xy = _resample(np.concatenate(dense, axis=0), ROUTE_STEP_M)
+    return route_through(spec, np.concatenate(dense, axis=0))
+
+
+def route_through(spec: RouteSpec, points_m: np.ndarray) -> Route:
+    """The route along a centre line given as (n, 2) points (any spacing): resampled every `ROUTE_STEP_M`,
+    with heading, curvature and speed caps."""
+    xy = _resample(np.asarray(points_m, np.float64), ROUTE_STEP_M)
     tangent = np.gradient(xy, axis=0)
     heading = np.unwrap(np.arctan2(tangent[:, 1], tangent[:, 0]))
     curvature = np.convolve(np.gradient(heading) / ROUTE_STEP_M, np.ones(3) / 3, mode="same")
