@@ -95,7 +95,7 @@ def _rollout(args: argparse.Namespace) -> int:
     from m2i_sim.sim.scene_policies import make_policies
     from m2i_sim.sim.spec import load_spec
     from m2i_sim.sim.types import RolloutConfig, Tracking
-    from m2i_sim.studies.drivable_area import scene_drivable_area
+    from m2i_sim.studies.drivable_area import scene_drivable_area, scene_road_edges
     from m2i_sim.studies.report import ROLLOUT_COLUMNS, table
     from m2i_sim.studies.scoring import score_rollout
 
@@ -116,7 +116,7 @@ def _rollout(args: argparse.Namespace) -> int:
     # A real (WOMD) scene has no oracle: the reference is its log (the reactor replaying its logged track).
     reference_kind = PolicyKind.LOG if scene.context.synthetic is None else PolicyKind.ORACLE
     reference = result if kind is reference_kind else rollout(scene, make_policies(scene, reference_kind), config)
-    score = score_rollout(scene, result, reference, scene_drivable_area(scene)).as_dict()
+    score = score_rollout(scene, result, reference, scene_drivable_area(scene), scene_road_edges(scene)).as_dict()
     print(f"{scene.name}: {scene.names[scene.influencer]} (influencer, scripted) -> "
           f"{scene.names[scene.reactor]} (reactor, {kind.value}); {result.num_steps - result.current_index - 1} steps "
           f"in {result.wall_time_s:.2f} s ({score['real_time_factor']:.0f}x real time)")

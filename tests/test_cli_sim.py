@@ -28,6 +28,7 @@ def test_rollout_prints_the_table_and_writes_json(tmp_path, capsys):
     assert data["policy"] == "cv" and data["scene"] == "four-way-crossing"
     for key in ("reactor_collided", "passed_first", "min_gap_m", "fidelity_ade_m", "order_agrees"):
         assert key in data["metrics"]
+    assert data["metrics"]["reactor_offroad_wosac"] is None  # a synthetic map has no road edges
 
 
 def _rollout_metrics(tmp_path, spec: str, *options: str) -> dict:

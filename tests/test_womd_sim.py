@@ -282,3 +282,4 @@ def test_rollout_command_on_a_real_scene_uses_the_log_as_reference(tmp_path, cap
     assert "events among log-replayed agents only" in printed  # crowds overlap in the log; not listed
     metrics = json.loads(out.read_text())["metrics"]
     assert metrics["reactor_offroad"] is not None and metrics["fidelity_ade_m"] > 0.0
+    assert isinstance(metrics["reactor_offroad_wosac"], bool)  # WOSAC's definition beside the default

@@ -39,6 +39,7 @@ import numpy as np
 import shapely
 
 from m2i_sim.errors import ScenarioError
+from m2i_sim.metrics.road_edges import RoadEdges, off_road_wosac
 from m2i_sim.scenario.geometry import box_corners, boxes_overlap
 
 # Boxes closer than this to touching count as touching, not overlapping (as in `boxes_overlap`).
@@ -638,7 +639,9 @@ class ComplianceSummary:
     never on a collision course within the TTC horizon). pet: `post_encroachment` with a = influencer,
     b = reactor; pet_s and passed_first (0 for the influencer, 1 for the reactor, -1 for no conflict)
     are read off it.
-    reactor_off_road_steps: None without a drivable area. reactor_*: `feasibility` of the reactor.
+    reactor_off_road_steps: None without a drivable area. reactor_off_road_wosac_steps: the steps off the
+    road by Waymo's Sim Agents definition (`road_edges.off_road_wosac`), None without road edges.
+    reactor_*: `feasibility` of the reactor.
     """
 
     influencer: int
@@ -657,6 +660,7 @@ class ComplianceSummary:
     reactor_max_jerk_mps3: float
     reactor_accel_ok: bool
     reactor_curvature_ok: bool
+    reactor_off_road_wosac_steps: int | None = None
 
     @property
     def pet_s(self) -> float:
@@ -678,8 +682,10 @@ def compliance_summary(xy_m: np.ndarray, heading_rad: np.ndarray, velocity_mps: 
                        area: shapely.Geometry | None = None, *, ttc_horizon_s: float = 5.0,
                        paths_xy_m: tuple[np.ndarray | None, np.ndarray | None] | None = None,
                        off_road_tolerance_m2: float = 0.5, accel_limit_mps2: float = WAYMAX_ACCEL_LIMIT_MPS2,
-                       curvature_limit_1pm: float = WAYMAX_CURVATURE_LIMIT_1PM) -> ComplianceSummary:
+                       curvature_limit_1pm: float = WAYMAX_CURVATURE_LIMIT_1PM,
+                       road_edges: RoadEdges | None = None) -> ComplianceSummary:
     """Compliance of one rollout: tracks as `time_to_collision_s`, `pair` = (influencer, reactor).
+    With `road_edges` the reactor's off-road steps are also counted by WOSAC's definition.
 
     `paths_xy_m` = (influencer path, reactor path), each (n, 2) or None, is passed to
     `post_encroachment` (see there: it lets a reactor that stops short still count as yielding).
@@ -709,6 +715,9 @@ def compliance_summary(xy_m: np.ndarray, heading_rad: np.ndarray, velocity_mps: 
     if area is not None:
         off = off_road(*(x[[rea]] for x in args), area=area, tolerance_m2=off_road_tolerance_m2)
         off_road_steps = int(off.sum())
+    wosac_steps = None
+    if road_edges is not None:
+        wosac_steps = int(off_road_wosac(*(x[[rea]] for x in args), edges=road_edges).sum())
     feas = feasibility(kinematics(tr.xy_m[[rea]], tr.valid[[rea]], dt_s), accel_limit_mps2, curvature_limit_1pm)
     return ComplianceSummary(
         influencer=inf_i, reactor=rea,
@@ -718,7 +727,7 @@ def compliance_summary(xy_m: np.ndarray, heading_rad: np.ndarray, velocity_mps: 
         num_colliding_pairs=int(np.triu(hits.any(axis=2), 1).sum()),
         min_gap_m=float(gap[0, 1]), min_ttc_s=float(ttc[0, 1].min(initial=np.inf)),
         pet=pet,
-        reactor_off_road_steps=off_road_steps,
+        reactor_off_road_steps=off_road_steps, reactor_off_road_wosac_steps=wosac_steps,
         reactor_max_accel_mps2=float(feas.max_accel_mps2[0]),
         reactor_max_abs_lon_accel_mps2=float(feas.max_abs_lon_accel_mps2[0]),
         reactor_max_abs_curvature_1pm=float(feas.max_abs_curvature_1pm[0]),

@@ -23,7 +23,7 @@ import numpy as np
 import shapely
 
 from m2i_sim.errors import ScenarioError
-from m2i_sim.metrics.compliance import footprints
+from m2i_sim.scenario.geometry import box_corners
 
 CLOSED_EDGE_M = 1.0  # an edge whose first and last points are this close is a ring (WOSAC: 1 m^2)
 
@@ -189,9 +189,8 @@ def off_road_wosac(xy_m: np.ndarray, heading_rad: np.ndarray, length_m: np.ndarr
     out = np.zeros(valid.shape, bool)
     if not len(a):
         return out
-    boxes = footprints(xy[a, t, 0], xy[a, t, 1], np.asarray(heading_rad)[a, t], np.asarray(length_m)[a],
-                       np.asarray(width_m)[a])
-    corners = shapely.get_coordinates(shapely.get_exterior_ring(boxes)).reshape(len(a), 5, 2)[:, :4]
+    corners = box_corners(xy[a, t, 0], xy[a, t, 1], np.asarray(heading_rad, np.float64)[a, t],
+                          np.asarray(length_m, np.float64)[a], np.asarray(width_m, np.float64)[a])  # (N, 4, 2)
     distance = edges.signed_distance_m(corners.reshape(-1, 2)).reshape(len(a), 4)
     out[a, t] = (distance > 0).any(axis=1)
     return out

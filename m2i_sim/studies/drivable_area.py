@@ -32,6 +32,16 @@ def scene_drivable_area(scene: SimScene) -> shapely.Geometry:
     return drivable_area(lanes, layouts.LANE_WIDTH_M / 2)
 
 
+def scene_road_edges(scene: SimScene) -> RoadEdges | None:
+    """A real scene's road edges as they come (WOSAC's off-road test reads them so), or None (a synthetic
+    scene, or a map without road edges)."""
+    if scene.context.synthetic is not None:
+        return None
+    edges = [pts for pts in (clean_polyline(p) for p in scene.context.road.polylines_of_type(RoadType.ROAD_EDGE))
+             if pts is not None]
+    return RoadEdges.from_polylines(edges) if edges else None
+
+
 def oriented_edges(edges: list[np.ndarray], lanes: list[np.ndarray]) -> list[np.ndarray]:
     """The edges with the road on their left: WOMD's convention (its Sim Agents off-road metric relies on
     it), kept unless the lane centre points whose nearest edge this one is, within

@@ -22,6 +22,7 @@ from m2i_sim.metrics.counterfactual import (
     CounterfactualComparison,
     counterfactual_comparison,
 )
+from m2i_sim.metrics.road_edges import RoadEdges
 from m2i_sim.metrics.rollout_events import fallback_share
 from m2i_sim.sim.scene import SimScene
 from m2i_sim.sim.types import Rollout
@@ -62,6 +63,8 @@ class RolloutScore:
             "pet_s": c["pet_s"], "min_gap_m": c["min_gap_m"], "min_ttc_s": c["min_ttc_s"],
             "reactor_offroad": (None if self.compliance.reactor_off_road_steps is None
                                 else self.compliance.reactor_off_road_steps > 0),
+            "reactor_offroad_wosac": (None if self.compliance.reactor_off_road_wosac_steps is None
+                                      else self.compliance.reactor_off_road_wosac_steps > 0),
             "reactor_feasible": bool(self.compliance.reactor_accel_ok and self.compliance.reactor_curvature_ok),
             "reactor_max_accel_mps2": c["reactor_max_accel_mps2"],
             "reactor_max_abs_curvature_1pm": c["reactor_max_abs_curvature_1pm"],
@@ -83,14 +86,15 @@ def _future(rollout: Rollout):
 
 
 def score_rollout(scene: SimScene, rollout: Rollout, reference: Rollout | None = None,
-                  area: shapely.Geometry | None = None) -> RolloutScore:
+                  area: shapely.Geometry | None = None, road_edges: RoadEdges | None = None) -> RolloutScore:
     """Compliance of the rollout's reactor, and (with `reference`, the oracle reactor's rollout of the
-    same scene and plan) its counterfactual fidelity."""
+    same scene and plan) its counterfactual fidelity. `road_edges` (real maps: `scene_road_edges`) adds
+    the off-road test by WOSAC's definition (`reactor_offroad_wosac`) beside the default one."""
     pair = (rollout.influencer, rollout.reactor)
     paths = (path_ahead(scene, pair[0], rollout), path_ahead(scene, pair[1], rollout))
     xy, heading, velocity, valid = _future(rollout)
     compliance = compliance_summary(xy, heading, velocity, rollout.length_m, rollout.width_m, valid, rollout.t_s[1]
-                                    - rollout.t_s[0], pair, area, paths_xy_m=paths)
+                                    - rollout.t_s[0], pair, area, paths_xy_m=paths, road_edges=road_edges)
     fidelity = None
     if reference is not None:
         rxy, rheading, _, rvalid = _future(reference)
