@@ -159,6 +159,29 @@ def test_the_relation_loss_reaches_the_encoder(batch, monkeypatch):
     assert sum(float(p.grad.abs().sum()) for p in model.relation_head.parameters() if p.grad is not None) > 0
 
 
+def test_the_modes_are_those_of_the_predicted_relation(batch):
+    """Inference conditions the trajectory head on the relation head's answer; training on the label."""
+    model = tiny_reactor().eval()
+    with torch.no_grad():
+        model.relation_embedding.weight.normal_(0.0, 1.0)
+    for label in (RelationLabel.FIRST_INFLUENCES, RelationLabel.SECOND_INFLUENCES):
+        with torch.no_grad():  # make the relation head answer `label` for every sample
+            model.relation_head[-1].bias.zero_()
+            model.relation_head[-1].bias[int(label)] = 1e4
+        trajectories, _, relation = model.respond(batch)
+        assert (relation.argmax(1) == int(label)).all()
+        t = model._tensors(batch)
+        context, polylines, mask = model.encoder(t)
+        given = context + model.relation_embedding.weight[int(label)]
+        expected, _ = model.head.predict(given, polylines, mask, t)
+        np.testing.assert_allclose(trajectories.numpy(), expected.detach().numpy(), atol=1e-4)
+    # teacher forcing: the trajectory loss reads the labels, not the relation head's answer
+    _, first = model.loss(batch)
+    relabelled = dataclasses.replace(batch, relation_label=np.where(batch.relation_label == 0, 1, 0))
+    _, second = model.loss(relabelled)
+    assert first["goal_nll"] != second["goal_nll"]
+
+
 def test_respond_shapes_normalisation_and_predict(batch):
     model = tiny_reactor().eval()
     trajectories, log_probs, relation = model.respond(batch)
@@ -329,7 +352,9 @@ def test_initialise_from_copies_the_shared_weights_and_keeps_the_new_head_fresh(
     fresh_head = {k: v.clone() for k, v in reactor.relation_head.state_dict().items()}
     summary = initialise_from(reactor, tmp_path / "conditional.pt")
     assert summary["kind"] == "conditional"
-    assert summary["fresh_parameters"] == sorted(f"relation_head.{k}" for k in fresh_head)
+    assert summary["fresh_parameters"] == sorted([f"relation_head.{k}" for k in fresh_head]
+                                                 + ["relation_embedding.weight"])
+    assert not reactor.relation_embedding.weight.any()  # starts as the conditional model: no relation offset
     for name, tensor in conditional.state_dict().items():
         assert torch.equal(reactor.state_dict()[name], tensor), name
     for name, tensor in reactor.relation_head.state_dict().items():
@@ -340,7 +365,7 @@ def test_initialise_from_refuses_what_does_not_fit(tmp_path):
     reactor = tiny_reactor()
     save_checkpoint(tmp_path / "reactor.pt", reactor, "reactor", reactor.config, {})
     conditional = build_model("conditional", tiny_config(FEATURES))
-    with pytest.raises(CheckpointError, match="no parameter 'relation_head"):  # a head the model lacks
+    with pytest.raises(CheckpointError, match="no parameter 'relation_"):  # a head the model lacks
         initialise_from(conditional, tmp_path / "reactor.pt")
     wider = build_model("reactor", dataclasses.replace(tiny_config(FEATURES), hidden=32))
     with pytest.raises(CheckpointError, match="config differs in \\['hidden'\\]"):
@@ -365,7 +390,7 @@ def test_cli_train_reactor_init_from_a_conditional_checkpoint(reactor_data, tmp_
     model, meta = load_checkpoint(run / "reactor.pt", expected_kind=ModelKind.REACTOR)
     assert meta["extra"]["init_from"]["kind"] == "conditional"
     assert meta["extra"]["init_from"]["path"] == str((tmp_path / "conditional.pt").resolve())
-    assert all(name.startswith("relation_head.") for name in meta["extra"]["init_from"]["fresh_parameters"])
+    assert all(name.startswith("relation_") for name in meta["extra"]["init_from"]["fresh_parameters"])
     trained = dict(model.named_parameters())
     for name, tensor in conditional.named_parameters():
         assert torch.allclose(trained[name], tensor, atol=1e-6), name

@@ -9,7 +9,11 @@ polyline and raster channels, as for the paper's conditional model); its outputs
     NONE: the plan does not touch it), from Linear(3 hidden, relation_hidden) -> LayerNorm -> ReLU ->
     Linear(relation_hidden, 3) over the fused context, the other agent's history embedding
     (polyline 1) and the plan's embedding (polyline 2);
-  - the target's N trajectory modes with scores (the DenseTNT head of `TrajectoryPredictor`).
+  - the target's N trajectory modes with scores (the DenseTNT head of `TrajectoryPredictor`), given that
+    relation: the head reads the fused context plus an embedding of the relation (`relation_embedding`,
+    zero at initialisation, so a model initialised from the conditional one starts as it). Training feeds
+    the true relation (teacher forcing; "unknown" has its own embedding); inference the predicted one,
+    so the modes commit to one answer (yield, or go first) instead of mixing both.
 It is trained on both agents of every pair (the one that passes first and NONE pairs included),
 each conditioned on the other's true future, and on the oracle's answers to changed plans
 (`scenario.synthetic.counterfactual`), so it learns to go first when the plan leaves room and to
@@ -39,6 +43,7 @@ PLAN_CLEARANCE_WEIGHT = 1.0
 # agent has no history polyline in the window, which synthetic scenes never have but a WOMD agent can, the
 # plan moves to 1: the paper's relation model shares that assumption; left for the real-roads issue.)
 PLAN_POLYLINE = 2
+UNKNOWN_RELATION = 3  # the relation embedding's index for a sample without a relation label
 
 
 class ReactorPredictor(TrajectoryPredictor):
@@ -49,6 +54,14 @@ class ReactorPredictor(TrajectoryPredictor):
         self.relation_head = nn.Sequential(nn.Linear(3 * config.hidden, config.relation_hidden),
                                            nn.LayerNorm(config.relation_hidden), nn.ReLU(),
                                            nn.Linear(config.relation_hidden, 3))
+        # (4, hidden): FIRST_INFLUENCES, SECOND_INFLUENCES, NONE, and UNKNOWN_RELATION (an unlabelled sample)
+        self.relation_embedding = nn.Embedding(UNKNOWN_RELATION + 1, config.hidden)
+        nn.init.zeros_(self.relation_embedding.weight)
+
+    def _given(self, context: torch.Tensor, relation: torch.Tensor) -> torch.Tensor:
+        """(B, H) context + the embedding of (B,) relation labels (-1: unknown)."""
+        index = torch.where(relation >= 0, relation, torch.full_like(relation, UNKNOWN_RELATION))
+        return context + self.relation_embedding(index)
 
     def _relation_logits(self, context: torch.Tensor, polylines: torch.Tensor) -> torch.Tensor:
         B, P, H = polylines.shape  # (B, P, H)
@@ -64,10 +77,11 @@ class ReactorPredictor(TrajectoryPredictor):
     def loss(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
         t = self._tensors(batch)
         context, polylines, mask = self.encoder(t)  # (B, H), (B, P, H), (B, P)
-        trajectory_loss, metrics, goal_log_probs = self.head.loss_and_goal_log_probs(context, polylines, mask, t)
-        clearance = self._plan_clearance(context, goal_log_probs, t)
         logits = self._relation_logits(context, polylines)  # (B, 3)
         label = t["relation_label"]  # (B,)
+        given = self._given(context, label)  # teacher forcing: the modes of the true relation
+        trajectory_loss, metrics, goal_log_probs = self.head.loss_and_goal_log_probs(given, polylines, mask, t)
+        clearance = self._plan_clearance(given, goal_log_probs, t)
         known = label >= 0
         relation_loss = (F.cross_entropy(logits, label, ignore_index=-1) if bool(known.any())
                          else logits.sum() * 0.0)
@@ -99,8 +113,10 @@ class ReactorPredictor(TrajectoryPredictor):
         their log-probs (B, N), and the relation log-probs (B, 3) over `RelationLabel`."""
         t = trim_padding(self._tensors(batch))
         context, polylines, mask = self.encoder(t)
-        trajectories, log_probs = self.head.predict(context, polylines, mask, t)
-        return trajectories, log_probs, self._relation_logits(context, polylines).log_softmax(dim=1)
+        relation = self._relation_logits(context, polylines).log_softmax(dim=1)  # (B, 3)
+        given = self._given(context, relation.argmax(dim=1))  # the modes of the predicted relation
+        trajectories, log_probs = self.head.predict(given, polylines, mask, t)
+        return trajectories, log_probs, relation
 
     @torch.inference_mode()
     def predict(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
