@@ -122,7 +122,6 @@ class RoadEdges:
             left[use] = np.where(left_bend, left[use] & other_left, left[use] | other_left)
         return np.where(left, -distance, distance)
 
-
     def road_side(self, reach_m: float, spacing_m: float = 0.5) -> shapely.Geometry:
         """The points within `reach_m` of the edges that lie on the road side of their nearest edge, as one
         geometry: where `signed_distance_m(p, reach_m) <= 0`.

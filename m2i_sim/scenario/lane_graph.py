@@ -58,13 +58,21 @@ def _angle(a: np.ndarray | float, b: np.ndarray | float) -> np.ndarray:
     return np.abs((np.asarray(a) - np.asarray(b) + np.pi) % (2 * np.pi) - np.pi)
 
 
+def nearest_on_polyline(points: np.ndarray, polyline: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(N, 2) points -> for each, its nearest segment k (N,), the fraction t along it (N,) and the
+    distance (N,) to the (n, 2) polyline (the first of equally near segments)."""
+    a, ab = polyline[:-1], np.diff(polyline, axis=0)  # (S, 2)
+    rel = np.asarray(points, np.float64).reshape(-1, 2)[:, None, :] - a[None]  # (N, S, 2)
+    t = np.clip((rel * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0.0, 1.0)  # (N, S)
+    d = np.linalg.norm(rel - t[..., None] * ab, axis=-1)  # (N, S)
+    k = d.argmin(axis=1)
+    rows = np.arange(len(k))
+    return k, t[rows, k], d[rows, k]
+
+
 def distances_to_polyline(points: np.ndarray, polyline: np.ndarray) -> np.ndarray:
     """(N,) distance of each point to the polyline."""
-    a, b = polyline[:-1], polyline[1:]  # (S, 2)
-    ab = b - a
-    rel = points[:, None, :] - a[None]  # (N, S, 2)
-    t = np.clip((rel * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0.0, 1.0)
-    return np.linalg.norm(rel - t[..., None] * ab, axis=-1).min(axis=1)
+    return nearest_on_polyline(points, polyline)[2]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -134,19 +142,16 @@ class LaneGraph:
     def lane_under(self, xy_m: np.ndarray, heading_rad: float) -> int | None:
         """The lane that best fits a position and heading (see the module docstring), or None."""
         best, best_cost = None, np.inf
-        p = np.asarray(xy_m, np.float64)[None]
         for lane, pts in self.lanes.items():
-            a, b = pts[:-1], pts[1:]
-            ab = b - a
-            t = np.clip(((p - a) * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0.0, 1.0)
-            d = np.linalg.norm(p - (a + t[:, None] * ab), axis=1)  # (S,)
-            k = int(np.argmin(d))
-            if d[k] > MATCH_RADIUS_M:
+            segment, _, distance = nearest_on_polyline(xy_m, pts)
+            k, d = int(segment[0]), float(distance[0])
+            if d > MATCH_RADIUS_M:
                 continue
-            turn = float(_angle(np.arctan2(ab[k, 1], ab[k, 0]), heading_rad))
+            step = pts[k + 1] - pts[k]
+            turn = float(_angle(np.arctan2(step[1], step[0]), heading_rad))
             if turn > MATCH_HEADING_RAD:
                 continue
-            cost = float(d[k]) + HEADING_WEIGHT_M * turn
+            cost = d + HEADING_WEIGHT_M * turn
             if cost < best_cost:
                 best, best_cost = lane, cost
         return best
@@ -162,7 +167,8 @@ class LaneGraph:
             return None
         here = np.asarray(xy_m, np.float64)
         route = [start]
-        along = self._remaining(start, here)
+        remaining = self._remaining(start, here)
+        along = remaining
         future = np.zeros((0, 2)) if future_xy_m is None else np.asarray(future_xy_m, np.float64).reshape(-1, 2)
         while along < ahead_m:
             nxt = self._choose(self.successors[route[-1]], route, future, forward=True)
@@ -171,7 +177,7 @@ class LaneGraph:
             route.append(nxt)
             along += self._length(nxt)
         past = np.zeros((0, 2)) if past_xy_m is None else np.asarray(past_xy_m, np.float64).reshape(-1, 2)[::-1]
-        back = self._length(start) - self._remaining(start, here)
+        back = self._length(start) - remaining
         while back < behind_m:
             prev = self._choose(self.predecessors[route[0]], route, past, forward=False)
             if prev is None:
@@ -195,10 +201,9 @@ class LaneGraph:
         """Arc length from the projection of `xy_m` on the lane to the lane's end."""
         pts = self.lanes[lane]
         seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
-        a, ab = pts[:-1], np.diff(pts, axis=0)
-        t = np.clip(((xy_m - a) * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0.0, 1.0)
-        k = int(np.argmin(np.linalg.norm(xy_m - (a + t[:, None] * ab), axis=1)))
-        return float(seg[k] * (1.0 - t[k]) + seg[k + 1:].sum())
+        segment, fraction, _ = nearest_on_polyline(xy_m, pts)
+        k, t = int(segment[0]), float(fraction[0])
+        return float(seg[k] * (1.0 - t) + seg[k + 1:].sum())
 
     def _choose(self, options: tuple[int, ...], route: list[int], log_xy_m: np.ndarray,
                 forward: bool) -> int | None:

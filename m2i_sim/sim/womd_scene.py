@@ -318,8 +318,8 @@ def logged_routes(tracks: Tracks, road: WomdRoad, graph: LaneGraph, current_inde
         heading = float(tracks.heading_rad[agent, ci])
         future = np.stack([tracks.x_m[agent, ci:], tracks.y_m[agent, ci:]], axis=1)[tracks.valid[agent, ci:]]
         past = np.stack([tracks.x_m[agent, :ci], tracks.y_m[agent, :ci]], axis=1)[tracks.valid[agent, :ci]]
+        # (the graph and the road clean lanes alike, `clean_lane`: every lane of a route is a built lane)
         lanes = graph.route_of(here, heading, future, past, ahead_m=ROUTE_AHEAD_M, behind_m=ROUTE_BEHIND_M)
-        lanes = tuple(lane for lane in lanes if lane in road.lane_index) if lanes else ()
         points = graph.polyline(lanes) if lanes else None
         if points is None or float(distances_to_polyline(future, points).mean()) > LANE_ROUTE_FIT_M:
             points, origin = _logged_path(tracks, agent, ci), "log"

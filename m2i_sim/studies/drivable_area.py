@@ -37,9 +37,13 @@ def scene_road_edges(scene: SimScene) -> RoadEdges | None:
     scene, or a map without road edges)."""
     if scene.context.synthetic is not None:
         return None
-    edges = [pts for pts in (clean_polyline(p) for p in scene.context.road.polylines_of_type(RoadType.ROAD_EDGE))
-             if pts is not None]
+    edges = _clean_polylines(scene.context.road, RoadType.ROAD_EDGE)
     return RoadEdges.from_polylines(edges) if edges else None
+
+
+def _clean_polylines(road: RoadMap, kind: RoadType) -> list[np.ndarray]:
+    """The map's polylines of one type, cleaned (`clean_polyline`), the degenerate ones left out."""
+    return [pts for pts in (clean_polyline(p) for p in road.polylines_of_type(kind)) if pts is not None]
 
 
 def oriented_edges(edges: list[np.ndarray], lanes: list[np.ndarray]) -> list[np.ndarray]:
@@ -78,10 +82,8 @@ def womd_drivable_area(road: RoadMap, lane_width_m: float = LANE_WIDTH_M,
     in the edges, past the map's crop) the lanes decide: every lane centre widened to `lane_width_m`. A
     map without road edges is its lanes alone.
     """
-    lanes = [pts for pts in (clean_polyline(p) for p in road.polylines_of_type(RoadType.LANE_CENTER))
-             if pts is not None]
-    edges = [pts for pts in (clean_polyline(p) for p in road.polylines_of_type(RoadType.ROAD_EDGE))
-             if pts is not None]
+    lanes = _clean_polylines(road, RoadType.LANE_CENTER)
+    edges = _clean_polylines(road, RoadType.ROAD_EDGE)
     if not lanes:
         raise SpecError("road: the map has no lane centre to drive on")
     area = drivable_area(lanes, lane_width_m / 2)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 
@@ -20,6 +20,9 @@ from m2i_sim.training.config import PRESETS, TrainConfig, feature_config_to_dict
 from m2i_sim.training.loop import FitResult, fit
 from m2i_sim.training.samples import (ChainedSamples, check_kind, collate_fn_for, feature_config_for,
                                      load_split_samples)
+
+if TYPE_CHECKING:
+    from m2i_sim.scenario.dataset import Manifest, SplitRange
 
 
 def model_config_for(feature_config: FeatureConfig, preset: str = "cpu") -> ModelConfig:
@@ -86,7 +89,8 @@ def _check_counterfactual_data(kind: str, data_dir: Path, extra: Sequence[Path])
     return extra
 
 
-def _train_range(manifest: Any, directory: Path) -> Any:
+def _train_range(manifest: Manifest, directory: Path) -> SplitRange:
+    """The seed range of a dataset's train split."""
     for split in manifest.split_ranges:
         if split.name == "train":
             return split
