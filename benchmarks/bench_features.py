@@ -72,8 +72,8 @@ def main() -> None:
     work = jobs(args.samples, args.seed)
     build_sample(work[0][0], work[0][1], FeatureConfig.cpu())  # warm-up (imports, cv2)
     print(f"{len(work)} samples from scenes with a non-NONE relation (reactor as target)")
-    for name, config in (("cpu", FeatureConfig.cpu()), ("cpu conditional", FeatureConfig.cpu(True)),
-                         ("paper", FeatureConfig.paper()), ("paper conditional", FeatureConfig.paper(True))):
+    for name, config in (("cpu", FeatureConfig.cpu()), ("cpu conditional", FeatureConfig.cpu(conditional=True)),
+                         ("paper", FeatureConfig.paper()), ("paper conditional", FeatureConfig.paper(conditional=True))):
         time_preset(name, config, work)
 
 

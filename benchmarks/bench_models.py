@@ -62,7 +62,7 @@ def main() -> None:
     parser.add_argument("--goals", type=int, default=600)
     parser.add_argument("--vector-channels", type=int, default=29)  # features.vectors.NUM_CHANNELS
     parser.add_argument("--raster-channels", type=int, default=15)  # FeatureConfig.cpu()
-    parser.add_argument("--conditional-raster-channels", type=int, default=23)  # FeatureConfig.cpu(True)
+    parser.add_argument("--conditional-raster-channels", type=int, default=23)  # FeatureConfig.cpu(conditional=True)
     parser.add_argument("--raster-size", type=int, default=None, help="default: the preset's")
     parser.add_argument("--batch", type=int, default=64)
     parser.add_argument("--repeats", type=int, default=200)
@@ -70,10 +70,11 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     torch.manual_seed(0)
-    preset = getattr(ModelConfig, args.preset)
     sizes = {} if args.raster_size is None else {"raster_size_px": args.raster_size}
-    relation_config = preset(args.vector_channels, args.raster_channels, **sizes)
-    conditional_config = preset(args.vector_channels, args.conditional_raster_channels, **sizes)
+    relation_config = ModelConfig.preset(args.preset, vector_channels=args.vector_channels,
+                                         raster_channels=args.raster_channels, **sizes)
+    conditional_config = ModelConfig.preset(args.preset, vector_channels=args.vector_channels,
+                                            raster_channels=args.conditional_raster_channels, **sizes)
     size_px = relation_config.raster_size_px
     relation = RelationPredictor(relation_config).eval()
     conditional = TrajectoryPredictor(conditional_config).eval()

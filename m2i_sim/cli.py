@@ -103,11 +103,10 @@ def _rollout(args: argparse.Namespace) -> int:
     kind = PolicyKind.parse(args.policy)
     predictor = None
     if kind in (PolicyKind.M2I, PolicyKind.MARGINAL):
-        import torch
-
         from m2i_sim.predict.m2i import M2IPredictor
+        from m2i_sim.training.torch_threads import one_torch_thread
 
-        torch.set_num_threads(1)  # batch-1 replanning: threads cost more than they bring
+        one_torch_thread()  # batch-1 replanning: threads cost more than they bring
 
         predictor = M2IPredictor.from_checkpoints(args.checkpoints)
     config = RolloutConfig(tracking=Tracking.PERFECT if args.perfect_tracking else Tracking.CONTROLLER)

@@ -17,7 +17,7 @@ from m2i_sim.features.training import ground_truth_future
 from m2i_sim.features.vectors import NUM_CHANNELS
 from m2i_sim.models import ModelConfig, build_model, save_checkpoint
 from m2i_sim.predict import checkpoints as checkpoints_module
-from m2i_sim.predict.types import JointPrediction, MarginalPrediction
+from m2i_sim.predict.types import AgentPrediction, JointPrediction
 from m2i_sim.scenario.dataset import generate_dataset
 from m2i_sim.scenario.synthetic.generator import GENERATOR_VERSION, SyntheticEpisodes
 from m2i_sim.scenario.types import Relation, RelationLabel
@@ -31,8 +31,8 @@ METRIC_KEYS = {"minADE", "minFDE", "MR", "OR", "mAP", "num_scenes", "by_horizon"
 def write_checkpoints(directory, kinds=("relation", "marginal", "conditional", "joint")):
     for i, kind in enumerate(kinds):
         features = FeatureConfig.cpu(conditional=kind == "conditional")
-        config = ModelConfig.cpu(NUM_CHANNELS, features.raster_channels, hidden=16, subgraph_layers=1,
-                                 raster_widths=(8,), relation_hidden=16)
+        config = ModelConfig.cpu(vector_channels=NUM_CHANNELS, raster_channels=features.raster_channels, hidden=16,
+                                 subgraph_layers=1, raster_widths=(8,), relation_hidden=16)
         torch.manual_seed(i)
         save_checkpoint(directory / f"{kind}.pt", build_model(kind, config), kind, config,
                         {"feature_config": dataclasses.asdict(features)})
@@ -106,11 +106,11 @@ JOINT_BASELINE_OFFSET_M = 0.3
 METRIC_TOLERANCE_M = 1e-4
 
 
-def _shifted(scene, agent: int, offsets_m, probs) -> MarginalPrediction:
+def _shifted(scene, agent: int, offsets_m, probs) -> AgentPrediction:
     """The agent's ground-truth future, once per offset, moved by the offset along +x."""
     future, _ = ground_truth_future(scene, agent)
     trajectories = np.stack([future + np.array([offset, 0.0]) for offset in offsets_m])  # (N, 80, 2)
-    return MarginalPrediction(agent, trajectories, np.log(np.array(probs)))
+    return AgentPrediction(agent, trajectories, np.log(np.array(probs)))
 
 
 class _OffsetPredictor:
@@ -125,14 +125,14 @@ class _OffsetPredictor:
     def relation_log_probs(self, items, bases=None) -> np.ndarray:
         return np.tile(np.log([0.05, 0.05, 0.9]), (len(items), 1))  # (B, 3) in RelationLabel order: NONE
 
-    def marginals(self, queries) -> list[MarginalPrediction]:
+    def marginals(self, queries) -> list[AgentPrediction]:
         out = []
         for q in queries:
             extra_m = TRUE_REACTOR_EXTRA_M if q.agent == q.scene.relation.reactor else 0.0
             out.append(_shifted(q.scene, q.agent, [m + extra_m for m in MARGINAL_OFFSETS_M], MARGINAL_PROBS))
         return out
 
-    def conditionals(self, queries) -> list[MarginalPrediction]:
+    def conditionals(self, queries) -> list[AgentPrediction]:
         out = []
         for q in queries:
             truth, valid = ground_truth_future(q.scene, q.influencer)

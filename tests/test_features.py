@@ -149,7 +149,7 @@ def test_raster_lanes_and_influencer_channels(related):
 @pytest.mark.parametrize("preset, channels", [("cpu", (15, 23)), ("paper", (60, 140))])
 def test_collate_shapes(related, preset, channels):
     for conditional, R in zip((False, True), channels):
-        config = getattr(FeatureConfig, preset)(conditional)
+        config = FeatureConfig.preset(preset, conditional=conditional)
         samples = marginal_samples(related, config) + (conditional_samples(related, config) if conditional else [])
         batch = collate(samples, config)
         B, P, V, G, S = len(samples), config.max_polylines, config.max_vectors, config.max_goals, config.raster_size_px
@@ -283,7 +283,7 @@ def test_local_grid():
     np.testing.assert_allclose(grid[:25].max(0), [1.0, 1.0])
 
 
-@pytest.mark.parametrize("config", [CPU, CPU_COND, FeatureConfig.paper(), FeatureConfig.paper(True)])
+@pytest.mark.parametrize("config", [CPU, CPU_COND, FeatureConfig.paper(), FeatureConfig.paper(conditional=True)])
 def test_raster_channel_count_matches_names(config):
     assert config.raster_channels == len(raster_lib.raster_channel_names(config))
 

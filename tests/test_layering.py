@@ -2,8 +2,8 @@
 own layer or the layers above it, every import counted, those inside functions included.
 
 Order, top first: scenario, features, models, training, predict, policies, sim, metrics, viz, studies,
-gym, cli. The shared top-level modules (errors, atomic_write, config_dict, the package `__init__`) are
-importable by all. metrics and viz read the rest of the stack only through its `types` modules (and
+gym, cli. The shared top-level modules (errors, atomic_write, config_dict, run_directory, arrays,
+json_values, the package `__init__`) are importable by all. metrics and viz read the rest of the stack only through its `types` modules (and
 `scenario.geometry`): they never pull in a model or the simulator.
 """
 
@@ -19,7 +19,7 @@ import m2i_sim
 PACKAGE_DIR = Path(m2i_sim.__file__).resolve().parent
 LAYERS = ("scenario", "features", "models", "training", "predict", "policies", "sim", "metrics", "viz",
           "studies", "gym", "cli")
-SHARED = frozenset({"errors", "atomic_write", "config_dict"})
+SHARED = frozenset({"errors", "atomic_write", "config_dict", "run_directory", "arrays", "json_values"})
 # metrics and viz import the stack (scenario .. sim) only for its `*.types` modules and these.
 TYPES_ONLY = frozenset({"metrics", "viz"})
 STACK = LAYERS[:LAYERS.index("sim") + 1]

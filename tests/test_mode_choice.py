@@ -10,12 +10,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from m2i_sim.errors import SpecError
 from m2i_sim.policies.learned import (FALLBACK_DECEL_MPS2, HARD_BRAKE_MPS2, LearnedPolicyConfig, M2IReactorPolicy,
                                       ModeChoice)
 from m2i_sim.policies.plan import Plan
 from m2i_sim.policies.types import Observation, SceneContext
 from m2i_sim.predict.m2i import M2IPredictor
-from m2i_sim.predict.types import MarginalPrediction
+from m2i_sim.predict.types import AgentPrediction
 from m2i_sim.scenario.types import AgentType, RoadMap
 
 DT_S = 0.1
@@ -28,12 +29,13 @@ def predictor() -> M2IPredictor:
     return M2IPredictor.from_checkpoints()
 
 
-def _policy(predictor: M2IPredictor, mode: ModeChoice = ModeChoice.CLEAR_OF_PLANS) -> M2IReactorPolicy:
+def _policy(predictor: M2IPredictor, mode: ModeChoice = ModeChoice.CLEAR_OF_PLANS, dt_s: float = DT_S
+            ) -> M2IReactorPolicy:
     road = RoadMap(points_m=np.zeros((0, 2)), polyline_start=np.zeros(1, np.int64),
                    polyline_type=np.zeros(0, np.int64), polyline_id=np.zeros(0, np.int64))
     context = SceneContext(road=road, length_m=np.array([4.5, 4.5], np.float32), width_m=np.array([2.0, 2.0], np.float32),
                            agent_type=np.full(2, int(AgentType.VEHICLE), np.int8), routes=(None, None),
-                           dt_s=DT_S, current_index=10)
+                           dt_s=dt_s, current_index=10)
     policy = M2IReactorPolicy(predictor, LearnedPolicyConfig(mode=mode, follow_route=False))
     policy.reset(context, 0)
     return policy
@@ -48,12 +50,12 @@ def _observation(influencer_plan: Plan) -> Observation:
                        valid=np.ones_like(x, bool), plans={1: influencer_plan}, influencer=1)
 
 
-def _modes(*speeds_mps: float) -> MarginalPrediction:
+def _modes(*speeds_mps: float) -> AgentPrediction:
     """Modes at constant speeds along +x, most likely first."""
     t = DT_S * np.arange(1, FUTURE_STEPS + 1)  # (80,)
     trajectories = np.stack([np.stack([v * t, 0 * t], -1) for v in speeds_mps])  # (N, 80, 2)
     scores = -np.arange(len(speeds_mps), dtype=float)
-    return MarginalPrediction(agent=0, trajectories=trajectories, log_probs=scores - np.log(np.exp(scores).sum()))
+    return AgentPrediction(agent=0, trajectories=trajectories, log_probs=scores - np.log(np.exp(scores).sum()))
 
 
 def _crossing(at_x_m: float, at_s: float) -> Plan:
@@ -115,3 +117,16 @@ def test_with_no_clear_candidate_the_latest_contact_wins(predictor):
     out = policy.finish(_observation(_behind(8.0, 20.0)), _modes(3.0, 9.0, 6.0), {})
     assert out.debug["chosen"] == 1
     assert out.debug["fallback"] is None
+
+
+def test_the_plan_steps_at_the_scenes_dt(predictor):
+    # the modes are 80 positions, one per scene step: the plan times come from the scene's dt_s alone
+    out = _policy(predictor, ModeChoice.MOST_LIKELY, dt_s=0.2).finish(_observation(_crossing(30.0, 6.0)),
+                                                                     _modes(10.0), {})
+    assert np.diff(out.plan.t_s) == pytest.approx(np.full(FUTURE_STEPS, 0.2))
+
+
+def test_a_policy_not_reset_says_so(predictor):
+    policy = M2IReactorPolicy(predictor, LearnedPolicyConfig(follow_route=False))
+    with pytest.raises(SpecError, match="reset"):
+        policy.act(_observation(_crossing(30.0, 6.0)))

@@ -296,13 +296,15 @@ def test_checkpoint_extra_must_be_plain(tmp_path):
 
 
 def test_presets():
-    cpu, paper = ModelConfig.cpu(C, 60), ModelConfig.paper(C, 60)
+    inputs = dict(vector_channels=C, raster_channels=60)
+    cpu, paper = ModelConfig.cpu(**inputs), ModelConfig.paper(**inputs)
+    assert ModelConfig.preset("paper", **inputs) == paper and ModelConfig.preset("cpu", **inputs) == cpu
     assert cpu.num_modes == paper.num_modes == 6 and cpu.future_steps == paper.future_steps == 80
     assert paper.hidden == 128 and paper.subgraph_layers == 3 and paper.raster_size_px == 224
     assert paper.raster_backbone == "vgg16" and cpu.dropout == paper.dropout == 0.0
     assert ModelConfig.from_dict(paper.to_dict()) == paper
     with pytest.raises(SpecError, match="attention_heads"):
-        ModelConfig.cpu(C, 60, hidden=65, attention_heads=2)
+        ModelConfig.cpu(vector_channels=C, raster_channels=60, hidden=65, attention_heads=2)
     torch.manual_seed(0)
     vgg = TrajectoryPredictor(dataclasses.replace(paper, raster_size_px=32)).eval()
     n_conv = sum(isinstance(m, torch.nn.Conv2d) for m in vgg.encoder.raster.backbone)

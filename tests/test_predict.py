@@ -12,8 +12,8 @@ from m2i_sim.errors import CheckpointError, ScenarioError, SpecError
 from m2i_sim.features import FeatureConfig
 from m2i_sim.features.vectors import NUM_CHANNELS
 from m2i_sim.models import ModelConfig, ModelKind, build_model, save_checkpoint
-from m2i_sim.predict import (ConstantVelocityPredictor, JointPrediction, M2IPredictor, MarginalBaselinePredictor,
-                             MarginalPrediction, MarginalQuery, select_joint, select_product)
+from m2i_sim.predict import (AgentPrediction, ConstantVelocityPredictor, JointPrediction, M2IPredictor,
+                             MarginalBaselinePredictor, MarginalQuery, select_joint, select_product)
 from m2i_sim.predict.types import logsumexp
 from m2i_sim.scenario.synthetic.generator import generate_episode
 from m2i_sim.scenario.types import Relation, RoadMap, RoadType, Scenario, Tracks
@@ -23,8 +23,8 @@ T_F = 80
 
 
 def tiny_config(features: FeatureConfig) -> ModelConfig:
-    return ModelConfig.cpu(NUM_CHANNELS, features.raster_channels, hidden=16, subgraph_layers=1,
-                           raster_widths=(8,), relation_hidden=16)
+    return ModelConfig.cpu(vector_channels=NUM_CHANNELS, raster_channels=features.raster_channels, hidden=16,
+                           subgraph_layers=1, raster_widths=(8,), relation_hidden=16)
 
 
 def write_checkpoints(directory, kinds=("relation", "marginal", "conditional"), seed=0):
@@ -50,13 +50,13 @@ def scenes():
 # ---------------------------------------------------------------------------------------------- types
 
 def test_prediction_types_validate():
-    MarginalPrediction(agent=1, trajectories=np.zeros((3, T_F, 2)), log_probs=np.log([0.5, 0.25, 0.25]))
+    AgentPrediction(agent=1, trajectories=np.zeros((3, T_F, 2)), log_probs=np.log([0.5, 0.25, 0.25]))
     with pytest.raises(ScenarioError, match="normalised"):
-        MarginalPrediction(agent=1, trajectories=np.zeros((2, T_F, 2)), log_probs=np.log([0.5, 0.25]))
-    with pytest.raises(ScenarioError, match="MarginalPrediction.trajectories"):
-        MarginalPrediction(agent=1, trajectories=np.zeros((2, T_F)), log_probs=np.log([0.5, 0.5]))
+        AgentPrediction(agent=1, trajectories=np.zeros((2, T_F, 2)), log_probs=np.log([0.5, 0.25]))
+    with pytest.raises(ScenarioError, match="AgentPrediction.trajectories"):
+        AgentPrediction(agent=1, trajectories=np.zeros((2, T_F)), log_probs=np.log([0.5, 0.5]))
     with pytest.raises(ScenarioError, match="non-finite"):
-        MarginalPrediction(agent=0, trajectories=np.full((1, T_F, 2), np.nan), log_probs=np.zeros(1))
+        AgentPrediction(agent=0, trajectories=np.full((1, T_F, 2), np.nan), log_probs=np.zeros(1))
     ok = JointPrediction(agents=np.array([2, 5]), trajectories=np.zeros((2, 2, T_F, 2)),
                          log_probs=np.array([0.0, -np.inf]), relation=Relation(5, 2))
     assert ok.best == 0 and ok.of_agent(5).shape == (2, T_F, 2)

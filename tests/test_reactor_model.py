@@ -21,7 +21,7 @@ from m2i_sim.models.checkpoint import initialise_from
 from m2i_sim.training.samples import feature_config_for
 from m2i_sim.training.train import model_config_for
 from m2i_sim.policies.learned import LearnedPolicyConfig, M2IReactorPolicy, Reactor
-from m2i_sim.predict import M2IPredictor, MarginalPrediction
+from m2i_sim.predict import AgentPrediction, M2IPredictor
 from m2i_sim.predict.m2i import ConditionalQuery, ReactorResponse
 from m2i_sim.predict.types import logsumexp
 from m2i_sim.scenario.dataset import generate_dataset
@@ -236,7 +236,7 @@ def test_responses_map_respond_into_the_scene_frame(with_reactor, scenes):
                             other=q.influencer) for q in queries]
     trajectories, log_probs, relation = with_reactor.reactor_model.respond(collate(samples, with_reactor.reactor_features))
     for q, sample, response, traj, lp, rel in zip(queries, samples, responses, trajectories, log_probs, relation):
-        assert isinstance(response, ReactorResponse) and isinstance(response.prediction, MarginalPrediction)
+        assert isinstance(response, ReactorResponse) and isinstance(response.prediction, AgentPrediction)
         assert response.prediction.agent == q.reactor
         expected = sample.frame.points_to_scene(traj.numpy().astype(np.float64))
         np.testing.assert_allclose(response.prediction.trajectories, expected, atol=1e-3)

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import m2i_sim.sim.rollout as rollout_module
-import m2i_sim.studies.sweep as sweep_module
+import m2i_sim.studies.sweep.chunks as chunks_module
 from m2i_sim.cli import main
 from m2i_sim.errors import SpecError
 from m2i_sim.policies.perturbations import Compose, SpeedScale, StopAndWait, TimeShift
@@ -233,7 +233,7 @@ def test_directories_holding_another_sweep_are_refused(cv_sweep, tmp_path):
 def test_a_variant_that_raises_is_recorded_and_the_sweep_goes_on(tmp_path, monkeypatch):
     scene = load_spec(SPEC)
     bad_plan = TimeShift(delay_s=1.0).apply(scene.influencer_plan)
-    real_rollout = sweep_module.rollout
+    real_rollout = chunks_module.rollout
 
     def failing_rollout(variant_scene, policies, config=None):
         plan = variant_scene.influencer_plan
@@ -241,7 +241,7 @@ def test_a_variant_that_raises_is_recorded_and_the_sweep_goes_on(tmp_path, monke
             raise RuntimeError("simulated failure")
         return real_rollout(variant_scene, policies, config)
 
-    monkeypatch.setattr(sweep_module, "rollout", failing_rollout)
+    monkeypatch.setattr(chunks_module, "rollout", failing_rollout)
     result = run_sweep(SPEC, ["delay=0,1,2"], SweepConfig(policy=PolicyKind.CV, recording=False), tmp_path / "out")
     assert [r["status"] for r in result.rows] == ["ok", "error", "ok"]
     assert result.rows[1]["error"].startswith("RuntimeError: simulated failure")
@@ -254,8 +254,8 @@ def test_a_failing_batch_is_rerun_variant_by_variant(tmp_path, monkeypatch):
         raise RuntimeError("batch broke")
 
     # Make the cv reactor take the batched path, whose batch then fails: each variant runs alone.
-    monkeypatch.setattr(sweep_module, "LEARNED", (PolicyKind.CV,))
-    monkeypatch.setattr(sweep_module, "rollout_batched", broken_batch)
+    monkeypatch.setattr(chunks_module, "LEARNED", (PolicyKind.CV,))
+    monkeypatch.setattr(chunks_module, "rollout_batched", broken_batch)
     result = run_sweep(SPEC, ["delay=0,1"], SweepConfig(policy=PolicyKind.CV, recording=False), tmp_path / "out")
     assert [r["status"] for r in result.rows] == ["ok", "ok"]
 

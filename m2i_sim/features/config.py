@@ -1,15 +1,19 @@
 """Feature configuration: how much context, how it is cut, and how big the raster is.
 
-Two presets, as everywhere in the project: `paper` follows M2I / DenseTNT sizes (224x224 raster at
-1 m/px with 60 channels, +80 influencer-future channels for the conditional model); `cpu` is the
-default, small enough that building a batch and training on it is cheap on two cores.
+Two presets, as everywhere in the project (their table: `features.presets`): `paper` follows M2I /
+DenseTNT sizes (224x224 raster at 1 m/px with 60 channels, +80 influencer-future channels for the
+conditional model); `cpu` is the default, small enough that building a batch and training on it is
+cheap on two cores.
 """
 
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
+from typing import Any
 
 from m2i_sim.errors import SpecError
+from m2i_sim.features.presets import NamedPresets, Preset
 from m2i_sim.scenario.types import CURRENT_INDEX, NUM_FUTURE_STEPS
 
 NUM_HISTORY_STEPS = CURRENT_INDEX + 1  # 11: steps current-10 .. current; "now" is the last
@@ -17,8 +21,12 @@ NUM_HISTORY_VECTORS = NUM_HISTORY_STEPS - 1  # 10: one vector per step after the
 
 
 @dataclasses.dataclass(frozen=True)
-class FeatureConfig:
+class FeatureConfig(NamedPresets):
     """Sizes of one agent-centric sample; every array of a `FeatureBatch` is padded to these.
+
+    Presets: `FeatureConfig.cpu(conditional=...)` (these defaults: a 64x64 raster @ 2 m/px, 15 channels,
+    +8 when conditional, P=64, V=16), `FeatureConfig.paper(...)` (224x224 @ 1 m/px, 60 raster channels,
+    +80 when conditional), `FeatureConfig.preset(name, ...)`.
 
     Fields:
       radius_m: polylines (agents, road) are kept when they come within this distance of the target
@@ -86,19 +94,9 @@ class FeatureConfig:
         check(self.max_goals >= 1, "max_goals", "must be at least 1")
         check(isinstance(self.relation_pair_features, bool), "relation_pair_features", "must be a bool")
 
-    @staticmethod
-    def paper(conditional: bool = False) -> FeatureConfig:
-        """M2I / DenseTNT sizes: 224x224 @ 1 m/px, 60 raster channels (+80 when conditional)."""
-        return FeatureConfig(
-            radius_m=100.0, max_polylines=256, max_vectors=20, road_vector_length_m=5.0,
-            raster_size_px=224, raster_resolution_m=1.0, raster_history_groups=NUM_HISTORY_STEPS,
-            raster_influencer_groups=NUM_FUTURE_STEPS, goal_spacing_m=1.0, goal_radius_m=200.0,
-            goal_behind_m=10.0, max_goals=4000, conditional=conditional)
-
-    @staticmethod
-    def cpu(conditional: bool = False) -> FeatureConfig:
-        """The default: small raster (64x64 @ 2 m/px, 15 channels, +8 when conditional), P=64, V=16, G=1000."""
-        return FeatureConfig(conditional=conditional)
+    @classmethod
+    def preset_fields(cls, preset: Preset) -> Mapping[str, Any]:
+        return preset.features
 
     def with_conditioning(self, conditional: bool = True) -> FeatureConfig:
         """The same sizes for the conditional (or marginal) model."""

@@ -11,18 +11,10 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from m2i_sim.arrays import check_array
 from m2i_sim.errors import ScenarioError
 from m2i_sim.features.config import NUM_HISTORY_STEPS
 from m2i_sim.scenario.types import DT_S, AgentType, Relation, RoadMap, Scenario, Tracks
-
-
-def _array(name: str, value: object, shape: tuple[int, ...], kind: str) -> np.ndarray:
-    arr = np.asarray(value)
-    if arr.shape != shape:
-        raise ScenarioError(f"{name}: expected shape {shape}, got {arr.shape}")
-    if kind == "f" and arr.dtype.kind not in "fiu" or kind == "b" and arr.dtype != bool:
-        raise ScenarioError(f"{name}: expected a {'numeric' if kind == 'f' else 'bool'} array, got {arr.dtype}")
-    return arr
 
 
 def _pad_front(arr: np.ndarray, pad: int) -> np.ndarray:
@@ -50,26 +42,29 @@ def window_from_states(x_m: np.ndarray, y_m: np.ndarray, heading_rad: np.ndarray
     valid = np.asarray(valid)
     if valid.ndim != 2 or valid.shape[1] < 1:
         raise ScenarioError(f"valid: expected an (A, T_h) bool array with T_h >= 1, got shape {valid.shape}")
-    valid = _array("valid", valid, valid.shape, "b")
+    valid = check_array("valid", valid, valid.shape, kinds="b", error=ScenarioError)
     num_agents, num_steps = valid.shape
     keep = slice(max(num_steps - NUM_HISTORY_STEPS, 0), num_steps)
     pad = NUM_HISTORY_STEPS - min(num_steps, NUM_HISTORY_STEPS)
     valid_w = _pad_front(valid[:, keep], pad)  # (A, 11)
+    kept_valid = np.zeros_like(valid)  # (A, T_h): the valid steps the window keeps, which must be finite
+    kept_valid[:, keep] = valid[:, keep]
     states = {}
     named = (("x_m", x_m), ("y_m", y_m), ("heading_rad", heading_rad), ("vx_mps", vx_mps), ("vy_mps", vy_mps))
     for name, value in named:
-        arr = _pad_front(_array(name, value, (num_agents, num_steps), "f")[:, keep].astype(np.float64), pad)  # (A, 11)
-        bad = valid_w & ~np.isfinite(arr)
-        if bad.any():
-            a, t = np.argwhere(bad)[0]
-            raise ScenarioError(f"{name}: non-finite value for agent {a} at valid step {t - pad + keep.start}")
+        arr = check_array(name, value, valid.shape, kinds="fiu", finite=kept_valid, error=ScenarioError)
+        arr = _pad_front(arr[:, keep].astype(np.float64), pad)  # (A, 11)
         states[name] = np.where(valid_w, arr, 0.0).astype(np.float32)
-    sizes = {name: _array(name, v, (num_agents,), "f").astype(np.float32)
+    # The sizes' values (finite, positive) are checked by `Tracks`.
+    sizes = {name: check_array(name, v, (num_agents,), kinds="fiu", finite=False,
+                               error=ScenarioError).astype(np.float32)
              for name, v in (("length_m", length_m), ("width_m", width_m))}
     agent_type = (np.full(num_agents, int(AgentType.VEHICLE), np.int8) if agent_type is None
-                  else _array("agent_type", agent_type, (num_agents,), "f").astype(np.int8))
+                  else check_array("agent_type", agent_type, (num_agents,), kinds="fiu", finite=False,
+                                   error=ScenarioError).astype(np.int8))
     track_id = (np.arange(num_agents, dtype=np.int64) if track_id is None
-                else _array("track_id", track_id, (num_agents,), "f").astype(np.int64))
+                else check_array("track_id", track_id, (num_agents,), kinds="fiu", finite=False,
+                                 error=ScenarioError).astype(np.int64))
     tracks = Tracks(valid=valid_w, length_m=sizes["length_m"], width_m=sizes["width_m"], agent_type=agent_type,
                     track_id=track_id, **states)
     return Scenario(scenario_id=scenario_id, source=source, tracks=tracks, road=road,

@@ -67,7 +67,7 @@ from m2i_sim.policies.route_tracking import RouteProgress
 from m2i_sim.predict.m2i import M2IPredictor
 from m2i_sim.scenario.geometry import box_corners
 from m2i_sim.scenario.types import RoadType
-from m2i_sim.sim.rollout import LoopView, _closed_loop
+from m2i_sim.sim.rollout import LoopView, closed_loop
 from m2i_sim.sim.scene import REACTOR_POLICIES, PolicyKind, SimScene
 from m2i_sim.sim.scene_policies import make_policies
 from m2i_sim.sim.spec import load_spec
@@ -194,7 +194,7 @@ class CounterfactualEnv(gymnasium.Env):
         self._external = ExternalPolicy()
         policies[self.controlled] = self._external
         self._view = LoopView()
-        self._loop = _closed_loop(self.scene, policies, self.config, self._view)
+        self._loop = closed_loop(self.scene, policies, self.config, self._view)
         self._rollout = None
         self._advance(None)
         self._done = self._rollout is not None

@@ -8,20 +8,25 @@ its config simply has more `raster_channels`. A checkpoint stores this config as
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 from typing import Any
 
 from m2i_sim.config_dict import dataclass_kwargs, fields_without_default
 from m2i_sim.errors import SpecError
+from m2i_sim.features.presets import NamedPresets, Preset
 
 RASTER_BACKBONES = ("small", "vgg16")
 
 
 @dataclasses.dataclass(frozen=True)
-class ModelConfig:
+class ModelConfig(NamedPresets):
     """Sizes of the context encoder and the heads.
 
     Take `vector_channels` and `raster_channels` from the feature config (they are C and R of
-    `FeatureBatch`); the rest are model choices.
+    `FeatureBatch`); the rest are model choices. Presets (`features.presets`):
+    `ModelConfig.cpu(vector_channels=C, raster_channels=R, ...)` (these defaults: trains on a 2-core CPU
+    in minutes; a 64x64 raster and a small CNN), `ModelConfig.paper(...)` (hidden 128, 3 subgraph
+    layers, a VGG16-shaped backbone on a 224x224 raster), `ModelConfig.preset(name, ...)`.
     """
 
     # --- inputs (from the feature config) ---
@@ -83,17 +88,8 @@ class ModelConfig:
                             f"{self.nms_max_scale}")
 
     @classmethod
-    def cpu(cls, vector_channels: int, raster_channels: int, **overrides: Any) -> ModelConfig:
-        """The default: trains on a 2-core CPU in minutes; a 64x64 raster and a small CNN."""
-        return cls(vector_channels=vector_channels, raster_channels=raster_channels, **overrides)
-
-    @classmethod
-    def paper(cls, vector_channels: int, raster_channels: int, **overrides: Any) -> ModelConfig:
-        """Faithful sizes: hidden 128, 3 subgraph layers, a VGG16-shaped backbone on a 224x224 raster."""
-        sizes: dict[str, Any] = dict(hidden=128, subgraph_layers=3, attention_layers=1, attention_heads=2,
-                                     raster_backbone="vgg16", raster_size_px=224)
-        sizes.update(overrides)
-        return cls(vector_channels=vector_channels, raster_channels=raster_channels, **sizes)
+    def preset_fields(cls, preset: Preset) -> Mapping[str, Any]:
+        return preset.model
 
     def to_dict(self) -> dict[str, Any]:
         """Plain types only (ints, floats, strings, lists): loadable with `torch.load(weights_only=True)`."""

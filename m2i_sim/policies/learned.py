@@ -39,7 +39,7 @@ from m2i_sim.policies.plan import Plan
 from m2i_sim.policies.route_tracking import RouteProgress
 from m2i_sim.policies.types import Observation, PolicyOutput, SceneContext
 from m2i_sim.predict.m2i import ConditionalQuery, M2IPredictor, MarginalQuery
-from m2i_sim.predict.types import MarginalPrediction
+from m2i_sim.predict.types import AgentPrediction
 from m2i_sim.scenario.types import NUM_FUTURE_STEPS, Relation, RelationLabel, Scenario
 
 MIN_REPLAN_HZ, MAX_REPLAN_HZ = 1.0, 10.0
@@ -129,10 +129,15 @@ class LearnedPolicy:
         self.route = context.routes[agent] if self.config.follow_route else None
         self.progress: RouteProgress | None = None
 
+    def _scene(self) -> SceneContext:
+        """The scene `reset` gave this policy; its `dt_s` is the step of every window and plan."""
+        if self.context is None:
+            raise SpecError(f"{self.name} policy: call reset(context, agent) before act()")
+        return self.context
+
     def window(self, obs: Observation, other: int) -> Scenario:
         """The 11-step window ending now, with (this agent, other) as the interacting pair."""
-        c = self.context
-        assert c is not None, "reset() first"
+        c = self._scene()
         return window_from_states(obs.x_m, obs.y_m, obs.heading_rad, obs.vx_mps, obs.vy_mps, obs.valid,
                                   c.length_m, c.width_m, c.road, agent_type=c.agent_type,
                                   interacting=(self.agent, other), dt_s=c.dt_s)
@@ -147,7 +152,7 @@ class LearnedPolicy:
         d[~obs.valid[:, -1]] = np.inf
         return int(np.argmin(d))
 
-    def _order(self, prediction: MarginalPrediction) -> list[int]:
+    def _order(self, prediction: AgentPrediction) -> list[int]:
         """Modes in the order they are considered: by score, or one drawn first (SAMPLE)."""
         ranked = [int(k) for k in np.argsort(-prediction.log_probs, kind="stable")]
         if self.config.mode is ModeChoice.SAMPLE:
@@ -158,7 +163,7 @@ class LearnedPolicy:
 
     def _plan(self, obs: Observation, future: np.ndarray) -> Plan:
         """A predicted future (T_f, 2) as a plan from the agent's current state."""
-        dt = self.context.dt_s if self.context else 0.1
+        dt = self._scene().dt_s
         x, y, heading, _ = obs.state(self.agent)
         t = obs.t_s + dt * np.arange(future.shape[0] + 1)
         path = np.concatenate([[[x, y]], future])  # (T_f + 1, 2)
@@ -207,8 +212,7 @@ class LearnedPolicy:
         """When the plan's footprint (its length grown by `clearance_m` at both ends, its width by
         `clearance_m` in all) first overlaps the influencer's plan at the same time; infinity when it
         stays clear (or there is no influencer plan to check)."""
-        c = self.context
-        assert c is not None
+        c = self._scene()
         influencer = obs.influencer
         if influencer is None or influencer not in obs.plans or influencer == self.agent:
             return np.inf
@@ -218,7 +222,7 @@ class LearnedPolicy:
                                              c.width_m[self.agent] + clearance_m)
         return float(times[int(np.argmax(hit))] - obs.t_s) if hit.any() else np.inf
 
-    def _clear_of_plans(self, obs: Observation, prediction: MarginalPrediction,
+    def _clear_of_plans(self, obs: Observation, prediction: AgentPrediction,
                         order: list[int]) -> tuple[int, str | None, Plan]:
         """CLEAR_OF_PLANS: (mode, fallback name or None, plan). The first candidate in `order` (then
         the fallbacks) that stays clear of the influencer's plan with the margin; else the first that
@@ -235,7 +239,7 @@ class LearnedPolicy:
         contact_s = [self._first_conflict_s(obs, candidate, clearance_m=0.0) for _, _, candidate in plans]
         return plans[int(np.argmax(contact_s))]  # the first of the latest (all clear: the first clear one)
 
-    def finish(self, obs: Observation, prediction: MarginalPrediction, debug: dict) -> PolicyOutput:
+    def finish(self, obs: Observation, prediction: AgentPrediction, debug: dict) -> PolicyOutput:
         """The plan from the model's samples (scene frame, the 80 steps after now)."""
         if self.route is not None:
             x, y, _, _ = obs.state(self.agent)
@@ -321,7 +325,7 @@ class M2IReactorPolicy(LearnedPolicy):
     def _conditional_query(self, obs: Observation, scene: Scenario, influencer: int,
                            base: SampleBase | None) -> ConditionalQuery:
         """This agent given the 80 positions the influencer's current plan holds after now."""
-        dt = self.context.dt_s if self.context else 0.1
+        dt = self._scene().dt_s
         times = obs.t_s + dt * np.arange(1, NUM_FUTURE_STEPS + 1)
         future_xy, covered = obs.plans[influencer].positions_at(times)
         return ConditionalQuery(scene, self.agent, influencer, future_xy, covered, base)
@@ -361,7 +365,7 @@ def act_batched(items: Sequence[tuple[LearnedPolicy, Observation]]) -> list[Poli
     plan_aware = [i for i, (q, _) in enumerate(queries) if isinstance(q, PlanQuery)]
     conditional = [i for i, (q, _) in enumerate(queries) if isinstance(q, ConditionalQuery)]
     marginal = [i for i, (q, _) in enumerate(queries) if isinstance(q, MarginalQuery)]
-    predictions: list[MarginalPrediction | None] = [None] * len(items)
+    predictions: list[AgentPrediction | None] = [None] * len(items)
     for i, p in zip(conditional, predictor.conditionals([queries[i][0] for i in conditional])):
         predictions[i] = p
     for i, response in zip(plan_aware, predictor.responses([queries[i][0].query for i in plan_aware])):

@@ -18,8 +18,8 @@ import numpy as np
 from m2i_sim.errors import SpecError
 from m2i_sim.policies.plan import Plan
 from m2i_sim.scenario.synthetic.routes import ROUTE_STEP_M, Route
+from m2i_sim.scenario.types import ACCEL_LIMIT_MPS2
 
-ACCEL_LIMIT_MPS2 = 10.4  # the kinematic limit Waymax uses (and the generator's)
 STEP_S = 0.1
 
 

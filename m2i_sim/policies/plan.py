@@ -12,20 +12,11 @@ import dataclasses
 
 import numpy as np
 
+from m2i_sim.arrays import check_array
 from m2i_sim.errors import SpecError
 from m2i_sim.scenario.geometry import boxes_overlap
 
 MIN_MOVING_SPEED_MPS = 0.3  # below this a plan's heading is held instead of derived from its positions
-
-
-def _array(field: str, value: object, length: int | None) -> np.ndarray:
-    arr = np.asarray(value, dtype=np.float64)
-    if arr.ndim != 1 or (length is not None and arr.shape[0] != length):
-        want = "a 1-D array" if length is None else f"shape ({length},)"
-        raise SpecError(f"Plan.{field}: expected {want}, got shape {arr.shape}")
-    if not np.isfinite(arr).all():
-        raise SpecError(f"Plan.{field}: non-finite value at index {int(np.argmin(np.isfinite(arr)))}")
-    return arr
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -46,12 +37,15 @@ class Plan:
     speed_mps: np.ndarray
 
     def __post_init__(self) -> None:
-        t = _array("t_s", self.t_s, None)
+        # Every field becomes float64 as np.asarray converts it (a value it cannot convert raises numpy's
+        # own error), then (T,) with the T of t_s, finite.
+        t = check_array("Plan.t_s", np.asarray(self.t_s, np.float64), (None,), error=SpecError)
         if t.shape[0] < 2 or (np.diff(t) <= 0).any():
             raise SpecError(f"Plan.t_s: expected at least two strictly increasing times, got {t[:5].tolist()}...")
         object.__setattr__(self, "t_s", t)
         for name in ("x_m", "y_m", "heading_rad", "speed_mps"):
-            object.__setattr__(self, name, _array(name, getattr(self, name), t.shape[0]))
+            values = np.asarray(getattr(self, name), np.float64)
+            object.__setattr__(self, name, check_array(f"Plan.{name}", values, t.shape, error=SpecError))
 
     # ------------------------------------------------------------------ construction
     @staticmethod

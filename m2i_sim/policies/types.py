@@ -9,14 +9,16 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Mapping
-from typing import Any, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
 
 from m2i_sim.policies.plan import Plan
-from m2i_sim.scenario.synthetic.generator import SceneSetup, Simulation
-from m2i_sim.scenario.synthetic.routes import Route, RouteTables
 from m2i_sim.scenario.types import RoadMap
+
+if TYPE_CHECKING:  # annotations only: importing the policy interface does not load the synthetic generator
+    from m2i_sim.scenario.synthetic.generator import SceneSetup, Simulation
+    from m2i_sim.scenario.synthetic.routes import Route, RouteTables
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

@@ -9,11 +9,11 @@ from m2i_sim.predict.baselines import (ConstantVelocityPredictor, JointBaselineP
 from m2i_sim.predict.checkpoints import DEFAULT_CHECKPOINT_DIR, feature_config_from_dict
 from m2i_sim.predict.m2i import ConditionalQuery, M2IPredictor, MarginalQuery
 from m2i_sim.predict.selector import JointSelection, select_joint, select_product
-from m2i_sim.predict.types import JointPrediction, MarginalPrediction
+from m2i_sim.predict.types import AgentPrediction, JointPrediction
 
 __all__ = [
-    "DEFAULT_CHECKPOINT_DIR", "ConditionalQuery", "ConstantVelocityPredictor", "JointBaselinePairPredictor",
-    "JointPrediction", "JointSelection",
-    "M2IPredictor", "MarginalBaselinePredictor", "MarginalPrediction", "MarginalQuery",
+    "AgentPrediction", "DEFAULT_CHECKPOINT_DIR", "ConditionalQuery", "ConstantVelocityPredictor",
+    "JointBaselinePairPredictor", "JointPrediction", "JointSelection",
+    "M2IPredictor", "MarginalBaselinePredictor", "MarginalQuery",
     "feature_config_from_dict", "select_joint", "select_product",
 ]

@@ -32,7 +32,7 @@ from m2i_sim.models import ModelKind, ReactorPredictor, RelationPredictor, Traje
 from m2i_sim.predict.checkpoints import (CHECKPOINT_FILES, REACTOR_FILE, check_model_features, checkpoint_dir,
                                          load_model_and_features)
 from m2i_sim.predict.selector import select_joint, select_product
-from m2i_sim.predict.types import JointPrediction, MarginalPrediction
+from m2i_sim.predict.types import AgentPrediction, JointPrediction
 from m2i_sim.scenario.types import Relation, RelationLabel, Scenario
 
 Pair = tuple[int, int]
@@ -64,7 +64,7 @@ class ReactorResponse(NamedTuple):
     """The plan-aware reactor's answer to a `ConditionalQuery`: the reactor's samples (scene frame) and
     (3,) log-probs over `RelationLabel` of (reactor, influencer) given the influencer's future."""
 
-    prediction: MarginalPrediction
+    prediction: AgentPrediction
     relation_log_probs: np.ndarray
 
 
@@ -101,21 +101,21 @@ def resolve_pair(scene: Scenario, pair: Sequence[int] | None) -> Pair:
 
 
 def run_trajectory_model(model: TrajectoryPredictor, config: FeatureConfig,
-                         samples: Sequence[AgentSample], max_batch: int) -> list[MarginalPrediction]:
+                         samples: Sequence[AgentSample], max_batch: int) -> list[AgentPrediction]:
     """Collate `samples`, run `model.predict` (one call per `max_batch` samples), map back to the scene frame."""
-    out: list[MarginalPrediction] = []
+    out: list[AgentPrediction] = []
     for start in range(0, len(samples), max_batch):
         chunk = samples[start:start + max_batch]
         trajectories, log_probs = model.predict(collate(chunk, config))  # (B, N, T_f, 2), (B, N) agent frames
         trajectories = trajectories.detach().cpu().numpy().astype(np.float64)
         log_probs = log_probs.detach().cpu().numpy().astype(np.float64)
         for sample, traj, lp in zip(chunk, trajectories, log_probs):
-            out.append(MarginalPrediction(agent=sample.agent, trajectories=sample.frame.points_to_scene(traj),
+            out.append(AgentPrediction(agent=sample.agent, trajectories=sample.frame.points_to_scene(traj),
                                           log_probs=lp))
     return out
 
 
-def combine_independent(pair: Pair, first: MarginalPrediction, second: MarginalPrediction, k: int,
+def combine_independent(pair: Pair, first: AgentPrediction, second: AgentPrediction, k: int,
                         relation_log_probs: np.ndarray | None = None,
                         relation: Relation | None = None) -> JointPrediction:
     """Top-K of the N x M product of two marginals (the NONE branch and the Baseline Marginal)."""
@@ -126,8 +126,8 @@ def combine_independent(pair: Pair, first: MarginalPrediction, second: MarginalP
                            relation_log_probs=relation_log_probs)
 
 
-def combine_conditional(pair: Pair, relation: Relation, influencer: MarginalPrediction,
-                        reactor: Sequence[MarginalPrediction], k: int,
+def combine_conditional(pair: Pair, relation: Relation, influencer: AgentPrediction,
+                        reactor: Sequence[AgentPrediction], k: int,
                         relation_log_probs: np.ndarray | None = None) -> JointPrediction:
     """Top-K of N x M joint samples: reactor[i] are the reactor's samples given influencer sample i."""
     if relation.is_none or {relation.influencer, relation.reactor} != set(pair):
@@ -145,7 +145,7 @@ def combine_conditional(pair: Pair, relation: Relation, influencer: MarginalPred
 
 
 def run_marginal_queries(model: TrajectoryPredictor, config: FeatureConfig, queries: Sequence[MarginalQuery],
-                         max_batch: int) -> list[MarginalPrediction]:
+                         max_batch: int) -> list[AgentPrediction]:
     """N marginal samples per query, scene frame (one forward per `max_batch` queries)."""
     samples = [sample_of(q.base, q.scene, q.agent, config, q.other) for q in queries]
     return run_trajectory_model(model, config, samples, max_batch)
@@ -254,13 +254,13 @@ class M2IPredictor:
             out.append(self.relation_model.predict(batch).detach().cpu().numpy().astype(np.float64))  # (B, 3)
         return np.concatenate(out)
 
-    def marginals(self, queries: Sequence[MarginalQuery]) -> list[MarginalPrediction]:
+    def marginals(self, queries: Sequence[MarginalQuery]) -> list[AgentPrediction]:
         """N marginal samples per query, scene frame (one marginal forward per max_batch)."""
         if not queries:
             return []
         return run_marginal_queries(self.marginal_model, self.marginal_features, queries, self.max_batch)
 
-    def conditionals(self, queries: Sequence[ConditionalQuery]) -> list[MarginalPrediction]:
+    def conditionals(self, queries: Sequence[ConditionalQuery]) -> list[AgentPrediction]:
         """The reactor's samples given each query's influencer future (one conditional forward per max_batch)."""
         if not queries:
             return []
@@ -284,7 +284,7 @@ class M2IPredictor:
             log_probs = log_probs.cpu().numpy().astype(np.float64)
             relation = relation.cpu().numpy().astype(np.float64)  # (B, 3)
             for sample, traj, lp, rel in zip(chunk, trajectories, log_probs, relation):
-                prediction = MarginalPrediction(agent=sample.agent, trajectories=sample.frame.points_to_scene(traj),
+                prediction = AgentPrediction(agent=sample.agent, trajectories=sample.frame.points_to_scene(traj),
                                                 log_probs=lp)
                 out.append(ReactorResponse(prediction, rel))
         return out
@@ -332,7 +332,7 @@ class M2IPredictor:
                 queries.append(MarginalQuery(scene, agent, other))
                 owner.append(i)
         marginals = self.marginals(queries)
-        per_item: list[list[MarginalPrediction]] = [[] for _ in items]
+        per_item: list[list[AgentPrediction]] = [[] for _ in items]
         for i, prediction in zip(owner, marginals):
             per_item[i].append(prediction)
 
@@ -345,7 +345,7 @@ class M2IPredictor:
                 cond_queries.append(ConditionalQuery(scene, rel.reactor, rel.influencer, future))
                 cond_owner.append(i)
         conditionals = self.conditionals(cond_queries)
-        per_item_cond: list[list[MarginalPrediction]] = [[] for _ in items]
+        per_item_cond: list[list[AgentPrediction]] = [[] for _ in items]
         for i, prediction in zip(cond_owner, conditionals):
             per_item_cond[i].append(prediction)
 

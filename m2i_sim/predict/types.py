@@ -11,6 +11,7 @@ import dataclasses
 
 import numpy as np
 
+from m2i_sim.arrays import check_array
 from m2i_sim.errors import ScenarioError
 from m2i_sim.scenario.types import Relation
 
@@ -31,25 +32,17 @@ def _fail(field: str, why: str) -> None:
     raise ScenarioError(f"{field}: {why}")
 
 
-def _trajectories(field: str, value: object, leading: tuple[int, ...]) -> np.ndarray:
-    arr = np.asarray(value)
-    if arr.dtype.kind not in "fiu" or arr.ndim != len(leading) + 2 or arr.shape[-1] != 2 \
-            or any(n is not None and n != s for n, s in zip(leading, arr.shape)):
-        want = "(" + ", ".join("*" if n is None else str(n) for n in leading) + ", T_f, 2)"
-        _fail(field, f"expected a numeric array of shape {want}, got {arr.shape} {arr.dtype}")
+def _trajectories(field: str, value: object, leading: tuple[int | None, ...]) -> np.ndarray:
+    """Finite float64 positions of shape (*leading, T_f, 2) (None: any size), at least one sample and step."""
+    arr = check_array(field, value, (*leading, "T_f", 2), kinds="fiu", dtype=np.float64, error=ScenarioError)
     if arr.shape[0] < 1 or arr.shape[-2] < 1:
         _fail(field, f"expected at least one sample and one step, got shape {arr.shape}")
-    arr = arr.astype(np.float64)
-    if not np.isfinite(arr).all():
-        _fail(field, f"non-finite value at index {tuple(np.argwhere(~np.isfinite(arr))[0].tolist())}")
     return arr
 
 
 def _log_probs(field: str, value: object, size: int) -> np.ndarray:
-    arr = np.asarray(value)
-    if arr.dtype.kind not in "fiu" or arr.shape != (size,):
-        _fail(field, f"expected a float array of shape ({size},), got {arr.shape} {arr.dtype}")
-    arr = arr.astype(np.float64)
+    """(size,) float64 log-probabilities, finite or -inf, normalised."""
+    arr = check_array(field, value, (size,), kinds="fiu", dtype=np.float64, finite=False, error=ScenarioError)
     if np.isnan(arr).any() or (arr == np.inf).any():
         _fail(field, "log-probabilities must be finite or -inf")
     total = float(logsumexp(arr))
@@ -59,8 +52,8 @@ def _log_probs(field: str, value: object, size: int) -> np.ndarray:
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class MarginalPrediction:
-    """N future samples of one agent.
+class AgentPrediction:
+    """N future samples of one agent (a marginal prediction, or a reactor's conditional one).
 
     Attributes:
       agent:        index of the agent in its scene.
@@ -77,11 +70,11 @@ class MarginalPrediction:
 
     def validate(self) -> None:
         if isinstance(self.agent, bool) or not isinstance(self.agent, int | np.integer) or self.agent < 0:
-            _fail("MarginalPrediction.agent", f"expected an agent index >= 0, got {self.agent!r}")
+            _fail("AgentPrediction.agent", f"expected an agent index >= 0, got {self.agent!r}")
         object.__setattr__(self, "agent", int(self.agent))
-        traj = _trajectories("MarginalPrediction.trajectories", self.trajectories, (None,))
+        traj = _trajectories("AgentPrediction.trajectories", self.trajectories, (None,))
         object.__setattr__(self, "trajectories", traj)
-        object.__setattr__(self, "log_probs", _log_probs("MarginalPrediction.log_probs", self.log_probs, traj.shape[0]))
+        object.__setattr__(self, "log_probs", _log_probs("AgentPrediction.log_probs", self.log_probs, traj.shape[0]))
 
     @property
     def num_samples(self) -> int:

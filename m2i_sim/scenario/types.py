@@ -12,12 +12,16 @@ from typing import Any
 
 import numpy as np
 
+from m2i_sim.arrays import check_array
 from m2i_sim.errors import ScenarioError
 
 DT_S = 0.1  # WOMD and our synthetic scenes: 10 Hz
 CURRENT_INDEX = 10  # 11 history steps (0..10), the last one is "now"
 NUM_FUTURE_STEPS = 80  # 8 s of future
 NUM_STEPS = CURRENT_INDEX + 1 + NUM_FUTURE_STEPS  # 91
+# The kinematic limit on |acceleration| (Waymax's KinematicsInfeasibilityMetric): the synthetic
+# generator rejects scenes beyond it, perturbations refuse plans beyond it, compliance flags rollouts.
+ACCEL_LIMIT_MPS2 = 10.4
 
 
 class AgentType(enum.IntEnum):
@@ -59,21 +63,11 @@ def _fail(field: str, why: str) -> None:
 
 
 def _check_array(field: str, value: Any, shape: tuple[int | None, ...], kinds: str) -> np.ndarray:
-    """Check one array's dtype kind ('f' float, 'i' int, 'b' bool, 'u' unsigned) and shape.
-
-    `None` in `shape` matches any length. Float arrays must be finite everywhere.
-    """
-    if not isinstance(value, np.ndarray):
-        _fail(field, f"expected a numpy array, got {type(value).__name__}")
-    if value.ndim != len(shape) or any(s is not None and s != v for s, v in zip(shape, value.shape)):
-        want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ("," if len(shape) == 1 else "") + ")"
-        _fail(field, f"expected shape {want}, got {value.shape}")
-    if value.dtype.kind not in kinds:
-        _fail(field, f"expected dtype kind in {kinds!r}, got {value.dtype}")
-    if value.dtype.kind == "f" and value.size and not np.isfinite(value).all():
-        where = np.argwhere(~np.isfinite(value))[0].tolist()
-        _fail(field, f"non-finite value at index {tuple(where)}")
-    return value
+    """`check_array` as the scene types use it: a numpy array (never converted or copied) of `shape`
+    (`None` matches any length) with dtype kind in `kinds` ('f' float, 'i' int, 'u' unsigned, 'b'
+    bool); float arrays finite everywhere."""
+    return check_array(field, value, shape, kinds=kinds, require_ndarray=True,
+                       expected_dtype=f"dtype kind in {kinds!r}", error=ScenarioError)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

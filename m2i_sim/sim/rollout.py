@@ -5,11 +5,11 @@ a reactor conditions on plans made earlier in the same step), every vehicle gets
 `road.act(); road.step(dt)` moves them (the tracking controller inside `PlanVehicle.act`,
 highway-env's own logic for IDM vehicles), and the new states are recorded.
 
-The loop is written as a generator that yields whenever learned policies need a model forward
-and resumes with their outputs. `rollout` serves one scene; `rollout_batched` drives many scenes
-(what-if variants) in lockstep and answers all their pending model queries with one batched
-forward pass per round. Given a `LoopView`, the generator also pauses once per simulated step
-(yielding an empty list, which no learned round ever is) so that a caller can set an externally
+The loop is written as a generator, `closed_loop`, that yields whenever learned policies need a
+model forward and resumes with their outputs. `rollout` serves one scene; `rollout_batched` drives
+many scenes (what-if variants) in lockstep and answers all their pending model queries with one
+batched forward pass per round. Given a `LoopView`, the generator also pauses once per simulated
+step (yielding an empty list, which no learned round ever is) so that a caller can set an externally
 driven agent's action and read the state step by step (`gym.env`).
 """
 
@@ -46,12 +46,12 @@ from m2i_sim.sim.types import (
 )
 from m2i_sim.sim.vehicles import PlanVehicle
 
-Requests = list[tuple[LearnedPolicy, Observation]]
+Requests = list[tuple[LearnedPolicy, Observation]]  # the learned replans a round of `closed_loop` asks for
 
 
 @dataclasses.dataclass(eq=False)
 class LoopView:
-    """A live look at a running closed loop, filled in by `_closed_loop(..., view=...)`.
+    """A live look at a running closed loop, filled in by `closed_loop(..., view=...)`.
 
     At each pause (the generator yields `[]`), `step` is the step whose state was recorded last
     and whose replans are done; the next `send` simulates it to `step + 1`. After the loop ends
@@ -119,10 +119,18 @@ def _check_policies(scene: SimScene, policies: Mapping[int, Policy]) -> dict[int
     return full
 
 
-def _closed_loop(scene: SimScene, policies: Mapping[int, Policy], config: RolloutConfig,
-                 view: LoopView | None = None) -> Generator[Requests, list[PolicyOutput], Rollout]:
-    """The closed loop (see the module docstring). With `view`, it also yields `[]` once per step,
-    after the step's replans and before its physics (answer with `[]`), and keeps `view` current."""
+def closed_loop(scene: SimScene, policies: Mapping[int, Policy], config: RolloutConfig,
+                view: LoopView | None = None) -> Generator[Requests, list[PolicyOutput], Rollout]:
+    """The closed loop of one scene as a generator; `rollout` is the plain way to run it.
+
+    `policies`: a policy per agent (the influencer's, if not given, follows `scene.influencer_plan`). The
+    generator yields the learned replans it needs, as (policy, observation) pairs; send back their
+    outputs, in the same order (`act_batched(requests)` answers them, batched with any other loop's).
+    When the loop ends, `StopIteration.value` is the `Rollout`.
+
+    With `view`, it also yields `[]` once per step, after the step's replans and before its physics
+    (answer with `[]`), and keeps `view` current: a caller can then drive an `ExternalPolicy` agent
+    step by step (`gym.env`)."""
     started = time.perf_counter()
     policies = _check_policies(scene, policies)
     num, ci, dt = scene.num_agents, scene.current_index, scene.dt_s
@@ -318,7 +326,7 @@ def _collision_events(scene: SimScene, x, y, heading, valid, ci: int) -> list[Ev
 
 def rollout(scene: SimScene, policies: Mapping[int, Policy], config: RolloutConfig | None = None) -> Rollout:
     """Run one scene in closed loop (see the module docstring)."""
-    loop = _closed_loop(scene, policies, config or RolloutConfig())
+    loop = closed_loop(scene, policies, config or RolloutConfig())
     try:
         requests = next(loop)
         while True:
@@ -330,7 +338,7 @@ def rollout(scene: SimScene, policies: Mapping[int, Policy], config: RolloutConf
 def rollout_batched(items: Sequence[tuple[SimScene, Mapping[int, Policy], RolloutConfig | None]]) -> list[Rollout]:
     """Run many scenes in lockstep; all their learned policies' queries pending in a round go through
     the model together (the policies must share one predictor)."""
-    loops = [_closed_loop(scene, policies, config or RolloutConfig()) for scene, policies, config in items]
+    loops = [closed_loop(scene, policies, config or RolloutConfig()) for scene, policies, config in items]
     results: list[Rollout | None] = [None] * len(loops)
     pending: dict[int, Requests] = {}
     for i, loop in enumerate(loops):

@@ -51,7 +51,13 @@ from m2i_sim.errors import SpecError
 from m2i_sim.policies.perturbations import PerturbationContext
 from m2i_sim.policies.plan import Plan
 from m2i_sim.policies.types import SceneContext, SyntheticRoutes
-from m2i_sim.scenario.synthetic.generator import SceneSetup, Simulation, simulate, tracks_from_simulation
+from m2i_sim.scenario.synthetic.generator import (
+    FAMILY_CONFIGS,
+    SceneSetup,
+    Simulation,
+    simulate,
+    tracks_from_simulation,
+)
 from m2i_sim.scenario.synthetic.layouts import Family, layout_for
 from m2i_sim.scenario.synthetic.oracle import BehaviourSpec, DriverParams
 from m2i_sim.scenario.synthetic.routes import RouteTables, route_tables
@@ -73,8 +79,6 @@ PLAN_EXTRA_S = 8.0  # plans reach this far past the horizon, so a reactor near t
 DEFAULT_LENGTH_M, DEFAULT_WIDTH_M = 4.7, 1.9
 ROLES = ("influencer", "reactor", "other")
 DRIVER_FIELDS = tuple(f.name for f in dataclasses.fields(DriverParams))
-FAMILY_SPEEDS_MPS = {Family.INTERSECTION: (8.0, 13.0), Family.ROUNDABOUT: (7.0, 11.0),
-                     Family.MERGE: (17.0, 25.0), Family.CUT_IN: (20.0, 30.0)}
 
 
 class _Table:
@@ -165,7 +169,7 @@ def _agent(raw: Any, k: int, where: str, tables: RouteTables) -> AgentSpec:
 
 def _driver_params(agents: list[AgentSpec], family: Family, seed: int) -> DriverParams:
     drawn = DriverParams.sample(np.random.default_rng(np.random.SeedSequence([0x5BEC, seed])), len(agents),
-                                FAMILY_SPEEDS_MPS[family])
+                                FAMILY_CONFIGS[family].speed_range_mps)
     fields = {}
     for name in DRIVER_FIELDS:
         values = getattr(drawn, name).copy()

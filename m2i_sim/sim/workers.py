@@ -1,33 +1,14 @@
-"""What the suite's and the sweep's worker processes share: one torch thread each, and the models."""
+"""What the suite's and the sweep's worker processes share: one torch thread each (the setting lives in
+`m2i_sim.training.torch_threads`; re-exported here for the pool initializers), and the models."""
 
 from __future__ import annotations
 
-import contextlib
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+from m2i_sim.training.torch_threads import one_torch_thread, single_torch_thread
 
-def one_torch_thread() -> None:
-    """Process-pool initializer: one intra-op torch thread per worker (the workers share the cores)."""
-    import torch
-
-    torch.set_num_threads(1)
-
-
-@contextlib.contextmanager
-def single_torch_thread() -> Iterator[None]:
-    """One intra-op torch thread while the block runs in this process, as in a worker, then the count
-    it had (the same thread count everywhere keeps results and speed independent of the number of
-    workers; batch-1 forwards gain nothing from a second thread and lose much on a busy machine)."""
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
+__all__ = ["load_predictor", "one_torch_thread", "single_torch_thread"]
 
 
 def load_predictor(checkpoints: Path | None) -> Any:

@@ -54,7 +54,7 @@ from m2i_sim.predict.m2i import (
     combine_conditional,
     combine_independent,
 )
-from m2i_sim.predict.types import JointPrediction, MarginalPrediction
+from m2i_sim.predict.types import AgentPrediction, JointPrediction
 from m2i_sim.scenario.dataset import read_manifest
 from m2i_sim.scenario.types import NUM_FUTURE_STEPS, Relation, RelationLabel, Scenario
 
@@ -147,7 +147,7 @@ class _Evaluator:
     def _add_joint(self, name: str, scene: Scenario, prediction: JointPrediction) -> None:
         self.joint[name].add(motion_scene(scene, prediction.agents, prediction.trajectories, prediction.log_probs))
 
-    def _add_reactor(self, name: str, scene: Scenario, prediction: MarginalPrediction) -> None:
+    def _add_reactor(self, name: str, scene: Scenario, prediction: AgentPrediction) -> None:
         self.reactor[name].add(motion_scene(scene, [prediction.agent], prediction.trajectories[:, None],
                                             prediction.log_probs))
 

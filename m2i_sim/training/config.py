@@ -1,6 +1,6 @@
 """Training settings, and the feature config as a plain dict (so a checkpoint can rebuild it).
 
-Two presets, as everywhere in the project:
+Two presets, as everywhere in the project (their table: `features.presets`):
   `cpu` (the default): sized so that `m2i-sim train-all` (4000 scenes, four models) finishes in
     well under an hour on a 2-core machine: 8 epochs, learning rate x0.3 every 3 epochs
     (measured rates and the estimate: benchmarks/bench_training.py).
@@ -12,16 +12,22 @@ Both: Adam, lr 1e-3, batch 64.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 from typing import Any
 
 from m2i_sim.config_dict import dataclass_kwargs
 from m2i_sim.errors import SpecError
 from m2i_sim.features.config import FeatureConfig
+from m2i_sim.features.presets import PRESETS, NamedPresets, Preset
+
+__all__ = ["PRESETS", "TrainConfig", "feature_config_from_dict", "feature_config_to_dict"]
 
 
 @dataclasses.dataclass(frozen=True)
-class TrainConfig:
+class TrainConfig(NamedPresets):
     """One training run's schedule and data-loading settings.
+
+    Presets: `TrainConfig.cpu(...)` (these defaults), `TrainConfig.paper(...)`, `TrainConfig.preset(name, ...)`.
 
     Fields:
       epochs: passes over the training samples.
@@ -70,22 +76,8 @@ class TrainConfig:
             raise SpecError(f"TrainConfig.max_samples: expected None or a positive int, got {self.max_samples!r}")
 
     @classmethod
-    def cpu(cls, **overrides: Any) -> TrainConfig:
-        """The default: 8 epochs, decay x0.3 every 3; see the module docstring for the budget."""
-        return cls(**overrides)
-
-    @classmethod
-    def paper(cls, **overrides: Any) -> TrainConfig:
-        """The released M2I schedule: 30 epochs, decay x0.3 every 5, batch 64, Adam 1e-3."""
-        values: dict[str, Any] = dict(epochs=30, lr_decay_every_epochs=5)
-        values.update(overrides)
-        return cls(**values)
-
-    @classmethod
-    def preset(cls, name: str, **overrides: Any) -> TrainConfig:
-        if name not in PRESETS:
-            raise SpecError(f"preset: expected one of {', '.join(PRESETS)}, got {name!r}")
-        return getattr(cls, name)(**overrides)
+    def preset_fields(cls, preset: Preset) -> Mapping[str, Any]:
+        return preset.train
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -102,7 +94,6 @@ class TrainConfig:
                 if f.name not in ignore and getattr(self, f.name) != getattr(other, f.name)]
 
 
-PRESETS = ("cpu", "paper")
 _OPTIONAL_FLAGS = ("relation_both_orders", "relation_pair_features")  # TrainConfig fields added later
 _OPTIONAL_FEATURE_FIELDS = ("relation_pair_features",)  # FeatureConfig fields added later (default False)
 

@@ -23,7 +23,6 @@ import concurrent.futures
 import functools
 import itertools
 import multiprocessing
-import sys
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
@@ -37,6 +36,7 @@ from m2i_sim.features.config import FeatureConfig
 from m2i_sim.features.pair import collate_pairs, joint_samples
 from m2i_sim.features.training import conditional_samples, marginal_samples, reactor_samples, relation_samples
 from m2i_sim.scenario.types import Scenario
+from m2i_sim.training.torch_threads import one_torch_thread_if_loaded
 
 KINDS = ("relation", "marginal", "conditional", "joint", "reactor")
 CONDITIONED_KINDS = ("conditional", "reactor")  # kinds whose samples carry the other agent's future
@@ -57,10 +57,7 @@ def check_kind(kind: str) -> str:
 
 def feature_config_for(kind: str, preset: str = "cpu") -> FeatureConfig:
     """The feature config a kind trains on: conditional for `conditional` and `reactor`, marginal otherwise."""
-    kind = check_kind(kind)
-    if preset not in ("cpu", "paper"):
-        raise SpecError(f"preset: expected cpu or paper, got {preset!r}")
-    return getattr(FeatureConfig, preset)(conditional=kind in CONDITIONED_KINDS)
+    return FeatureConfig.preset(preset, conditional=check_kind(kind) in CONDITIONED_KINDS)
 
 
 def collate_fn_for(kind: str, config: FeatureConfig) -> Callable[[Sequence[Any]], Any]:
@@ -70,8 +67,7 @@ def collate_fn_for(kind: str, config: FeatureConfig) -> Callable[[Sequence[Any]]
 
 def _init_worker() -> None:
     """One thread per worker: the machine's cores are the pool's, not each worker's."""
-    if "torch" in sys.modules:
-        sys.modules["torch"].set_num_threads(1)
+    one_torch_thread_if_loaded()
     try:
         import cv2
 

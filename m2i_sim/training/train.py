@@ -16,7 +16,7 @@ from m2i_sim.models.checkpoint import build_model, initialise_from
 from m2i_sim.models.config import ModelConfig
 from m2i_sim.models.joint_baseline import JointBaselinePredictor
 from m2i_sim.training import distributed
-from m2i_sim.training.config import PRESETS, TrainConfig, feature_config_to_dict
+from m2i_sim.training.config import TrainConfig, feature_config_to_dict
 from m2i_sim.training.loop import FitResult, fit
 from m2i_sim.training.samples import (ChainedSamples, check_kind, collate_fn_for, feature_config_for,
                                      load_split_samples)
@@ -27,11 +27,10 @@ if TYPE_CHECKING:
 
 def model_config_for(feature_config: FeatureConfig, preset: str = "cpu") -> ModelConfig:
     """The `ModelConfig` preset whose inputs (C, R, raster size) match `feature_config`."""
-    if preset not in PRESETS:
-        raise SpecError(f"preset: expected one of {', '.join(PRESETS)}, got {preset!r}")
-    make = ModelConfig.paper if preset == "paper" else ModelConfig.cpu
-    return make(vectors.NUM_CHANNELS, feature_config.raster_channels, raster_size_px=feature_config.raster_size_px,
-                relation_pair_features=feature_config.relation_pair_features)
+    return ModelConfig.preset(preset, vector_channels=vectors.NUM_CHANNELS,
+                              raster_channels=feature_config.raster_channels,
+                              raster_size_px=feature_config.raster_size_px,
+                              relation_pair_features=feature_config.relation_pair_features)
 
 
 def new_model(kind: str, config: ModelConfig, seed: int) -> torch.nn.Module:

@@ -24,11 +24,10 @@ from m2i_sim.scenario.synthetic.layouts import Family, Maneuver, layout_for
 from m2i_sim.scenario.synthetic.oracle import (Behaviour, BehaviourSpec, DriverParams,
                                                OracleDriver)
 from m2i_sim.scenario.synthetic.routes import MAX_ROUTE_SPEED_MPS, RouteTables, route_tables
-from m2i_sim.scenario.types import CURRENT_INDEX, DT_S, NUM_STEPS, AgentType, Scenario, Tracks
+from m2i_sim.scenario.types import ACCEL_LIMIT_MPS2, CURRENT_INDEX, DT_S, NUM_STEPS, AgentType, Scenario, Tracks
 
 GENERATOR_VERSION = "synthetic-1"
 WARMUP_STEPS = 10  # simulated before the recorded window, so the history is already settled
-ACCEL_LIMIT_MPS2 = 10.4  # |acceleration| bound of every recorded state (the kinematic limit Waymax uses)
 MAX_ATTEMPTS = 50
 DEFAULT_FAMILIES = tuple(Family)
 
