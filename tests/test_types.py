@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from m2i_sim.errors import ScenarioError
-from m2i_sim.scenario.types import (AgentType, Relation, RelationLabel, RoadMap, RoadType, Scenario,
-                                    Tracks)
+from m2i_sim.scenario.types import (AGENT_FIELDS, STATE_FIELDS, AgentType, Relation, RelationLabel, RoadMap,
+                                    RoadType, Scenario, Tracks)
 
 
 def make_tracks(num_agents: int = 3, num_steps: int = 91, **overrides) -> Tracks:
@@ -53,6 +53,60 @@ def test_nan_in_tracks_names_the_field(field):
     value[1, 5] = np.nan
     with pytest.raises(ScenarioError, match=f"Tracks.{field}.*non-finite.*\\(1, 5\\)"):
         make_tracks(**{field: value})
+
+
+def test_the_state_fields_are_named_once():
+    assert tuple(f.name for f in dataclasses.fields(Tracks)) == STATE_FIELDS + AGENT_FIELDS
+
+
+def _assert_view_of(view: Tracks, parent: Tracks, cut: slice) -> None:
+    """`view` holds parent's steps `cut` of every state field as views (no copy), and its agent fields."""
+    assert type(view) is Tracks
+    for name in STATE_FIELDS:
+        mine, theirs = getattr(view, name), getattr(parent, name)
+        assert np.shares_memory(mine, theirs), name
+        np.testing.assert_array_equal(mine, theirs[:, cut], err_msg=name)
+    for name in AGENT_FIELDS:
+        assert getattr(view, name) is getattr(parent, name), name
+
+
+def test_upto_window_and_since_are_views_of_the_same_buffers():
+    tracks = make_tracks(num_agents=3, num_steps=20)
+    _assert_view_of(tracks.upto(7), tracks, slice(0, 8))
+    _assert_view_of(tracks.upto(19), tracks, slice(0, 20))
+    _assert_view_of(tracks.window(5), tracks, slice(15, 20))
+    _assert_view_of(tracks.window(50), tracks, slice(0, 20))  # fewer steps than asked: all of them
+    _assert_view_of(tracks.since(12), tracks, slice(12, 20))
+    assert tracks.upto(7).num_steps == 8 and tracks.window(5).num_agents == 3
+
+
+def test_a_view_of_a_view_is_a_view_of_the_parent():
+    tracks = make_tracks(num_agents=2, num_steps=30)
+    window = tracks.upto(14).window(11)  # what the closed loop hands the feature builder at step 14
+    _assert_view_of(window, tracks, slice(4, 15))
+    _assert_view_of(tracks.since(10).upto(5), tracks, slice(10, 16))
+    # live: a write into the parent's buffers shows in every view of them
+    tracks.x_m[1, 14] = 123.0
+    assert window.x_m[1, -1] == 123.0
+
+
+def test_views_skip_validation_and_bad_cuts_are_named():
+    tracks = make_tracks(num_agents=2, num_steps=10)
+    tracks.x_m[0, 3] = np.nan  # a buffer written after validation: views do not check it again
+    assert np.isnan(tracks.upto(5).x_m[0, 3])
+    with pytest.raises(ScenarioError, match="Tracks.upto: step"):
+        tracks.upto(-1)
+    with pytest.raises(ScenarioError, match="Tracks.window: num_steps"):
+        tracks.window(0)
+    with pytest.raises(ScenarioError, match="Tracks.since: step"):
+        tracks.since(-2)
+
+
+def test_xy_velocity_and_speed():
+    tracks = make_tracks(num_agents=2, num_steps=4)
+    assert tracks.xy_m.shape == (2, 4, 2) and tracks.velocity_mps.shape == (2, 4, 2)
+    np.testing.assert_array_equal(tracks.xy_m[..., 1], tracks.y_m)
+    np.testing.assert_array_equal(tracks.speed_mps, np.ones((2, 4)))
 
 
 @pytest.mark.parametrize("field, value, message", [

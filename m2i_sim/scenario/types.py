@@ -70,9 +70,20 @@ def _check_array(field: str, value: Any, shape: tuple[int | None, ...], kinds: s
                        expected_dtype=f"dtype kind in {kinds!r}", error=ScenarioError)
 
 
+# The agent state, named once: `Tracks` holds these fields, the dataset shards and the rollout files
+# store them under these names. (A, T) float per step, the (A, T) validity mask, then (A,) per agent.
+MOTION_FIELDS = ("x_m", "y_m", "heading_rad", "vx_mps", "vy_mps")
+STATE_FIELDS = (*MOTION_FIELDS, "valid")
+AGENT_FIELDS = ("length_m", "width_m", "agent_type", "track_id")
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class Tracks:
-    """Agent states over time.
+    """Agent states over time: the one (A, T) agent-state type of the project.
+
+    Scenes, the closed loop's live buffers, what a policy observes and a finished rollout all hold a
+    `Tracks`; the cheap views (`upto`, `window`, `since`) slice its steps without copying (numpy
+    views of the same buffers) and without validating again (the parent was validated).
 
     Attributes:
       x_m, y_m:      (A, T) float, centre position in the scene frame, metres.
@@ -99,6 +110,38 @@ class Tracks:
     def __post_init__(self) -> None:
         self.validate()
 
+    @classmethod
+    def _unchecked(cls, fields: dict[str, np.ndarray]) -> Tracks:
+        """Tracks of arrays known to be valid (views of a validated parent), without `__post_init__`."""
+        tracks = object.__new__(cls)
+        for name, value in fields.items():
+            object.__setattr__(tracks, name, value)
+        return tracks
+
+    def _steps(self, cut: slice) -> Tracks:
+        """The steps `cut` (a slice with step 1) of every agent: views, no copy, no validation."""
+        fields = {name: getattr(self, name)[:, cut] for name in STATE_FIELDS}
+        fields.update((name, getattr(self, name)) for name in AGENT_FIELDS)
+        return Tracks._unchecked(fields)
+
+    def upto(self, step: int) -> Tracks:
+        """Steps 0 .. `step` (inclusive, clipped to the last step): what has happened by `step`."""
+        if step < 0:
+            raise ScenarioError(f"Tracks.upto: step must be >= 0, got {step}")
+        return self._steps(slice(0, step + 1))
+
+    def window(self, num_steps: int) -> Tracks:
+        """The last `num_steps` steps (all of them when there are fewer)."""
+        if num_steps < 1:
+            raise ScenarioError(f"Tracks.window: num_steps must be >= 1, got {num_steps}")
+        return self._steps(slice(max(self.num_steps - num_steps, 0), self.num_steps))
+
+    def since(self, step: int) -> Tracks:
+        """Steps `step` .. T - 1 (e.g. a rollout's closed-loop part, from "now" on)."""
+        if step < 0:
+            raise ScenarioError(f"Tracks.since: step must be >= 0, got {step}")
+        return self._steps(slice(step, self.num_steps))
+
     @property
     def num_agents(self) -> int:
         return int(self.x_m.shape[0])
@@ -109,8 +152,13 @@ class Tracks:
 
     @property
     def xy_m(self) -> np.ndarray:
-        """(A, T, 2) positions."""
+        """(A, T, 2) positions (a new array)."""
         return np.stack([self.x_m, self.y_m], axis=-1)
+
+    @property
+    def velocity_mps(self) -> np.ndarray:
+        """(A, T, 2) velocities (a new array)."""
+        return np.stack([self.vx_mps, self.vy_mps], axis=-1)
 
     @property
     def speed_mps(self) -> np.ndarray:
@@ -121,7 +169,7 @@ class Tracks:
         if not isinstance(self.x_m, np.ndarray) or self.x_m.ndim != 2:
             _fail("Tracks.x_m", "expected a 2-D (A, T) numpy array")
         num_agents, num_steps = self.x_m.shape
-        for name in ("x_m", "y_m", "heading_rad", "vx_mps", "vy_mps"):
+        for name in MOTION_FIELDS:
             _check_array(f"Tracks.{name}", getattr(self, name), (num_agents, num_steps), "f")
         _check_array("Tracks.valid", self.valid, (num_agents, num_steps), "b")
         for name in ("length_m", "width_m"):

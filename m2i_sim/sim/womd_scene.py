@@ -51,6 +51,8 @@ from m2i_sim.scenario.relation_labels import label_pair
 from m2i_sim.scenario.synthetic.layouts import Maneuver, RouteSpec
 from m2i_sim.scenario.synthetic.routes import Route, route_through
 from m2i_sim.scenario.types import (
+    AGENT_FIELDS,
+    STATE_FIELDS,
     AgentType,
     Relation,
     RoadMap,
@@ -263,8 +265,9 @@ def _logged_plan(tracks: Tracks, agent: int, current_index: int, dt_s: float) ->
 
 
 def _subset(tracks: Tracks, keep: np.ndarray, steps: slice = slice(None)) -> Tracks:
-    return Tracks(**{f.name: (getattr(tracks, f.name)[keep][:, steps] if getattr(tracks, f.name).ndim == 2
-                              else getattr(tracks, f.name)[keep]) for f in dataclasses.fields(Tracks)})
+    """The agents `keep` at the steps `steps` (a new, validated `Tracks`)."""
+    return Tracks(**{name: getattr(tracks, name)[keep][:, steps] for name in STATE_FIELDS},
+                  **{name: getattr(tracks, name)[keep] for name in AGENT_FIELDS})
 
 
 def _extended(points: np.ndarray, start: np.ndarray, ahead_m: float) -> np.ndarray:

@@ -23,7 +23,7 @@ import numpy as np
 
 from m2i_sim.atomic_write import write_atomically
 from m2i_sim.errors import DatasetError, ScenarioError, SpecError
-from m2i_sim.scenario.types import Relation, RoadMap, Scenario, TrafficLights, Tracks
+from m2i_sim.scenario.types import AGENT_FIELDS, STATE_FIELDS, Relation, RoadMap, Scenario, TrafficLights, Tracks
 
 FORMAT_VERSION = 1  # of the shards and of the manifest (`Manifest.format_version`)
 
@@ -63,8 +63,8 @@ _PER_SCENE = ("num_steps", "dt_s", "current_index", "interacting", "relation", "
               "road_index", "has_traffic_lights")
 # offsets array -> (what it counts: "scenes" or "roads", the arrays it indexes)
 _GROUPS: dict[str, tuple[str, tuple[str, ...]]] = {
-    "agent_offsets": ("scenes", ("length_m", "width_m", "agent_type", "track_id")),
-    "track_offsets": ("scenes", ("x_m", "y_m", "heading_rad", "vx_mps", "vy_mps", "valid")),
+    "agent_offsets": ("scenes", AGENT_FIELDS),
+    "track_offsets": ("scenes", STATE_FIELDS),
     "predict_offsets": ("scenes", ("tracks_to_predict",)),
     "light_offsets": ("scenes", ("light_lane_id", "light_stop_point_m")),
     "light_state_offsets": ("scenes", ("light_state",)),
@@ -73,7 +73,6 @@ _GROUPS: dict[str, tuple[str, tuple[str, ...]]] = {
     "road_start_offsets": ("roads", ("road_polyline_start",)),
     "road_successor_offsets": ("roads", ("road_lane_successors",)),
 }
-_TRACK_FIELDS = ("x_m", "y_m", "heading_rad", "vx_mps", "vy_mps", "valid")
 
 
 def _pack(name: str, parts: Sequence[np.ndarray]) -> np.ndarray:
@@ -153,9 +152,9 @@ def encode_shard(scenes: Sequence[Scenario]) -> dict[str, np.ndarray]:
         "light_state_offsets": _offsets([0 if tl is None else tl.state.size for tl in lights]),
         "light_state": _pack("light_state", [no_lanes if tl is None else tl.state.ravel() for tl in lights]),
     }
-    for name in ("length_m", "width_m", "agent_type", "track_id"):
+    for name in AGENT_FIELDS:
         arrays[name] = _pack(name, [getattr(t, name) for t in tracks])
-    for name in _TRACK_FIELDS:
+    for name in STATE_FIELDS:
         arrays[name] = _pack(name, [getattr(t, name).ravel() for t in tracks])
     road_parts = [_road_arrays(road) for road in roads]
     for name in ("road_points_m", "road_polyline_type", "road_polyline_id", "road_polyline_start",
@@ -279,9 +278,8 @@ def _decode_scene(arrays: Mapping[str, np.ndarray], meta: Mapping[str, list[str]
     elif num_lanes or num_states:
         raise DatasetError(f"{name}: inconsistent offsets: scene {i} has no traffic lights but light data")
     tracks = Tracks(
-        **{field: _cut(arrays, field, "track_offsets", i).reshape(num_agents, num_steps) for field in _TRACK_FIELDS},
-        **{field: _cut(arrays, field, "agent_offsets", i) for field in ("length_m", "width_m", "agent_type",
-                                                                         "track_id")},
+        **{field: _cut(arrays, field, "track_offsets", i).reshape(num_agents, num_steps) for field in STATE_FIELDS},
+        **{field: _cut(arrays, field, "agent_offsets", i) for field in AGENT_FIELDS},
     )
     influencer, reactor = arrays["relation"][i].tolist()
     return Scenario(
