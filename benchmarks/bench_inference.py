@@ -73,7 +73,7 @@ def policy_replan(predictor: M2IPredictor, spec: object) -> Callable[[], object]
     """One replan of a plan-aware m2i policy at the spec's first step, as the
     closed loop makes it (`act_batched`); the observation holds the spec's history and influencer plan."""
     h = spec.history
-    obs = Observation(spec.current_index, 0.0, h.x_m, h.y_m, h.heading_rad, h.vx_mps, h.vy_mps, h.valid,
+    obs = Observation(spec.current_index, 0.0, h.upto(spec.current_index),
                       {spec.influencer: spec.influencer_plan}, spec.influencer)
     policy = M2IReactorPolicy(predictor, LearnedPolicyConfig(reactor=Reactor.PLAN_AWARE))
     policy.reset(spec.context, spec.reactor)
@@ -102,9 +102,7 @@ def spec_queries() -> list[Query]:
             print(f"(skipping {Path(path).name}: {type(error).__name__}: {error})")
             continue
         h = spec.history
-        window = window_from_states(h.x_m, h.y_m, h.heading_rad, h.vx_mps, h.vy_mps, h.valid, h.length_m,
-                                    h.width_m, spec.context.road, agent_type=h.agent_type,
-                                    interacting=(spec.reactor, spec.influencer))
+        window = window_from_states(h, spec.context.road, interacting=(spec.reactor, spec.influencer))
         future, covered = spec.influencer_plan.positions_at(0.1 * np.arange(1, NUM_FUTURE_STEPS + 1))
         out.append((Path(path).stem, ConditionalQuery(window, spec.reactor, spec.influencer, future, covered),
                     MarginalQuery(window, spec.reactor, spec.influencer), spec))

@@ -90,14 +90,11 @@ def _add_learned_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _rollout(args: argparse.Namespace) -> int:
     from m2i_sim.atomic_write import write_json_atomically
-    from m2i_sim.sim.rollout import rollout
     from m2i_sim.sim.scene import PolicyKind
-    from m2i_sim.sim.scene_policies import make_policies
     from m2i_sim.sim.spec import load_spec
     from m2i_sim.sim.types import RolloutConfig, Tracking
-    from m2i_sim.studies.drivable_area import scene_drivable_area, scene_road_edges
     from m2i_sim.studies.report import ROLLOUT_COLUMNS, table
-    from m2i_sim.studies.scoring import score_rollout
+    from m2i_sim.studies.single_rollout import rollout_with_reference
 
     scene = load_spec(args.spec)
     kind = PolicyKind.parse(args.policy)
@@ -110,29 +107,21 @@ def _rollout(args: argparse.Namespace) -> int:
 
         predictor = M2IPredictor.from_checkpoints(args.checkpoints)
     config = RolloutConfig(tracking=Tracking.PERFECT if args.perfect_tracking else Tracking.CONTROLLER)
-    learned = _learned_config(args)
-    result = rollout(scene, make_policies(scene, kind, predictor=predictor, learned=learned), config)
-    # A real (WOMD) scene has no oracle: the reference is its log (the reactor replaying its logged track).
-    reference_kind = PolicyKind.LOG if scene.context.synthetic is None else PolicyKind.ORACLE
-    reference = result if kind is reference_kind else rollout(scene, make_policies(scene, reference_kind), config)
-    score = score_rollout(scene, result, reference, scene_drivable_area(scene), scene_road_edges(scene)).as_dict()
+    run = rollout_with_reference(scene, kind, config, predictor=predictor, learned=_learned_config(args))
+    result, score = run.result, run.score.as_dict()
+    steps = result.tracks.num_steps - result.current_index - 1
     print(f"{scene.name}: {scene.names[scene.influencer]} (influencer, scripted) -> "
-          f"{scene.names[scene.reactor]} (reactor, {kind.value}); {result.num_steps - result.current_index - 1} steps "
+          f"{scene.names[scene.reactor]} (reactor, {kind.value}); {steps} steps "
           f"in {result.wall_time_s:.2f} s ({score['real_time_factor']:.0f}x real time)")
-    if reference_kind is PolicyKind.LOG:
+    if run.reference_kind is PolicyKind.LOG:
         print("fidelity vs the log: a real scene has no oracle, so the reference (the 'oracle' columns) is the "
               "reactor's logged track, the only reference a log gives")
     print(table([{"policy": kind.value, **score}], ROLLOUT_COLUMNS))
-    # What log-replayed agents do among themselves is in the log, not the closed loop's doing.
-    from m2i_sim.metrics.rollout_events import fallback_events, yield_events
-
-    shown = [event for event in result.events if any(result.policies[a] != "log" for a in event.agents)]
-    lines = [(e.step, e.kind.value, e.text) for e in shown] + fallback_events(result) + yield_events(result)
-    for step, kind_name, text in sorted(lines, key=lambda line: line[0]):
+    for step, kind_name, text in run.timeline():
         print(f"  t = {result.t_s[step]:5.1f} s  {kind_name}: {text}")
-    if len(shown) < len(result.events):
-        print(f"  (+{len(result.events) - len(shown)} events among log-replayed agents only, as in the log; "
-              f"all are in --json)")
+    hidden = len(result.events) - len(run.shown_events)
+    if hidden:
+        print(f"  (+{hidden} events among log-replayed agents only, as in the log; all are in --json)")
     if args.json:
         write_json_atomically(args.json, {"spec": str(args.spec), "scene": scene.name, "policy": kind.value,
                                           "metrics": score, "events": [vars(e) | {"kind": e.kind.value}
@@ -141,8 +130,7 @@ def _rollout(args: argparse.Namespace) -> int:
     if args.rrd:
         from m2i_sim.viz.recording import write_recording
 
-        runs = {kind.value: result} if reference is result else {kind.value: result, reference_kind.value: reference}
-        write_recording(args.rrd, scene.context.road, runs)
+        write_recording(args.rrd, scene.context.road, run.runs)
         print(f"recording written to {args.rrd} (open it with: m2i-sim view {args.rrd})")
     return 0
 

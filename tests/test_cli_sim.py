@@ -62,7 +62,7 @@ def test_rollout_scores_fidelity_against_the_oracle(tmp_path):
     scene = load_spec(SCENARIOS / "braking_lead.toml")
     cv, oracle = (rollout(scene, make_policies(scene, kind)) for kind in (PolicyKind.CV, PolicyKind.ORACLE))
     now = scene.current_index
-    distance = np.linalg.norm(cv.xy_m[scene.reactor, now:] - oracle.xy_m[scene.reactor, now:], axis=-1)
+    distance = np.linalg.norm(cv.tracks.xy_m[scene.reactor, now:] - oracle.tracks.xy_m[scene.reactor, now:], axis=-1)
     metrics = _rollout_metrics(tmp_path, "braking_lead", "--policy", "cv")
     assert metrics["fidelity_ade_m"] == pytest.approx(float(distance.mean()), rel=1e-9)
     assert metrics["fidelity_fde_m"] == pytest.approx(float(distance[-1]), rel=1e-9)

@@ -70,7 +70,7 @@ def test_perfect_tracking_oracle_is_the_generators_counterfactual(name, stop_m):
     scene = scene.with_plan(StopAndWait(at_m=stop_m, wait_s=2.0).apply(scene.influencer_plan))
     result = rollout(scene, make_policies(scene, PolicyKind.ORACLE), RolloutConfig(tracking=Tracking.PERFECT))
     truth = _forced_truth(scene)
-    gap = np.linalg.norm(result.xy_m[scene.reactor] - truth[scene.reactor], axis=-1)
+    gap = np.linalg.norm(result.tracks.xy_m[scene.reactor] - truth[scene.reactor], axis=-1)
     assert gap.max() < 0.3, gap.max()
 
 
@@ -85,7 +85,7 @@ def test_the_influencer_follows_its_plan_exactly(left_turn):
     result = rollout(left_turn, make_policies(left_turn, PolicyKind.CV))
     t = result.t_s[CURRENT_INDEX:]
     planned, _ = left_turn.influencer_plan.positions_at(t)
-    assert np.allclose(result.xy_m[left_turn.influencer, CURRENT_INDEX:], planned, atol=1e-9)
+    assert np.allclose(result.tracks.xy_m[left_turn.influencer, CURRENT_INDEX:], planned, atol=1e-9)
 
 
 def test_the_oracle_reactor_responds_to_the_plan(left_turn):
@@ -98,7 +98,7 @@ def test_the_oracle_reactor_responds_to_the_plan(left_turn):
 
 
 def _travelled(result, agent):
-    xy = result.xy_m[agent, CURRENT_INDEX:]
+    xy = result.tracks.xy_m[agent, CURRENT_INDEX:]
     return float(np.linalg.norm(np.diff(xy, axis=0), axis=1).sum())
 
 
@@ -112,12 +112,12 @@ def test_m2i_rollouts_are_deterministic_and_batch_exactly(left_turn, predictor, 
 
     a = rollout(left_turn, policies(left_turn), config)
     b = rollout(left_turn, policies(left_turn), config)
-    assert np.array_equal(a.x_m, b.x_m) and np.array_equal(a.y_m, b.y_m)
+    assert np.array_equal(a.tracks.x_m, b.tracks.x_m) and np.array_equal(a.tracks.y_m, b.tracks.y_m)
     other = left_turn.with_plan(StopAndWait(at_m=20.0, wait_s=3.0).apply(left_turn.influencer_plan))
     single = rollout(other, policies(other), config)
     batched = rollout_batched([(left_turn, policies(left_turn), config), (other, policies(other), config)])
-    assert np.allclose(batched[0].xy_m, a.xy_m, atol=1e-4)
-    assert np.allclose(batched[1].xy_m, single.xy_m, atol=1e-4)
+    assert np.allclose(batched[0].tracks.xy_m, a.tracks.xy_m, atol=1e-4)
+    assert np.allclose(batched[1].tracks.xy_m, single.tracks.xy_m, atol=1e-4)
     replans = [r for r in a.replans if r.agent == left_turn.reactor]
     assert [r.step for r in replans] == list(range(CURRENT_INDEX, CURRENT_INDEX + 30, 5))  # 2 Hz
     assert all(r.influencer == left_turn.influencer and "relation" in r.debug for r in replans)
@@ -150,7 +150,7 @@ def test_sampled_modes_depend_on_the_seed_only(left_turn, predictor):
 
     chosen_a, a = run(3)
     chosen_b, b = run(3)
-    assert chosen_a == chosen_b and np.array_equal(a.x_m, b.x_m)
+    assert chosen_a == chosen_b and np.array_equal(a.tracks.x_m, b.tracks.x_m)
     assert any(run(seed)[0] != chosen_a for seed in range(4, 9))  # other seeds draw other modes
 
 

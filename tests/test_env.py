@@ -88,7 +88,7 @@ def test_the_oracle_reactor_reacts_to_the_callers_actions():
         assert truncated and not terminated
         result = env.unwrapped.rollout
         assert result is not None and result.policies[env.unwrapped.controlled] == "external"
-        paths.append(result.xy_m[result.reactor, result.current_index:])
+        paths.append(result.tracks.xy_m[result.reactor, result.current_index:])
     # Braking (the oncoming car stops) vs full throttle (it clears the junction early): the left
     # turner's closed-loop trajectory differs.
     assert np.abs(paths[0] - paths[1]).max() > 1.0
@@ -135,8 +135,8 @@ def test_env_drives_the_same_closed_loop_as_rollout():
     policies[scene.influencer] = ExternalPolicy()
     reference = rollout(scene, policies)
     result = env.unwrapped.rollout
-    np.testing.assert_array_equal(result.x_m, reference.x_m)
-    np.testing.assert_array_equal(result.y_m, reference.y_m)
+    np.testing.assert_array_equal(result.tracks.x_m, reference.tracks.x_m)
+    np.testing.assert_array_equal(result.tracks.y_m, reference.tracks.y_m)
     assert len(result.replans) == len(reference.replans)
 
 

@@ -203,14 +203,16 @@ def test_live_window_gives_identical_features(scenes):
                 np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
             assert a.speed_mps == b.speed_mps
             assert not b.future_valid.any() and b.goal_target == -1
-    # a short buffer is padded with invalid steps; NaN at invalid steps is fine
+    # a short buffer is padded with invalid steps; what invalid steps hold is replaced by 0
     t = scenes[0].tracks
-    x = t.x_m[:, 6:11].copy()
-    valid = t.valid[:, 6:11].copy()
-    x[0, 0], valid[0, 0] = np.nan, False
-    w = window_from_states(x, t.y_m[:, 6:11], t.heading_rad[:, 6:11], t.vx_mps[:, 6:11], t.vy_mps[:, 6:11],
-                           valid, t.length_m, t.width_m, scenes[0].road)
+    valid = t.valid.copy()
+    valid[0, 6] = False
+    x = t.x_m.copy()
+    x[0, 6] = 1e6
+    short = dataclasses.replace(t, x_m=x, valid=valid).upto(10).since(6)  # (A, 5): steps 6 .. 10
+    w = window_from_states(short, scenes[0].road)
     assert w.tracks.valid[0].tolist() == [False] * 7 + [True] * 4
+    assert w.tracks.x_m[0, 6] == 0.0 and w.tracks.x_m[0, 7] == np.float32(t.x_m[0, 7])
     s = build_sample(w, 0, CPU)
     assert s.vector_mask[0].tolist()[:10] == [False] * 6 + [True] * 4  # vector 6 is a point at step 7
 
@@ -263,11 +265,8 @@ def test_bad_inputs_name_the_argument(related):
         build_sample(related, reactor, CPU_COND, influencer_future_xy_m=bad)
     with pytest.raises(ScenarioError, match="influencer_future_xy_m: .*conditional"):
         build_sample(related, reactor, CPU, influencer_future_xy_m=future)
-    t = related.tracks
-    x = t.x_m.copy()
-    x[0, -1] = np.nan  # a valid step inside the last 11 (older steps are dropped)
-    with pytest.raises(ScenarioError, match="x_m: non-finite"):
-        window_from_states(x, t.y_m, t.heading_rad, t.vx_mps, t.vy_mps, t.valid, t.length_m, t.width_m, related.road)
+    with pytest.raises(ScenarioError, match="tracks: expected Tracks"):
+        window_from_states(related.tracks.x_m, related.road)
     with pytest.raises(SpecError, match="max_vectors"):
         FeatureConfig(max_vectors=5)
     with pytest.raises(SpecError, match="goal_spacing_m"):

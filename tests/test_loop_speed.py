@@ -32,9 +32,10 @@ from highway_env.vehicle.kinematics import Vehicle
 from m2i_sim.policies.idm import IdmPolicy, bicycle_step
 from m2i_sim.policies.plan import Plan
 from m2i_sim.policies.route_tracking import AHEAD_WINDOW_M, BACK_WINDOW_M, RouteLanes, RouteProgress
-from m2i_sim.scenario.geometry import box_corners, boxes_overlap
+from m2i_sim.scenario.geometry import box_corners, boxes_overlap, overlap_onsets
 from m2i_sim.scenario.synthetic.layouts import Family
 from m2i_sim.scenario.synthetic.routes import ROUTE_STEP_M, route_tables
+from m2i_sim.scenario.types import Tracks
 from m2i_sim.sim.controller import WINDOW_S, ControllerConfig, PlanSamples, interp, track
 from m2i_sim.sim.rollout import MeasuredRoad, _collision_events, rollout
 from m2i_sim.sim.scene import PolicyKind
@@ -368,13 +369,21 @@ def test_collision_events_are_the_first_step_of_each_overlap():
         y = np.cumsum(rng.normal(0.0, 1.0, (num, steps)), axis=1) + rng.uniform(0.0, 15.0, (num, 1))
         heading = rng.uniform(-4.0, 4.0, (num, steps))
         valid = rng.uniform(size=(num, steps)) < 0.9
-        x[0, 5] = np.nan  # a non-finite position counts as it always did
         names = tuple(f"agent-{a}" for a in range(num))
-        scene = SimpleNamespace(num_agents=num, names=names, context=SimpleNamespace(length_m=length, width_m=width))
-        events = _collision_events(scene, x, y, heading, valid, ci)
+        scene = SimpleNamespace(num_agents=num, names=names)
+        tracks = Tracks(x_m=x, y_m=y, heading_rad=heading, vx_mps=np.zeros_like(x), vy_mps=np.zeros_like(x), valid=valid,
+                        length_m=length.astype(np.float64), width_m=width.astype(np.float64),
+                        agent_type=np.ones(num, np.int8), track_id=np.arange(num))
+        events = _collision_events(scene, tracks, ci)
         want = _reference_collisions(names, length, width, x, y, heading, valid, ci)
         assert sorted((e.step, e.agents, e.text) for e in events) == sorted(want)
         found += len(want)
+        # the search itself, on arrays: a non-finite position counts as it always did
+        x[0, 5] = np.nan
+        cut = slice(ci, None)
+        onsets = overlap_onsets(np.stack([x, y], axis=-1)[:, cut], heading[:, cut], length, width, valid[:, cut])
+        want = _reference_collisions(names, length, width, x, y, heading, valid, ci)
+        assert sorted((ci + t, (a, b)) for a, b, t in onsets.tolist()) == sorted((s, p) for s, p, _ in want)
     assert found > 50  # the draws do collide
 
 

@@ -17,7 +17,7 @@ from m2i_sim.policies.plan import Plan
 from m2i_sim.policies.types import Observation, SceneContext
 from m2i_sim.predict.m2i import M2IPredictor
 from m2i_sim.predict.types import AgentPrediction
-from m2i_sim.scenario.types import AgentType, RoadMap
+from m2i_sim.scenario.types import AgentType, RoadMap, Tracks
 
 DT_S = 0.1
 SPEED_MPS = 10.0
@@ -46,8 +46,10 @@ def _observation(influencer_plan: Plan) -> Observation:
     x = np.stack([SPEED_MPS * history_s, influencer_plan.x_m[0] + 0 * history_s])  # (2, 11)
     y = np.stack([0 * history_s, influencer_plan.y_m[0] + 0 * history_s])
     zeros = np.zeros_like(x)
-    return Observation(step=10, t_s=0.0, x_m=x, y_m=y, heading_rad=zeros, vx_mps=zeros + SPEED_MPS, vy_mps=zeros,
-                       valid=np.ones_like(x, bool), plans={1: influencer_plan}, influencer=1)
+    tracks = Tracks(x_m=x, y_m=y, heading_rad=zeros, vx_mps=zeros + SPEED_MPS, vy_mps=zeros, valid=np.ones_like(x, bool),
+                    length_m=np.array([4.5, 4.5]), width_m=np.array([2.0, 2.0]),
+                    agent_type=np.full(2, int(AgentType.VEHICLE), np.int8), track_id=np.arange(2))
+    return Observation(step=10, t_s=0.0, tracks=tracks, plans={1: influencer_plan}, influencer=1)
 
 
 def _modes(*speeds_mps: float) -> AgentPrediction:

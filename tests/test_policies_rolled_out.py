@@ -62,10 +62,10 @@ def test_the_marginal_reactor_drives_its_most_likely_mode_and_never_conditions(l
         # Under the default mode choice too: the marginal policy sees no plans, so it has nothing to keep clear of.
         assert p.debug["conditioned_on"] is None and p.debug["fallback"] is None
         assert p.debug["chosen"] == int(np.argmax(p.debug["mode_log_probs"]))
-    assert result.valid[r].all() and np.isfinite(result.xy_m[r]).all()
-    assert np.hypot(*(result.xy_m[r, -1] - result.xy_m[r, ci])) > 5.0  # it drives
+    assert result.tracks.valid[r].all() and np.isfinite(result.tracks.xy_m[r]).all()
+    assert np.hypot(*(result.tracks.xy_m[r, -1] - result.tracks.xy_m[r, ci])) > 5.0  # it drives
     again = _roll(left_turn, PolicyKind.MARGINAL, predictor)
-    np.testing.assert_array_equal(again.xy_m, result.xy_m)
+    np.testing.assert_array_equal(again.tracks.xy_m, result.tracks.xy_m)
 
 
 def test_the_marginal_reactor_ignores_the_influencers_plan_the_m2i_one_does_not(left_turn, stopping, predictor):
@@ -85,9 +85,9 @@ def test_marginal_rollouts_batch_exactly(left_turn, stopping, predictor):
     alone = [_roll(scene, PolicyKind.MARGINAL, predictor) for scene in scenes]
     batched = rollout_batched([(s, make_policies(s, PolicyKind.MARGINAL, predictor=predictor), None) for s in scenes])
     for a, b in zip(alone, batched):
-        assert np.abs(a.xy_m - b.xy_m).max() < 1e-4
+        assert np.abs(a.tracks.xy_m - b.tracks.xy_m).max() < 1e-4
     r = left_turn.reactor
-    assert np.abs(alone[0].xy_m[r] - alone[1].xy_m[r]).max() > 0.1  # later replans see the stop happen
+    assert np.abs(alone[0].tracks.xy_m[r] - alone[1].tracks.xy_m[r]).max() > 0.1  # later replans see the stop happen
 
 
 def test_rollout_command_with_the_marginal_policy(tmp_path, capsys):

@@ -41,4 +41,4 @@ def test_cli_ray_backend_with_the_m2i_reactor_gives_the_local_rows(tmp_path, cap
         ray_rollouts = load_rollouts(out / "variants" / f"{variant}.rollouts.npz")
         local_rollouts = load_rollouts(tmp_path / "local" / "variants" / f"{variant}.rollouts.npz")
         assert set(ray_rollouts) == {variant, f"{variant}-oracle"}
-        assert (ray_rollouts[variant].xy_m == local_rollouts[variant].xy_m).all()
+        assert (ray_rollouts[variant].tracks.xy_m == local_rollouts[variant].tracks.xy_m).all()

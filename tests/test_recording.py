@@ -66,7 +66,7 @@ def test_entity_tree_timeline_and_static_map(tmp_path, left_turn, runs):
     content = recording_content(path)
     num_steps = left_turn.history.num_steps + HORIZON
     for variant, result in runs.items():
-        assert result.num_steps == num_steps
+        assert result.tracks.num_steps == num_steps
         base = f"/world/{variant}"
         expected = [f"{base}/agents/{name}" for name in result.names] + [
             f"{base}/influencer/plan", f"{base}/influencer/driven", f"{base}/reactor/driven",
@@ -82,7 +82,7 @@ def test_entity_tree_timeline_and_static_map(tmp_path, left_turn, runs):
         assert [row["step"] for row in driven] == list(range(result.current_index, num_steps))
         assert all(chunk.is_static for chunk in chunks[f"{base}/influencer/plan"])
         speeds = [row["Scalars:scalars"][0] for row in content[f"/metrics/{variant}/reactor_speed_mps"]]
-        np.testing.assert_allclose(speeds, np.hypot(result.vx_mps[result.reactor], result.vy_mps[result.reactor]),
+        np.testing.assert_allclose(speeds, np.hypot(result.tracks.vx_mps[result.reactor], result.tracks.vy_mps[result.reactor]),
                                    rtol=1e-6)
     for entity in ("/world/map/lanes", "/world/map/edges"):
         assert chunks[entity] and all(chunk.is_static for chunk in chunks[entity])
@@ -150,16 +150,21 @@ def test_ttc_is_logged_where_the_pair_is_on_a_collision_course(tmp_path):
     assert ttc and all(0 <= row["Scalars:scalars"][0] <= recording.TTC_HORIZON_S for row in ttc)
 
 
+def _with_states(result, **states):
+    """The rollout with some of its tracks' state arrays replaced."""
+    return dataclasses.replace(result, tracks=dataclasses.replace(result.tracks, **states))
+
+
 def test_yield_and_resume_events(runs):
     result = runs["cv"]
     r, ci = result.reactor, result.current_index
-    vx, vy = result.vx_mps.copy(), result.vy_mps.copy()
+    vx, vy = result.tracks.vx_mps.copy(), result.tracks.vy_mps.copy()
     vx[r, ci + 3:ci + 8] = vy[r, ci + 3:ci + 8] = 0.0  # stops for five steps, then drives on
-    stopped = dataclasses.replace(result, vx_mps=vx, vy_mps=vy)
+    stopped = _with_states(result, vx_mps=vx, vy_mps=vy)
     events = yield_events(stopped)
     assert [(step, kind) for step, kind, _ in events] == [(ci + 3, "yield"), (ci + 8, "resume")]
     assert "from oncoming's path" in events[0][2]
-    far = dataclasses.replace(stopped, x_m=result.x_m + np.where(np.arange(result.num_agents) == r, 500.0, 0.0)[:, None])
+    far = _with_states(stopped, x_m=result.tracks.x_m + np.where(np.arange(result.tracks.num_agents) == r, 500.0, 0.0)[:, None])
     assert yield_events(far) == []  # stopping far from the influencer's path is not yielding
     assert yield_events(result) == []
 
@@ -232,7 +237,7 @@ def test_a_sweep_overview_colours_every_variant_by_its_swept_value(tmp_path, lef
     assert rgba[0][2] > rgba[0][0] and rgba[2][0] > rgba[2][2]  # smallest delay blue, largest red
     result = sweep["v1"]
     progress = content["/overview/progress/v1"]
-    assert [row["step"] for row in progress] == list(range(result.current_index, result.num_steps))
+    assert [row["step"] for row in progress] == list(range(result.current_index, result.tracks.num_steps))
     np.testing.assert_allclose([row["Scalars:scalars"][0] for row in progress], driven_since_now_m(result), rtol=1e-6)
     assert progress[0]["Scalars:scalars"][0] == 0.0 and np.all(np.diff(driven_since_now_m(result)) >= 0)
     for entity in ("/overview/response/pet_s", "/overview/response/min_gap_m", "/overview/colour_key",
@@ -246,8 +251,8 @@ def test_pair_response_is_the_pet_and_gap_of_the_driven_future(four_way_cv):
     response = pair_response(result)
     assert set(response) == {"pet_s", "min_gap_m"}
     assert response["min_gap_m"] >= 0.0
-    shifted = dataclasses.replace(result, x_m=result.x_m + np.where(np.arange(result.num_agents) == result.reactor,
-                                                                     300.0, 0.0)[:, None])
+    shifted = _with_states(result, x_m=result.tracks.x_m + np.where(np.arange(result.tracks.num_agents) == result.reactor,
+                                                                    300.0, 0.0)[:, None])
     far = pair_response(shifted)
     assert far["min_gap_m"] > response["min_gap_m"] + 250.0  # the reactor 300 m away
     assert np.isnan(far["pet_s"])  # no shared conflict area

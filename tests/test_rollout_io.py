@@ -31,7 +31,8 @@ from m2i_sim.sim.types import RolloutConfig
 from m2i_sim.viz.recording import recording_content, write_recording
 
 SPEC = Path(__file__).resolve().parents[1] / "scenarios" / "unprotected_left.toml"
-ARRAYS = ("t_s", "x_m", "y_m", "heading_rad", "vx_mps", "vy_mps", "valid", "length_m", "width_m", "tracking_error_m")
+ARRAYS = ("t_s", "tracking_error_m")
+TRACK_ARRAYS = ("x_m", "y_m", "heading_rad", "vx_mps", "vy_mps", "valid", "length_m", "width_m")
 PLAN_ARRAYS = ("t_s", "x_m", "y_m", "heading_rad", "speed_mps")
 
 
@@ -55,10 +56,14 @@ def _assert_same_plan(a, b):
 
 
 def _assert_same_rollout(original, loaded):
-    for name in ARRAYS:
-        a, b = getattr(original, name), getattr(loaded, name)
+    pairs = [(name, getattr(original, name), getattr(loaded, name)) for name in ARRAYS]
+    pairs += [(name, getattr(original.tracks, name), getattr(loaded.tracks, name)) for name in TRACK_ARRAYS]
+    for name, a, b in pairs:
         assert b.dtype == a.dtype and b.shape == a.shape, name
         np.testing.assert_array_equal(b, a, err_msg=name)
+    # not stored: read back as unknown types and ids 0 .. A - 1
+    assert (loaded.tracks.agent_type == 0).all()
+    np.testing.assert_array_equal(loaded.tracks.track_id, np.arange(loaded.tracks.num_agents))
     for name in ("scene_name", "names", "policies", "current_index", "influencer", "reactor", "events",
                  "wall_time_s"):
         assert getattr(loaded, name) == getattr(original, name), name
@@ -110,7 +115,7 @@ def test_the_file_is_plain_arrays_and_json(tmp_path, runs):
     assert (meta["format"], meta["version"]) == (ROLLOUTS_FORMAT, 1)
     assert [entry["label"] for entry in meta["rollouts"]] == ["m2i", "oracle"]
     assert all(isinstance(v, np.ndarray) and v.dtype.kind in "biuf" for v in members.values())
-    assert members["r0/x_m"].shape == runs["m2i"].x_m.shape
+    assert members["r0/x_m"].shape == runs["m2i"].tracks.x_m.shape
 
 
 def _rewrite(source: Path, target: Path, drop: str | None = None, meta: dict | None = None) -> Path:

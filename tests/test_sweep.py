@@ -293,7 +293,7 @@ def test_batched_m2i_replanning_matches_per_variant_rollouts(tmp_path, monkeypat
         loaded = []
         for out in ("batched", "alone"):
             loaded.append(load_rollouts(tmp_path / out / "variants" / f"{variant}.rollouts.npz")[variant])
-        assert np.abs(loaded[0].xy_m - loaded[1].xy_m).max() < 1e-4
+        assert np.abs(loaded[0].tracks.xy_m - loaded[1].tracks.xy_m).max() < 1e-4
     for a, b in zip(batched.rows, alone.rows):
         assert a["status"] == b["status"] == "ok"
         assert a["passed_first"] == b["passed_first"]

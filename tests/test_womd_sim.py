@@ -135,7 +135,7 @@ def test_idm_and_the_route_following_m2i_reactor_drive_a_real_scene(scenario):
     long_scene = scene_from_womd(scenario, horizon_s=8.0)
     area = scene_drivable_area(long_scene)
     idm = rollout(long_scene, make_policies(long_scene, PolicyKind.IDM))
-    assert idm.policies[long_scene.reactor] == "idm" and np.isfinite(idm.xy_m[long_scene.reactor]).all()
+    assert idm.policies[long_scene.reactor] == "idm" and np.isfinite(idm.tracks.xy_m[long_scene.reactor]).all()
     m2i = rollout(long_scene, make_policies(long_scene, PolicyKind.M2I, predictor=M2IPredictor.from_checkpoints()))
     reference = rollout(long_scene, make_policies(long_scene, PolicyKind.LOG))
     score = score_rollout(long_scene, m2i, reference, area)
@@ -178,18 +178,18 @@ def test_the_pair_can_be_chosen_and_bad_choices_are_named(scenario):
 
 
 def test_others_replay_their_log_exactly_and_appear_as_logged(scene, cv_result):
-    ci, end = scene.current_index, cv_result.num_steps
+    ci, end = scene.current_index, cv_result.tracks.num_steps
     log = scene.log
     others = [a for a in range(scene.num_agents) if a != scene.reactor]
     assert set(np.array(cv_result.policies)[others]) == {"log", "scripted"}
     logged_valid = log.valid[others, ci:end]
     # Valid exactly where the log is: agents appear, disappear and skip gaps as recorded.
-    np.testing.assert_array_equal(cv_result.valid[others, ci:], logged_valid)
+    np.testing.assert_array_equal(cv_result.tracks.valid[others, ci:], logged_valid)
     assert (~log.valid[others, ci] & log.valid[others, ci + 1:end].any(axis=1)).any()  # some appear later
     assert (np.diff(log.valid[others, ci:end].astype(int), axis=1) == 1).any()  # some come back after a gap
-    xy = cv_result.xy_m[others, ci:]
+    xy = cv_result.tracks.xy_m[others, ci:]
     np.testing.assert_allclose(xy[logged_valid], log.xy_m[others, ci:end][logged_valid], atol=1e-4)
-    assert cv_result.valid[scene.reactor, ci:].all() and np.isfinite(cv_result.xy_m[scene.reactor]).all()
+    assert cv_result.tracks.valid[scene.reactor, ci:].all() and np.isfinite(cv_result.tracks.xy_m[scene.reactor]).all()
 
 
 def test_off_road_is_measured_against_the_road_edges(scene, cv_result):
@@ -215,8 +215,8 @@ def test_off_road_is_measured_against_the_road_edges(scene, cv_result):
 def test_log_reference_is_the_reactor_replaying_its_log(scene, cv_result):
     reference = rollout(scene, make_policies(scene, PolicyKind.LOG))
     ci, r = scene.current_index, scene.reactor
-    valid = scene.log.valid[r, ci:reference.num_steps]
-    np.testing.assert_allclose(reference.xy_m[r, ci:][valid], scene.log.xy_m[r, ci:reference.num_steps][valid],
+    valid = scene.log.valid[r, ci:reference.tracks.num_steps]
+    np.testing.assert_allclose(reference.tracks.xy_m[r, ci:][valid], scene.log.xy_m[r, ci:reference.tracks.num_steps][valid],
                                atol=1e-4)
     self_score = score_rollout(scene, reference, reference, scene_drivable_area(scene))
     assert self_score.fidelity.ade_m == pytest.approx(0.0, abs=1e-9)
@@ -230,9 +230,9 @@ def test_m2i_reactor_runs_on_a_real_scene_under_a_perturbed_plan(scene):
                      RolloutConfig(horizon_steps=4))  # one replan: it checks its modes against 250 logged plans
     ci, r = scene.current_index, scene.reactor
     assert result.policies[r] == "m2i" and any(rep.agent == r for rep in result.replans)
-    assert result.valid[r, ci:].all() and np.isfinite(result.xy_m[r]).all()
+    assert result.tracks.valid[r, ci:].all() and np.isfinite(result.tracks.xy_m[r]).all()
     inf_xy, _ = braking.influencer_plan.positions_at(result.t_s[ci:])
-    np.testing.assert_allclose(result.xy_m[scene.influencer, ci:], inf_xy, atol=1e-6)
+    np.testing.assert_allclose(result.tracks.xy_m[scene.influencer, ci:], inf_xy, atol=1e-6)
 
 
 # ---------------------------------------------------------------------------------- specs

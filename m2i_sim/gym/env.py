@@ -66,7 +66,7 @@ from m2i_sim.policies.learned import LearnedPolicyConfig, ModeChoice, act_batche
 from m2i_sim.policies.route_tracking import RouteProgress
 from m2i_sim.predict.m2i import M2IPredictor
 from m2i_sim.scenario.geometry import box_corners
-from m2i_sim.scenario.types import RoadType
+from m2i_sim.scenario.types import RoadType, Tracks
 from m2i_sim.sim.rollout import LoopView, closed_loop
 from m2i_sim.sim.scene import REACTOR_POLICIES, PolicyKind, SimScene
 from m2i_sim.sim.scene_policies import make_policies
@@ -205,7 +205,7 @@ class CounterfactualEnv(gymnasium.Env):
         self._progress_m = 0.0
         k, c = self._view.step, self.controlled
         route = self.scene.context.routes[c]
-        position = np.array([self._view.x_m[c, k], self._view.y_m[c, k]])
+        position = np.array([self._view.tracks.x_m[c, k], self._view.tracks.y_m[c, k]])
         self._progress = None if route is None else RouteProgress(route, float(route.project(position)[0]))
         info, _ = self._info()
         return self._observation(), info
@@ -235,7 +235,7 @@ class CounterfactualEnv(gymnasium.Env):
     def render(self):
         if self.render_mode != "rgb_array":
             return None
-        if self._view.x_m is None:
+        if self._view.tracks is None:
             raise SpecError("render: call reset() first")
         return self._frame()
 
@@ -265,8 +265,8 @@ class CounterfactualEnv(gymnasium.Env):
             self._rollout = done.value
 
     def _pose(self, k: int) -> tuple[float, float, float]:
-        c, v = self.controlled, self._view
-        return float(v.x_m[c, k]), float(v.y_m[c, k]), float(v.heading_rad[c, k])
+        c, t = self.controlled, self._view.tracks
+        return float(t.x_m[c, k]), float(t.y_m[c, k]), float(t.heading_rad[c, k])
 
     def _progress_step(self, before: tuple[float, float, float]) -> float:
         x, y, _ = self._pose(self._view.step)
@@ -276,16 +276,12 @@ class CounterfactualEnv(gymnasium.Env):
         x0, y0, h0 = before
         return float((x - x0) * np.cos(h0) + (y - y0) * np.sin(h0))
 
-    def _now(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(A, 1, 2) positions, (A, 1) headings, (A, 1, 2) velocities, (A, 1) valid at the current step."""
-        v, k = self._view, self._view.step
-        cut = slice(k, k + 1)
-        xy = np.stack([v.x_m[:, cut], v.y_m[:, cut]], axis=-1)
-        velocity = np.stack([v.vx_mps[:, cut], v.vy_mps[:, cut]], axis=-1)
-        return xy, v.heading_rad[:, cut].copy(), velocity, v.valid[:, cut].copy()
+    def _now(self) -> Tracks:
+        """(A, 1) every agent's state at the current step (views of the loop's buffers)."""
+        return self._view.tracks.upto(self._view.step).window(1)
 
     def _observation(self) -> np.ndarray:
-        v, k, c = self._view, self._view.step, self.controlled
+        v, k, c = self._view.tracks, self._view.step, self.controlled
         x0, y0, h0 = self._pose(k)
         cos, sin = np.cos(h0), np.sin(h0)
         dx, dy = v.x_m[:, k] - x0, v.y_m[:, k] - y0
@@ -300,9 +296,9 @@ class CounterfactualEnv(gymnasium.Env):
     def _info(self) -> tuple[dict[str, Any], bool]:
         """The info dict and whether the controlled agent overlaps another agent now."""
         scene, c, k = self.scene, self.controlled, self._view.step
-        xy, heading, velocity, valid = self._now()
-        length = scene.context.length_m.astype(np.float64)
-        width = scene.context.width_m.astype(np.float64)
+        now = self._now()
+        xy, heading, velocity, valid = now.xy_m, now.heading_rad, now.velocity_mps, now.valid  # (A, 1, ...)
+        length, width = now.length_m, now.width_m
         hit = overlaps(xy, heading, length, width, valid)[:, :, 0]  # (A, A)
         self._hits |= hit
         gap = min_gap_m(xy, heading, length, width, valid)[c]  # (A,)
@@ -331,7 +327,7 @@ class CounterfactualEnv(gymnasium.Env):
         """An RGB top-down view (north up) centred on the controlled agent."""
         import cv2
 
-        v, k, c, scene = self._view, self._view.step, self.controlled, self.scene
+        v, k, c, scene = self._view.tracks, self._view.step, self.controlled, self.scene
         size, scale = RENDER_SIZE_PX, RENDER_SCALE_PX_PER_M
         cx, cy, _ = self._pose(k)
 
@@ -344,11 +340,10 @@ class CounterfactualEnv(gymnasium.Env):
         for road_type, colour in ((RoadType.ROAD_EDGE, (200, 200, 200)), (RoadType.LANE_CENTER, (90, 90, 90))):
             for line in road.polylines_of_type(road_type):
                 cv2.polylines(frame, [px(line)], False, colour, 1, cv2.LINE_AA)
-        plan = v.plans.get(scene.reactor)
+        plan = self._view.plans.get(scene.reactor)
         if plan is not None:
             cv2.polylines(frame, [px(plan.xy_m)], False, (255, 170, 60), 1, cv2.LINE_AA)
-        corners = box_corners(v.x_m[:, k], v.y_m[:, k], v.heading_rad[:, k], scene.context.length_m.astype(np.float64),
-                              scene.context.width_m.astype(np.float64))  # (A, 4, 2)
+        corners = box_corners(v.x_m[:, k], v.y_m[:, k], v.heading_rad[:, k], v.length_m, v.width_m)  # (A, 4, 2)
         for agent in range(scene.num_agents):
             if not v.valid[agent, k]:
                 continue

@@ -23,14 +23,14 @@ YIELD_RADIUS_M = 15.0  # ... while within this distance of the influencer's scri
 
 def yield_events(result: Rollout) -> list[tuple[int, str, str]]:
     """(step, kind, text) for each yield and resume of the reactor (see the module docstring)."""
-    r = result.reactor
+    r, tracks = result.reactor, result.tracks
     path = result.influencer_plan.xy_m
     line = shapely.LineString(path) if len(path) >= 2 else shapely.Point(path[0])
-    distance = shapely.distance(shapely.points(result.xy_m[r]), line)  # (T,)
-    speed = np.hypot(result.vx_mps[r], result.vy_mps[r])
+    distance = shapely.distance(shapely.points(tracks.x_m[r], tracks.y_m[r]), line)  # (T,)
+    speed = np.hypot(tracks.vx_mps[r], tracks.vy_mps[r])
     out, yielding = [], False
-    for step in range(result.current_index + 1, result.num_steps):
-        if not result.valid[r, step]:
+    for step in range(result.current_index + 1, tracks.num_steps):
+        if not tracks.valid[r, step]:
             continue
         if not yielding and speed[step] < YIELD_SPEED_MPS and distance[step] <= YIELD_RADIUS_M:
             yielding = True

@@ -138,18 +138,16 @@ class LearnedPolicy:
     def window(self, obs: Observation, other: int) -> Scenario:
         """The 11-step window ending now, with (this agent, other) as the interacting pair."""
         c = self._scene()
-        return window_from_states(obs.x_m, obs.y_m, obs.heading_rad, obs.vx_mps, obs.vy_mps, obs.valid,
-                                  c.length_m, c.width_m, c.road, agent_type=c.agent_type,
-                                  interacting=(self.agent, other), dt_s=c.dt_s)
+        return window_from_states(obs.tracks, c.road, interacting=(self.agent, other), dt_s=c.dt_s)
 
     def _other(self, obs: Observation) -> int:
         """The agent whose role the features mark as "the other interacting agent"."""
         if obs.influencer is not None:
             return obs.influencer
-        x, y = obs.x_m[:, -1], obs.y_m[:, -1]
+        x, y = obs.tracks.x_m[:, -1], obs.tracks.y_m[:, -1]
         d = np.hypot(x - x[self.agent], y - y[self.agent])
         d[self.agent] = np.inf
-        d[~obs.valid[:, -1]] = np.inf
+        d[~obs.tracks.valid[:, -1]] = np.inf
         return int(np.argmin(d))
 
     def _order(self, prediction: AgentPrediction) -> list[int]:

@@ -47,9 +47,9 @@ class OracleTraffic:
 
     def _observe(self, obs: Observation) -> None:
         """Append the arc lengths and speeds of the steps not seen yet."""
-        num = self.setup.num_agents
+        num, x, y = self.setup.num_agents, obs.tracks.x_m, obs.tracks.y_m
         if self._progress is None:
-            self._progress = [RouteProgress(route, float(route.project(np.array([obs.x_m[a, 0], obs.y_m[a, 0]]))[0]))
+            self._progress = [RouteProgress(route, float(route.project(np.array([x[a, 0], y[a, 0]]))[0]))
                               for a, route in enumerate(self.routes)]
         first, last = self._steps, obs.step + 1
         if last > len(self._s_m):
@@ -63,8 +63,8 @@ class OracleTraffic:
                 if math.isfinite(s_known):  # the simulator tracks it already
                     s[a] = progress.s_m = s_known
                 else:
-                    s[a] = progress.update(float(obs.x_m[a, step]), float(obs.y_m[a, step]))[0]
-            self._v_mps[step] = np.hypot(obs.vx_mps[:, step], obs.vy_mps[:, step])
+                    s[a] = progress.update(float(x[a, step]), float(y[a, step]))[0]
+            self._v_mps[step] = np.hypot(obs.tracks.vx_mps[:, step], obs.tracks.vy_mps[:, step])
         self._steps = max(self._steps, last)
 
     def arc_length_m(self, agent: int) -> float:

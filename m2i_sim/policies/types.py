@@ -8,13 +8,14 @@ whose `plan` the simulator's tracking controller follows until the next replan.
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
 
 from m2i_sim.policies.plan import Plan
-from m2i_sim.scenario.types import RoadMap
+from m2i_sim.scenario.types import RoadMap, Tracks
 
 if TYPE_CHECKING:  # annotations only: importing the policy interface does not load the synthetic generator
     from m2i_sim.scenario.synthetic.generator import SceneSetup, Simulation
@@ -68,8 +69,8 @@ class Observation:
     Attributes:
       step:  the current step index (history included: the closed loop starts at `current_index`).
       t_s:   scene time of `step` (0 at `current_index`).
-      x_m, y_m, heading_rad, vx_mps, vy_mps: (A, step + 1) states, oldest first.
-      valid: (A, step + 1) bool.
+      tracks: (A, step + 1) every agent's states, oldest first: a view of the closed loop's buffers
+             (`Tracks.upto(step)`; read it, never write).
       plans: the current plans of other agents that a reactor may condition on (the scripted
              influencer's, and those of reactors already replanned at this step), by agent.
       influencer: the agent this one reacts to (from the scene's relation DAG), or None.
@@ -79,21 +80,23 @@ class Observation:
 
     step: int
     t_s: float
-    x_m: np.ndarray
-    y_m: np.ndarray
-    heading_rad: np.ndarray
-    vx_mps: np.ndarray
-    vy_mps: np.ndarray
-    valid: np.ndarray
+    tracks: Tracks
     plans: Mapping[int, Plan]
     influencer: int | None = None
     arc_length_m: np.ndarray | None = None
 
     def state(self, agent: int) -> tuple[float, float, float, float]:
         """(x_m, y_m, heading_rad, speed_mps) of an agent now."""
-        vx, vy = float(self.vx_mps[agent, -1]), float(self.vy_mps[agent, -1])
-        return (float(self.x_m[agent, -1]), float(self.y_m[agent, -1]), float(self.heading_rad[agent, -1]),
+        t = self.tracks
+        vx, vy = float(t.vx_mps[agent, -1]), float(t.vy_mps[agent, -1])
+        return (float(t.x_m[agent, -1]), float(t.y_m[agent, -1]), float(t.heading_rad[agent, -1]),
                 float(np.hypot(vx, vy)))
+
+    def arc_length_now_m(self, agent: int) -> float:
+        """The agent's arc length along its route now, as the simulator tracks it; NaN when unknown."""
+        if self.arc_length_m is None:
+            return math.nan
+        return float(self.arc_length_m[agent, -1])
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

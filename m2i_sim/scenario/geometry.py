@@ -1,5 +1,6 @@
-"""Oriented-box geometry on numpy arrays (footprints, a vectorised separating-axis overlap test), and the
-nearest point on a polyline for per-step scalar projections."""
+"""Oriented-box geometry on numpy arrays (footprints, a vectorised separating-axis overlap test, where
+boxes of many agents start to overlap), and the nearest point on a polyline for per-step scalar
+projections."""
 
 from __future__ import annotations
 
@@ -93,6 +94,29 @@ def _separating_axis_overlap(offset: np.ndarray, heading_a: np.ndarray, length_a
         gap = np.abs(np.sum(offset * axis, -1)) - radius(axes_a, half_a, axis) - radius(axes_b, half_b, axis)
         separated |= gap >= -tolerance_m
     return ~separated
+
+
+def overlap_onsets(xy_m: np.ndarray, heading_rad: np.ndarray, length_m: np.ndarray, width_m: np.ndarray,
+                   valid: np.ndarray) -> np.ndarray:
+    """Where the boxes of A agents over T steps start to overlap: the collision search of a rollout.
+
+    Args: xy_m (A, T, 2) centres, heading_rad (A, T), length_m and width_m (A,), valid (A, T) bool (a
+    pair overlaps only at steps where both are valid; other entries are never read as overlapping).
+    Returns (K, 3) int64 rows (a, b, t), a < b: t is the first step of each run of consecutive steps
+    at which the pair's boxes overlap (`boxes_overlap`, touching is not overlapping), ordered by pair,
+    then step.
+    """
+    ii, jj = np.triu_indices(valid.shape[0], 1)  # (P,) each: the pairs a < b
+    if not len(ii):
+        return np.zeros((0, 3), np.int64)
+    length, width = np.asarray(length_m), np.asarray(width_m)
+    both = valid[ii] & valid[jj]  # (P, T)
+    # (boxes_overlap skips the exact test for pairs too far apart to touch: a 250-agent scene is
+    # millions of pairs and steps, a few hundred of them near)
+    hit = boxes_overlap(xy_m[ii], heading_rad[ii], length[ii, None], width[ii, None],
+                        xy_m[jj], heading_rad[jj], length[jj, None], width[jj, None]) & both  # (P, T)
+    p, t = np.nonzero(hit & ~np.pad(hit, ((0, 0), (1, 0)))[:, :-1])  # the first step of each run
+    return np.stack([ii[p], jj[p], t], axis=-1).astype(np.int64)  # (K, 3)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

@@ -74,7 +74,8 @@ def _check_array(field: str, value: Any, shape: tuple[int | None, ...], kinds: s
 # store them under these names. (A, T) float per step, the (A, T) validity mask, then (A,) per agent.
 MOTION_FIELDS = ("x_m", "y_m", "heading_rad", "vx_mps", "vy_mps")
 STATE_FIELDS = (*MOTION_FIELDS, "valid")
-AGENT_FIELDS = ("length_m", "width_m", "agent_type", "track_id")
+SIZE_FIELDS = ("length_m", "width_m")
+AGENT_FIELDS = (*SIZE_FIELDS, "agent_type", "track_id")
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -172,7 +173,7 @@ class Tracks:
         for name in MOTION_FIELDS:
             _check_array(f"Tracks.{name}", getattr(self, name), (num_agents, num_steps), "f")
         _check_array("Tracks.valid", self.valid, (num_agents, num_steps), "b")
-        for name in ("length_m", "width_m"):
+        for name in SIZE_FIELDS:
             value = _check_array(f"Tracks.{name}", getattr(self, name), (num_agents,), "f")
             if (value <= 0).any():
                 _fail(f"Tracks.{name}", f"sizes must be positive, agent {int(np.argmax(value <= 0))} has {value[value <= 0][0]}")

@@ -22,16 +22,14 @@ from m2i_sim.scenario.types import RelationLabel
 def predicted_graph(predictor: M2IPredictor, obs: Observation, context: SceneContext,
                     radius_m: float) -> RelationGraph:
     """The relation predictor's DAG over the agents valid now (one batched relation forward)."""
-    now_valid = obs.valid[:, -1]
+    now_valid = obs.tracks.valid[:, -1]
     agents = np.flatnonzero(now_valid)
-    x, y = obs.x_m[:, -1], obs.y_m[:, -1]
+    x, y = obs.tracks.x_m[:, -1], obs.tracks.y_m[:, -1]
     pairs = [(int(a), int(b)) for i, a in enumerate(agents) for b in agents[i + 1:]
              if np.hypot(x[a] - x[b], y[a] - y[b]) <= radius_m]
     if not pairs:
         return graph_from_edges(agents.tolist(), {})
-    base = window_from_states(obs.x_m, obs.y_m, obs.heading_rad, obs.vx_mps, obs.vy_mps, obs.valid,
-                              context.length_m, context.width_m, context.road, agent_type=context.agent_type,
-                              interacting=pairs[0], dt_s=context.dt_s)
+    base = window_from_states(obs.tracks, context.road, interacting=pairs[0], dt_s=context.dt_s)
     items = [(dataclasses.replace(base, interacting=np.array(pair, np.int64)), pair) for pair in pairs]
     log_probs = predictor.relation_log_probs(items)  # (P, 3)
     edges: dict[tuple[int, int], float] = {}

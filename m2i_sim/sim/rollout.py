@@ -31,8 +31,9 @@ from m2i_sim.policies.plan import Plan
 from m2i_sim.policies.route_tracking import RouteLanes, RouteProgress
 from m2i_sim.policies.scripted import LogPolicy, ScriptedPolicy
 from m2i_sim.policies.types import Observation, Policy, PolicyOutput
-from m2i_sim.scenario.geometry import boxes_overlap
+from m2i_sim.scenario.geometry import overlap_onsets
 from m2i_sim.scenario.relation_labels import RelationGraph, graph_from_edges
+from m2i_sim.scenario.types import MOTION_FIELDS, Tracks
 from m2i_sim.sim.relations import predicted_graph
 from m2i_sim.sim.scene import SimScene
 from m2i_sim.sim.types import (
@@ -55,19 +56,14 @@ class LoopView:
 
     At each pause (the generator yields `[]`), `step` is the step whose state was recorded last
     and whose replans are done; the next `send` simulates it to `step + 1`. After the loop ends
-    `step` is the last recorded step. The arrays are the loop's own (A, T) buffers (read them,
-    never write): `x_m`, `y_m`, `heading_rad` (wrapped), `vx_mps`, `vy_mps`, `valid`, filled up to
-    `step`; `t_s` (T,); `plans`: every agent's current plan; `replans`: every policy output so far.
+    `step` is the last recorded step. `tracks` is the loop's own (A, T) `Tracks` (its buffers: read
+    them, never write), headings wrapped, filled up to `step`; `t_s` (T,); `plans`: every agent's
+    current plan; `replans`: every policy output so far.
     """
 
     step: int = -1
     t_s: np.ndarray | None = None
-    x_m: np.ndarray | None = None
-    y_m: np.ndarray | None = None
-    heading_rad: np.ndarray | None = None
-    vx_mps: np.ndarray | None = None
-    vy_mps: np.ndarray | None = None
-    valid: np.ndarray | None = None
+    tracks: Tracks | None = None
     plans: dict[int, Plan] = dataclasses.field(default_factory=dict)
     replans: list[Replan] = dataclasses.field(default_factory=list)
 
@@ -136,19 +132,14 @@ def closed_loop(scene: SimScene, policies: Mapping[int, Policy], config: Rollout
     num, ci, dt = scene.num_agents, scene.current_index, scene.dt_s
     horizon = config.horizon_steps or scene.horizon_steps
     total = ci + 1 + horizon
-    h = scene.history
-    x, y, heading = (np.zeros((num, total)) for _ in range(3))
-    vx, vy = np.zeros((num, total)), np.zeros((num, total))
-    valid = np.zeros((num, total), bool)
-    for arr, src in ((x, h.x_m), (y, h.y_m), (heading, h.heading_rad), (vx, h.vx_mps), (vy, h.vy_mps)):
-        arr[:, :ci + 1] = src
-    valid[:, :ci + 1] = h.valid
+    context = scene.context
+    tracks = _loop_buffers(scene, total)
+    x, y = tracks.x_m, tracks.y_m
     t_s = (np.arange(total) - ci) * dt
     tracking_error = np.full((num, total), np.nan)
 
     road = MeasuredRoad(network=scene.network, vehicles=[], np_random=np.random.RandomState(0),
                         record_history=False)
-    context = scene.context
     # Arc lengths along the routes (NaN without one), tracked once (through the history, then by the
     # plan-following vehicles) and shared with the policies.
     arc_length = np.full((num, total), np.nan)
@@ -164,10 +155,11 @@ def closed_loop(scene: SimScene, policies: Mapping[int, Policy], config: Rollout
         policy = policies[agent]
         policy.reset(context, agent)
         position = np.array([x[agent, ci], y[agent, ci]])
-        speed = float(np.hypot(vx[agent, ci], vy[agent, ci]))
+        speed = float(np.hypot(tracks.vx_mps[agent, ci], tracks.vy_mps[agent, ci]))
+        heading = float(tracks.heading_rad[agent, ci])
         make_vehicle = getattr(policy, "make_vehicle", None)
         if make_vehicle is not None:
-            vehicle = make_vehicle(road, position, float(heading[agent, ci]), speed)
+            vehicle = make_vehicle(road, position, heading, speed)
             vehicle.check_collisions = vehicle.collidable = False
         else:
             route = context.routes[agent]
@@ -177,7 +169,7 @@ def closed_loop(scene: SimScene, policies: Mapping[int, Policy], config: Rollout
             external = policy if isinstance(policy, ExternalPolicy) else None
             exact = external is None and (bool(getattr(policy, "follows_exactly", False))
                                           or config.tracking is Tracking.PERFECT)
-            vehicle = PlanVehicle(road, position, float(heading[agent, ci]), speed,
+            vehicle = PlanVehicle(road, position, heading, speed,
                                   length_m=float(context.length_m[agent]), width_m=float(context.width_m[agent]),
                                   controller=config.controller, exact=exact, clock_s=0.0, progress=progress,
                                   lanes=lanes, dt_s=dt, external=external)
@@ -204,15 +196,13 @@ def closed_loop(scene: SimScene, policies: Mapping[int, Policy], config: Rollout
     tracked = [isinstance(v, PlanVehicle) and not v.exact and v.external is None for v in vehicles]
     progresses: list[RouteProgress | None] = [getattr(v, "progress", None) for v in vehicles]
     if view is not None:
-        view.t_s, view.x_m, view.y_m, view.heading_rad, view.vx_mps, view.vy_mps, view.valid = (
-            t_s, x, y, heading, vx, vy, valid)
-        view.plans, view.replans = plans, replans
+        view.t_s, view.tracks, view.plans, view.replans = t_s, tracks, plans, replans
 
     for step in range(ci, total - 1):
         now_s = float(t_s[step])
         due = [a for a in range(num) if (step - ci) % max(int(policies[a].replan_every_steps), 1) == 0]
         if due and config.relations is RelationSource.PREDICTED and any(a in learned for a in due):
-            obs_now = _observation(step, now_s, x, y, heading, vx, vy, valid, arc_length, plans, None)
+            obs_now = _observation(step, now_s, tracks, arc_length, plans, None)
             predictor = policies[next(a for a in due if a in learned)].predictor  # type: ignore[attr-defined]
             graph = predicted_graph(predictor, obs_now, context, config.relation_radius_m)
             new_parents = _parents(graph, num)
@@ -226,8 +216,7 @@ def closed_loop(scene: SimScene, policies: Mapping[int, Policy], config: Rollout
             levels = _levels(graph, parents)
         for level in sorted({levels[a] for a in due}):
             at_level = [a for a in due if levels[a] == level]
-            observations = {a: _observation(step, now_s, x, y, heading, vx, vy, valid, arc_length, plans, parents[a])
-                            for a in at_level}
+            observations = {a: _observation(step, now_s, tracks, arc_length, plans, parents[a]) for a in at_level}
             batch = [a for a in at_level if a in learned]
             outputs: dict[int, PolicyOutput] = {}
             if batch:
@@ -248,30 +237,41 @@ def closed_loop(scene: SimScene, policies: Mapping[int, Policy], config: Rollout
             yield []
         road.act()
         road.step(dt)
-        _record(step + 1, float(t_s[step + 1]), vehicles, tracked, progresses, x, y, heading, vx, vy, valid,
-                arc_length, tracking_error)
+        _record(step + 1, float(t_s[step + 1]), vehicles, tracked, progresses, tracks, arc_length, tracking_error)
         for agent, logged in log_valid.items():
-            valid[agent, step + 1] = logged[step + 1]
+            tracks.valid[agent, step + 1] = logged[step + 1]
     if view is not None:
         view.step = total - 1
-    heading = np.unwrap(heading, axis=1)
-    events.extend(_collision_events(scene, x, y, heading, valid, ci))
+    recorded = dataclasses.replace(tracks, heading_rad=np.unwrap(tracks.heading_rad, axis=1))
+    events.extend(_collision_events(scene, recorded, ci))
     events.sort(key=lambda e: e.step)
     return Rollout(
         scene_name=scene.name, names=scene.names, policies=tuple(str(policies[a].name) for a in range(num)),
-        t_s=t_s, x_m=x, y_m=y, heading_rad=heading, vx_mps=vx, vy_mps=vy, valid=valid,
-        length_m=context.length_m.astype(np.float64), width_m=context.width_m.astype(np.float64),
-        current_index=ci, influencer=scene.influencer, reactor=scene.reactor,
+        t_s=t_s, tracks=recorded, current_index=ci, influencer=scene.influencer, reactor=scene.reactor,
         influencer_plan=scene.influencer_plan, tracking_error_m=tracking_error, replans=tuple(replans),
         events=tuple(events), wall_time_s=time.perf_counter() - started)
 
 
+def _loop_buffers(scene: SimScene, total: int) -> Tracks:
+    """The loop's (A, total) state buffers: the scene's history up to "now", zeros after it (filled
+    step by step), with the sizes (float64), agent types and track ids of the scene."""
+    history, context, filled = scene.history, scene.context, scene.current_index + 1
+    shape = (scene.num_agents, total)
+    buffers = {name: np.zeros(shape) for name in MOTION_FIELDS}
+    buffers["valid"] = np.zeros(shape, bool)
+    for name, buffer in buffers.items():
+        buffer[:, :filled] = getattr(history, name)
+    return Tracks(**buffers, length_m=context.length_m.astype(np.float64),
+                  width_m=context.width_m.astype(np.float64), agent_type=context.agent_type,
+                  track_id=history.track_id)
+
+
 def _record(k: int, t_s: float, vehicles: Sequence[Vehicle], tracked: Sequence[bool],
-            progresses: Sequence[RouteProgress | None], x, y, heading, vx, vy, valid, arc_length,
-            tracking_error) -> None:
-    """Write the vehicles' states after a step into column `k` of the (A, T) buffers (every agent
-    valid; the caller marks replayed agents' gaps), and each tracked vehicle's distance from where
-    its plan puts it at `t_s`. One numpy write per buffer: the per-agent work is on Python floats."""
+            progresses: Sequence[RouteProgress | None], tracks: Tracks, arc_length: np.ndarray,
+            tracking_error: np.ndarray) -> None:
+    """Write the vehicles' states after a step into column `k` of the loop's (A, T) buffers (every
+    agent valid; the caller marks replayed agents' gaps), and each tracked vehicle's distance from
+    where its plan puts it at `t_s`. One numpy write per buffer: the per-agent work is on Python floats."""
     num = len(vehicles)
     xs, ys, headings, vxs, vys = ([0.0] * num for _ in range(5))
     for agent, vehicle in enumerate(vehicles):
@@ -289,39 +289,27 @@ def _record(k: int, t_s: float, vehicles: Sequence[Vehicle], tracked: Sequence[b
                 ref_x, ref_y = samples.position_at(t_s)
                 # (np.hypot: math.hypot rounds differently)
                 tracking_error[agent, k] = float(np.hypot(ref_x - px, ref_y - py))
-    x[:, k], y[:, k], heading[:, k], vx[:, k], vy[:, k] = xs, ys, headings, vxs, vys
-    valid[:, k] = True
+    tracks.x_m[:, k], tracks.y_m[:, k], tracks.heading_rad[:, k] = xs, ys, headings
+    tracks.vx_mps[:, k], tracks.vy_mps[:, k] = vxs, vys
+    tracks.valid[:, k] = True
 
 
 def _name(scene: SimScene, agent: int | None) -> str:
     return "none" if agent is None else scene.names[agent]
 
 
-def _observation(step: int, now_s: float, x, y, heading, vx, vy, valid, arc_length, plans: Mapping[int, Plan],
+def _observation(step: int, now_s: float, tracks: Tracks, arc_length: np.ndarray, plans: Mapping[int, Plan],
                  influencer: int | None) -> Observation:
-    cut = slice(0, step + 1)
-    return Observation(step, now_s, x[:, cut], y[:, cut], heading[:, cut], vx[:, cut], vy[:, cut], valid[:, cut],
-                       dict(plans), influencer, arc_length[:, cut])
+    """What the policies see at `step`: views of the loop's buffers up to it (no copy)."""
+    return Observation(step, now_s, tracks.upto(step), dict(plans), influencer, arc_length[:, :step + 1])
 
 
-def _collision_events(scene: SimScene, x, y, heading, valid, ci: int) -> list[Event]:
+def _collision_events(scene: SimScene, tracks: Tracks, ci: int) -> list[Event]:
     """A COLLISION event at the first step of each run of overlapping footprints (after "now")."""
-    num = scene.num_agents
-    ii, jj = np.triu_indices(num, 1)
-    if not len(ii):
-        return []
-    length, width = scene.context.length_m, scene.context.width_m
-    both = valid[ii, ci:] & valid[jj, ci:]  # (P, T')
-    # (boxes_overlap skips the exact test for pairs too far apart to touch: a 250-agent scene is
-    # millions of pairs and steps, a few hundred of them near)
-    xy = np.stack([x, y], axis=-1)[:, ci:]  # (A, T', 2)
-    hit = boxes_overlap(xy[ii], heading[ii, ci:], length[ii, None], width[ii, None],
-                        xy[jj], heading[jj, ci:], length[jj, None], width[jj, None]) & both  # (P, T')
-    events = []
-    for p, t in zip(*np.nonzero(hit & ~np.pad(hit, ((0, 0), (1, 0)))[:, :-1])):
-        a, b = int(ii[p]), int(jj[p])
-        events.append(Event(ci + int(t), EventKind.COLLISION, (a, b), f"{scene.names[a]} and {scene.names[b]} collide"))
-    return events
+    future = tracks.since(ci)  # (A, T') views
+    onsets = overlap_onsets(future.xy_m, future.heading_rad, future.length_m, future.width_m, future.valid)
+    return [Event(ci + t, EventKind.COLLISION, (a, b), f"{scene.names[a]} and {scene.names[b]} collide")
+            for a, b, t in onsets.tolist()]
 
 
 def rollout(scene: SimScene, policies: Mapping[int, Policy], config: RolloutConfig | None = None) -> Rollout:

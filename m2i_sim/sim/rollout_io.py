@@ -12,7 +12,8 @@ lists):
     r<k>/t_s.npy                   (T,) float: rollout k's scene times
     r<k>/x_m, y_m, heading_rad, vx_mps, vy_mps, tracking_error_m .npy   (A, T) float states
     r<k>/valid.npy                 (A, T) bool
-    r<k>/length_m, width_m .npy    (A,) float box sizes
+    r<k>/length_m, width_m .npy    (A,) float box sizes (the tracks' agent types and track ids are
+                                   not stored: they are read back as AgentType.UNSET and 0 .. A - 1)
     r<k>/influencer_plan.npy       (5, P) float64: the scripted plan's rows t_s, x_m, y_m,
                                    heading_rad, speed_mps
     r<k>/replan_plans.npy          (5, sum of P_r) float64: every replan's plan, the same rows,
@@ -25,7 +26,7 @@ A rollout's entry in meta.json: `label`, `scene_name`, `names` (A,), `policies` 
 `step`, `kind` (an `EventKind` value), `agents`, `text`) and `replans` (each `step`, `agent`,
 `influencer` (null for none), `debug` (its JSON scalar debug values) and `debug_arrays` (the keys of
 its array debug values, stored as members)). Arrays keep their dtype; the states are read back as
-stored.
+stored (into a `Tracks`, validated: a non-finite state or a non-positive size is a `FormatError`).
 
 Debug values: only the keys a recording reads (`DEBUG_KEYS`: the learned policies' predicted
 modes, their log-probabilities, the chosen mode, the predicted relation and what the plan was
@@ -53,8 +54,9 @@ from typing import IO, Any
 import numpy as np
 
 from m2i_sim.atomic_write import write_atomically
-from m2i_sim.errors import FormatError
+from m2i_sim.errors import FormatError, ScenarioError
 from m2i_sim.policies.plan import Plan
+from m2i_sim.scenario.types import MOTION_FIELDS, SIZE_FIELDS, AgentType, Tracks
 from m2i_sim.sim.types import Event, EventKind, Replan, Rollout
 
 ROLLOUTS_FORMAT = "m2i-sim-rollouts"
@@ -62,7 +64,8 @@ ROLLOUTS_VERSION = 1
 META_MEMBER = "meta.json"
 # The debug values a recording reads (`viz.recording`); every other debug value is dropped.
 DEBUG_KEYS = ("modes_xy_m", "mode_log_probs", "chosen", "relation", "relation_log_probs", "conditioned_on")
-STATE_FIELDS = ("x_m", "y_m", "heading_rad", "vx_mps", "vy_mps", "tracking_error_m")  # (A, T) float
+# The (A, T) float members, in the order they are written: the tracks' motion fields, then the tracking error.
+FLOAT_MEMBERS = (*MOTION_FIELDS, "tracking_error_m")
 PLAN_ROWS = ("t_s", "x_m", "y_m", "heading_rad", "speed_mps")  # the rows of a (5, P) plan array
 ARRAY_KINDS = "biuf"  # bool, signed and unsigned int, float: what an array debug value may hold
 
@@ -108,8 +111,11 @@ def _rollout_entry(label: str, rollout: Rollout, prefix: str,
                    arrays: dict[str, np.ndarray]) -> dict[str, Any]:
     """Rollout `rollout`'s meta.json entry; its arrays go into `arrays` under `prefix`."""
     arrays[f"{prefix}/t_s"] = np.asarray(rollout.t_s)
-    for name in (*STATE_FIELDS, "valid", "length_m", "width_m"):
-        arrays[f"{prefix}/{name}"] = np.asarray(getattr(rollout, name))
+    members = {**{name: getattr(rollout.tracks, name) for name in MOTION_FIELDS},
+               "tracking_error_m": rollout.tracking_error_m, "valid": rollout.tracks.valid,
+               **{name: getattr(rollout.tracks, name) for name in SIZE_FIELDS}}
+    for name, array in members.items():
+        arrays[f"{prefix}/{name}"] = np.asarray(array)
     arrays[f"{prefix}/influencer_plan"] = _plan_array(rollout.influencer_plan)
     plans = [_plan_array(r.plan) for r in rollout.replans]
     arrays[f"{prefix}/replan_plans"] = (np.concatenate(plans, axis=1) if plans
@@ -273,22 +279,28 @@ def _read_rollout(entry: Any, k: int, reader: _Reader) -> tuple[str, Rollout]:
     label = _field(entry, "label", str, reader, where)
     where = f"rollout {k} ({label!r})"
     t_s = reader.array(f"{prefix}/t_s", where, "f", ndim=1)
-    states = {name: reader.array(f"{prefix}/{name}", where, "f", ndim=2) for name in STATE_FIELDS}
+    states = {name: reader.array(f"{prefix}/{name}", where, "f", ndim=2) for name in FLOAT_MEMBERS}
     states["valid"] = reader.array(f"{prefix}/valid", where, "b", ndim=2)
     num_agents, num_steps = states["x_m"].shape
     for name, array in states.items():
         if array.shape != (num_agents, num_steps) or num_steps != t_s.shape[0]:
             raise reader.fail(where, f"{name} has shape {array.shape}, expected ({num_agents}, {t_s.shape[0]})")
-    sizes = {name: reader.array(f"{prefix}/{name}", where, "f", ndim=1) for name in ("length_m", "width_m")}
+    sizes = {name: reader.array(f"{prefix}/{name}", where, "f", ndim=1) for name in SIZE_FIELDS}
     for name, array in sizes.items():
         if array.shape != (num_agents,):
             raise reader.fail(where, f"{name} has shape {array.shape}, expected ({num_agents},)")
+    tracking_error_m = states.pop("tracking_error_m")
+    try:
+        tracks = Tracks(**states, **sizes, agent_type=np.full(num_agents, int(AgentType.UNSET), np.int8),
+                        track_id=np.arange(num_agents, dtype=np.int64))
+    except ScenarioError as err:
+        raise reader.fail(where, f"not valid tracks ({err})") from None
     wall_time_s = _field(entry, "wall_time_s", (int, float, type(None)), reader, where)
     result = Rollout(
         scene_name=_field(entry, "scene_name", str, reader, where),
         names=_strings(entry, "names", num_agents, reader, where),
         policies=_strings(entry, "policies", num_agents, reader, where),
-        t_s=t_s, **states, **sizes,
+        t_s=t_s, tracks=tracks, tracking_error_m=tracking_error_m,
         current_index=_index(entry, "current_index", num_steps, reader, where),
         influencer=_index(entry, "influencer", num_agents, reader, where),
         reactor=_index(entry, "reactor", num_agents, reader, where),

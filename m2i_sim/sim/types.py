@@ -11,6 +11,7 @@ import numpy as np
 
 from m2i_sim.errors import SpecError
 from m2i_sim.policies.plan import Plan
+from m2i_sim.scenario.types import Tracks
 from m2i_sim.sim.controller import ControllerConfig
 
 
@@ -76,12 +77,14 @@ class Rollout:
     Attributes (A agents, T = current_index + 1 + horizon steps):
       scene_name, names (A,), policies (A,): the scene, agent names, the policy name driving each agent.
       t_s:       (T,) scene times (0 at `current_index`; history times are negative).
-      x_m, y_m, heading_rad, vx_mps, vy_mps: (A, T) states; valid: (A, T) bool.
-      length_m, width_m: (A,) box sizes.
+      tracks:    (A, T) every agent's states (headings unwrapped along time), with the box sizes
+                 (float64), agent types and track ids of the scene (`tracks.since(current_index)`:
+                 the closed-loop part).
       influencer, reactor: the interacting pair; influencer_plan: its scripted plan.
       tracking_error_m: (A, T) distance between each agent and where its current plan put it at
                  that time (NaN where there is none, e.g. history or highway-env-driven agents).
-      replans, events: in time order.
+      replans, events: in time order; the COLLISION events are every run of overlapping footprints
+                 after "now" (its first step), which scoring reads instead of searching again.
       wall_time_s: how long the closed loop took.
     """
 
@@ -89,14 +92,7 @@ class Rollout:
     names: tuple[str, ...]
     policies: tuple[str, ...]
     t_s: np.ndarray
-    x_m: np.ndarray
-    y_m: np.ndarray
-    heading_rad: np.ndarray
-    vx_mps: np.ndarray
-    vy_mps: np.ndarray
-    valid: np.ndarray
-    length_m: np.ndarray
-    width_m: np.ndarray
+    tracks: Tracks
     current_index: int
     influencer: int
     reactor: int
@@ -107,23 +103,6 @@ class Rollout:
     wall_time_s: float = 0.0
 
     @property
-    def num_agents(self) -> int:
-        return int(self.x_m.shape[0])
-
-    @property
-    def num_steps(self) -> int:
-        return int(self.x_m.shape[1])
-
-    @property
-    def xy_m(self) -> np.ndarray:
-        """(A, T, 2)."""
-        return np.stack([self.x_m, self.y_m], axis=-1)
-
-    @property
-    def velocity_mps(self) -> np.ndarray:
-        """(A, T, 2)."""
-        return np.stack([self.vx_mps, self.vy_mps], axis=-1)
-
-    def future(self, agent: int) -> np.ndarray:
-        """(T - current_index - 1, 2) an agent's positions after "now"."""
-        return self.xy_m[agent, self.current_index + 1:]
+    def dt_s(self) -> float:
+        """The step length, seconds."""
+        return float(self.t_s[1] - self.t_s[0])

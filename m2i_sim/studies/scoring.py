@@ -1,8 +1,12 @@
 """Scoring a `Rollout`: scene compliance of its reactor, and fidelity against the oracle reactor.
 
-This is the "extract from a rollout" half; the maths lives in `metrics.compliance` and
-`metrics.counterfactual` as pure functions on arrays. Only the closed-loop part (from "now" on)
-is scored.
+The maths lives in `metrics.compliance` and `metrics.counterfactual` as pure functions on arrays,
+reached through the thin adapters of `metrics.rollout_metrics`; here are the scene's part of it
+(the pair's routes ahead of "now", for the PET conflict area) and the combined score. Only the
+closed-loop part (from "now" on) is scored. Each result is computed once per rollout: a
+`SceneScoring` finds a scene's paths once for all its rollouts (and its plan variants', which share
+its history), the collisions are the rollout's own COLLISION events, and a reference's PET or
+compliance, once computed, is handed on (`score(..., reference_pet=...)`).
 """
 
 from __future__ import annotations
@@ -13,30 +17,25 @@ import math
 import numpy as np
 import shapely
 
-from m2i_sim.metrics.compliance import (
-    ComplianceSummary,
-    compliance_summary,
-    post_encroachment,
-)
-from m2i_sim.metrics.counterfactual import (
-    CounterfactualComparison,
-    counterfactual_comparison,
-)
+from m2i_sim.metrics.compliance import ComplianceSummary, PetResult
+from m2i_sim.metrics.counterfactual import CounterfactualComparison
 from m2i_sim.metrics.road_edges import RoadEdges
 from m2i_sim.metrics.rollout_events import fallback_share
+from m2i_sim.metrics.rollout_metrics import Paths, rollout_compliance, rollout_fidelity, rollout_pet
 from m2i_sim.sim.scene import SimScene
 from m2i_sim.sim.types import Rollout
 
 PATH_AHEAD_M = 150.0
 
 
-def path_ahead(scene: SimScene, agent: int, rollout: Rollout) -> np.ndarray | None:
-    """The agent's route from where it is now, for the PET conflict area."""
+def path_ahead(scene: SimScene, agent: int) -> np.ndarray | None:
+    """The agent's route from where it is now (the scene's history at "now"), for the PET conflict
+    area; None without a route."""
     route = scene.context.routes[agent]
     if route is None:
         return None
-    ci = rollout.current_index
-    s_now = float(route.project(np.array([rollout.x_m[agent, ci], rollout.y_m[agent, ci]]))[0])
+    history, ci = scene.history, scene.current_index
+    s_now = float(route.project(np.array([history.x_m[agent, ci], history.y_m[agent, ci]]))[0])
     s = np.arange(max(s_now - 5.0, 0.0), min(s_now + PATH_AHEAD_M, route.length_m), 1.0)
     x, y, _ = route.pose_at(s)
     return np.stack([x, y], axis=-1)
@@ -80,36 +79,51 @@ class RolloutScore:
         return out
 
 
-def _future(rollout: Rollout):
-    cut = slice(rollout.current_index, None)
-    return (rollout.xy_m[:, cut], rollout.heading_rad[:, cut], rollout.velocity_mps[:, cut], rollout.valid[:, cut])
+@dataclasses.dataclass(frozen=True, eq=False)
+class SceneScoring:
+    """What scoring a scene's rollouts needs besides the rollouts, found once: the pair's paths ahead
+    of "now" (`path_ahead`; plan variants of the scene share them: same history and routes), the
+    drivable area and, on real maps, the road edges (WOSAC's off-road test)."""
+
+    paths_xy_m: Paths
+    area: shapely.Geometry | None = None
+    road_edges: RoadEdges | None = None
+
+    @staticmethod
+    def of(scene: SimScene, area: shapely.Geometry | None = None, road_edges: RoadEdges | None = None) -> SceneScoring:
+        return SceneScoring((path_ahead(scene, scene.influencer), path_ahead(scene, scene.reactor)), area, road_edges)
+
+    def compliance(self, rollout: Rollout) -> ComplianceSummary:
+        """The reactor's scene compliance (`rollout_metrics.rollout_compliance`)."""
+        return rollout_compliance(rollout, self.paths_xy_m, self.area, self.road_edges)
+
+    def pet(self, rollout: Rollout) -> PetResult:
+        """The pair's PET alone (what a reference contributes to another rollout's fidelity)."""
+        return rollout_pet(rollout, self.paths_xy_m)
+
+    def score(self, rollout: Rollout, reference: Rollout | None = None, *,
+              compliance: ComplianceSummary | None = None, reference_pet: PetResult | None = None) -> RolloutScore:
+        """The rollout's score, against `reference` (the oracle reactor's rollout of the same scene and
+        plan) when given. `compliance` (the rollout's) and `reference_pet` (the reference's, e.g. its
+        compliance's `pet`) are used as given, computed here otherwise."""
+        if compliance is None:
+            compliance = self.compliance(rollout)
+        fidelity = None
+        if reference is not None:
+            if reference_pet is None:
+                reference_pet = compliance.pet if reference is rollout else self.pet(reference)
+            fidelity = rollout_fidelity(rollout, reference, compliance.pet, reference_pet)
+        errors = rollout.tracking_error_m[rollout.reactor]
+        tracking = float(np.nanmean(errors)) if np.isfinite(errors).any() else float("nan")
+        horizon_s = float(rollout.t_s[-1] - rollout.t_s[rollout.current_index])
+        return RolloutScore(compliance, fidelity, bool(compliance.collided), tracking, rollout.wall_time_s,
+                            horizon_s / max(rollout.wall_time_s, 1e-9), fallback_share(rollout))
 
 
 def score_rollout(scene: SimScene, rollout: Rollout, reference: Rollout | None = None,
                   area: shapely.Geometry | None = None, road_edges: RoadEdges | None = None) -> RolloutScore:
     """Compliance of the rollout's reactor, and (with `reference`, the oracle reactor's rollout of the
     same scene and plan) its counterfactual fidelity. `road_edges` (real maps: `scene_road_edges`) adds
-    the off-road test by WOSAC's definition (`reactor_offroad_wosac`) beside the default one."""
-    pair = (rollout.influencer, rollout.reactor)
-    paths = (path_ahead(scene, pair[0], rollout), path_ahead(scene, pair[1], rollout))
-    xy, heading, velocity, valid = _future(rollout)
-    compliance = compliance_summary(xy, heading, velocity, rollout.length_m, rollout.width_m, valid, rollout.t_s[1]
-                                    - rollout.t_s[0], pair, area, paths_xy_m=paths, road_edges=road_edges)
-    fidelity = None
-    if reference is not None:
-        rxy, rheading, _, rvalid = _future(reference)
-        dt = float(reference.t_s[1] - reference.t_s[0])
-        ref_pet = post_encroachment(rxy[pair[0]], rheading[pair[0]], float(reference.length_m[pair[0]]),
-                                    float(reference.width_m[pair[0]]), rvalid[pair[0]], rxy[pair[1]],
-                                    rheading[pair[1]], float(reference.length_m[pair[1]]),
-                                    float(reference.width_m[pair[1]]), rvalid[pair[1]], dt,
-                                    path_a_xy_m=paths[0], path_b_xy_m=paths[1])
-        fidelity = counterfactual_comparison(xy[pair[1]], valid[pair[1]], rxy[pair[1]], rvalid[pair[1]],
-                                             compliance.pet, ref_pet)
-    collided = bool(compliance.collided)
-    errors = rollout.tracking_error_m[rollout.reactor]
-    tracking = float(np.nanmean(errors)) if np.isfinite(errors).any() else float("nan")
-    horizon_s = float(rollout.t_s[-1] - rollout.t_s[rollout.current_index])
-    return RolloutScore(compliance, fidelity, collided, tracking, rollout.wall_time_s,
-                        horizon_s / max(rollout.wall_time_s, 1e-9), fallback_share(rollout))
-
+    the off-road test by WOSAC's definition (`reactor_offroad_wosac`) beside the default one. Scoring
+    several rollouts of a scene: `SceneScoring`."""
+    return SceneScoring.of(scene, area, road_edges).score(rollout, reference)

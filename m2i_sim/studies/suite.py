@@ -44,7 +44,7 @@ from m2i_sim.sim.spec import load_spec
 from m2i_sim.sim.types import EventKind, Rollout, RolloutConfig
 from m2i_sim.sim.workers import load_predictor, one_torch_thread, single_torch_thread
 from m2i_sim.studies.drivable_area import scene_drivable_area
-from m2i_sim.studies.scoring import score_rollout
+from m2i_sim.studies.scoring import SceneScoring
 
 SUITE_POLICIES = (PolicyKind.M2I, PolicyKind.MARGINAL, PolicyKind.CV, PolicyKind.IDM, PolicyKind.ORACLE)
 LEARNED = (PolicyKind.M2I, PolicyKind.MARGINAL)
@@ -149,6 +149,9 @@ def run_spec(task: _SpecTask, predictor: Any = None) -> tuple[list[dict[str, Any
     drawn, unavoidable = variants(scene, config.variants_per_spec, config.seed, task.index, config.rollout)
     area = scene_drivable_area(scene)
     references = [reference for _, _, reference in drawn]
+    # found once per variant and reused for every policy: its paths, its oracle reference's PET
+    scorings = [SceneScoring.of(variant, area) for _, variant, _ in drawn]
+    reference_pets = [scoring.pet(reference) for scoring, reference in zip(scorings, references)]
     rows: list[dict[str, Any]] = []
     for kind in config.policies:
         if kind is PolicyKind.ORACLE:
@@ -159,8 +162,8 @@ def run_spec(task: _SpecTask, predictor: Any = None) -> tuple[list[dict[str, Any
             results = rollout_batched(items)
         else:
             results = [rollout(v, make_policies(v, kind), config.rollout) for _, v, _ in drawn]
-        for k, ((perturbation, variant, reference), result) in enumerate(zip(drawn, results)):
-            score = score_rollout(variant, result, reference, area)
+        for k, ((perturbation, _, reference), result) in enumerate(zip(drawn, results)):
+            score = scorings[k].score(result, reference, reference_pet=reference_pets[k])
             rows.append({"spec": scene.name, "variant": k, "perturbation": perturbation.name, "policy": kind.value,
                          **score.as_dict()})
         report(len(drawn))

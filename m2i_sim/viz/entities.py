@@ -24,8 +24,8 @@ def variant_path(variant: str) -> str:
 
 def closed_footprints(result: Rollout) -> np.ndarray:
     """(A, T, 5, 2) every agent's oriented box at every step, as a closed line strip."""
-    corners = box_corners(result.x_m, result.y_m, result.heading_rad, result.length_m[:, None],
-                          result.width_m[:, None])  # (A, T, 4, 2)
+    t = result.tracks
+    corners = box_corners(t.x_m, t.y_m, t.heading_rad, t.length_m[:, None], t.width_m[:, None])  # (A, T, 4, 2)
     return np.concatenate([corners, corners[:, :, :1]], axis=2)  # (A, T, 5, 2)
 
 

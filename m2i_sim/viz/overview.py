@@ -139,10 +139,10 @@ def sweep_overview(rows: Sequence[Mapping[str, Any]], axes: Sequence[Any], polic
 def pair_response(result: Rollout) -> dict[str, float]:
     """The pair's PET (from the footprints both drive from "now" on; inf: the second never reached
     the conflict area, nan: no conflict area) and minimum box-to-box gap over those steps."""
-    ci, pair = result.current_index, [result.influencer, result.reactor]
-    xy, heading = result.xy_m[pair, ci:], result.heading_rad[pair, ci:]  # (2, F, 2), (2, F)
-    valid, length, width = result.valid[pair, ci:], result.length_m[pair], result.width_m[pair]
-    dt_s = float(result.t_s[1] - result.t_s[0])
+    future, pair = result.tracks.since(result.current_index), [result.influencer, result.reactor]
+    xy, heading = future.xy_m[pair], future.heading_rad[pair]  # (2, F, 2), (2, F)
+    valid, length, width = future.valid[pair], future.length_m[pair], future.width_m[pair]
+    dt_s = result.dt_s
     pet = post_encroachment(xy[0], heading[0], float(length[0]), float(width[0]), valid[0],
                             xy[1], heading[1], float(length[1]), float(width[1]), valid[1], dt_s)
     gap = float(min_gap_m(xy, heading, length, width, valid)[0, 1])
@@ -203,9 +203,10 @@ def colour_key_image(overview: SweepOverview, size_px: tuple[int, int] = (560, 8
 # ------------------------------------------------------------------------------------------ logging
 def driven_since_now_m(result: Rollout) -> np.ndarray:
     """(F,) the metres the reactor has driven at each step from `current_index` on (valid steps)."""
-    xy = result.xy_m[result.reactor, result.current_index:]  # (F, 2)
+    future, r = result.tracks.since(result.current_index), result.reactor
+    xy = np.stack([future.x_m[r], future.y_m[r]], axis=-1)  # (F, 2)
     step = np.r_[0.0, np.hypot(*np.diff(xy, axis=0).T)]
-    valid = result.valid[result.reactor, result.current_index:]
+    valid = future.valid[r]
     step[~(valid & np.r_[True, valid[:-1]])] = 0.0
     return np.cumsum(step)
 
@@ -218,15 +219,15 @@ def log_overview(rec: rr.RecordingStream, rollouts: Mapping[str, Rollout], overv
         footprints = closed_footprints(result)  # (A, T, 5, 2)
         for role, agent, alpha, order in (("reactor", result.reactor, 255, ORDER_REACTOR),
                                           ("influencer", result.influencer, 110, ORDER_INFLUENCER)):
-            steps = np.flatnonzero(result.valid[agent])
+            steps = np.flatnonzero(result.tracks.valid[agent])
             send_strips(rec, f"overview/{role}/{part(variant)}", steps, list(footprints[agent, steps]),
                         (*colour, alpha), 0.12 if role == "reactor" else 0.08, order)
-        ci, r = result.current_index, result.reactor
-        path = result.xy_m[r, ci:][result.valid[r, ci:]]
+        ci, r, future = result.current_index, result.reactor, result.tracks.since(result.current_index)
+        path = np.stack([future.x_m[r], future.y_m[r]], axis=-1)[future.valid[r]]  # (V, 2)
         if len(path) >= 2:
             rec.log(f"overview/reactor_path/{part(variant)}",
                     rr.LineStrips2D([path], colors=[(*colour, 200)], radii=0.08, draw_order=ORDER_PATH), static=True)
-        steps = np.arange(ci, result.num_steps)
+        steps = np.arange(ci, result.tracks.num_steps)
         rec.send_columns(f"overview/progress/{part(variant)}", indexes=[rr.TimeColumn(TIMELINE, sequence=steps)],
                          columns=rr.Scalars.columns(scalars=driven_since_now_m(result)))
     for metric, image in response_images(rollouts, overview).items():

@@ -67,7 +67,7 @@ import shapely
 from m2i_sim.atomic_write import temporary_path
 from m2i_sim.metrics.compliance import time_to_collision_s
 from m2i_sim.metrics.rollout_events import fallback_events, yield_events
-from m2i_sim.scenario.types import RelationLabel, RoadMap, RoadType
+from m2i_sim.scenario.types import STATE_FIELDS, RelationLabel, RoadMap, RoadType
 from m2i_sim.sim.types import EventKind, Replan, Rollout
 from m2i_sim.viz.entities import MAP_BACKGROUND, TIMELINE, closed_footprints, part, send_strips, variant_path
 from m2i_sim.viz.overview import SweepOverview, log_overview, order_overview, overview_view
@@ -97,8 +97,8 @@ def _bounds(rollouts: Iterable[Rollout], margin_m: float = 10.0) -> rrb.VisualBo
     """The box around every valid agent position, plus a margin: the map view's initial zoom."""
     xs, ys = [], []
     for result in rollouts:
-        xs.append(result.x_m[result.valid])
-        ys.append(result.y_m[result.valid])
+        xs.append(result.tracks.x_m[result.tracks.valid])
+        ys.append(result.tracks.y_m[result.tracks.valid])
     x, y = (np.concatenate(xs), np.concatenate(ys)) if xs else (np.empty(0), np.empty(0))
     if x.size == 0:
         return None
@@ -174,8 +174,8 @@ def log_agents(rec: rr.RecordingStream, result: Rollout, variant: str, index: in
     """Every agent's oriented footprint at every step it is valid."""
     base = variant_path(variant)
     closed = closed_footprints(result)  # (A, T, 5, 2)
-    for agent in range(result.num_agents):
-        steps = np.flatnonzero(result.valid[agent])
+    for agent in range(result.tracks.num_agents):
+        steps = np.flatnonzero(result.tracks.valid[agent])
         send_strips(rec, f"{base}/agents/{part(result.names[agent])}", steps, list(closed[agent, steps]),
                     _role_colour(result, agent, index), 0.12, ORDER_AGENT,
                     label=f"{result.names[agent]} ({result.policies[agent]})")
@@ -193,9 +193,9 @@ def log_driven(rec: rr.RecordingStream, result: Rollout, variant: str, index: in
     base = variant_path(variant)
     for role, agent, colour in (("influencer", result.influencer, INFLUENCER_COLOUR),
                                 ("reactor", result.reactor, reactor_colour(index))):
-        xy = result.xy_m[agent]  # (T, 2)
-        valid = result.valid[agent]
-        steps = [s for s in range(result.current_index, result.num_steps) if valid[:s + 1].sum() >= 2]
+        xy = np.stack([result.tracks.x_m[agent], result.tracks.y_m[agent]], axis=-1)  # (T, 2)
+        valid = result.tracks.valid[agent]
+        steps = [s for s in range(result.current_index, result.tracks.num_steps) if valid[:s + 1].sum() >= 2]
         send_strips(rec, f"{base}/{role}/driven", np.array(steps, dtype=np.int64),
                     [xy[:s + 1][valid[:s + 1]] for s in steps], colour, 0.1, ORDER_DRIVEN)
 
@@ -281,14 +281,13 @@ def log_modes(rec: rr.RecordingStream, path: str, modes_xy_m: np.ndarray, log_pr
 # ------------------------------------------------------------------------------------------ metrics
 def pair_metrics(result: Rollout) -> dict[str, np.ndarray]:
     """(T,) per step: the reactor's speed, the centre gap and the pair's TTC (NaN where undefined)."""
-    r, i = result.reactor, result.influencer
-    both = result.valid[r] & result.valid[i]
-    speed = np.where(result.valid[r], np.hypot(result.vx_mps[r], result.vy_mps[r]), np.nan)
-    gap = np.where(both, np.hypot(result.x_m[r] - result.x_m[i], result.y_m[r] - result.y_m[i]), np.nan)
+    r, i, t = result.reactor, result.influencer, result.tracks
+    both = t.valid[r] & t.valid[i]
+    speed = np.where(t.valid[r], np.hypot(t.vx_mps[r], t.vy_mps[r]), np.nan)
+    gap = np.where(both, np.hypot(t.x_m[r] - t.x_m[i], t.y_m[r] - t.y_m[i]), np.nan)
     pair = [i, r]
-    ttc = time_to_collision_s(result.xy_m[pair], result.heading_rad[pair], result.velocity_mps[pair],
-                              result.length_m[pair], result.width_m[pair], result.valid[pair],
-                              horizon_s=TTC_HORIZON_S)[0, 1]  # (T,)
+    ttc = time_to_collision_s(t.xy_m[pair], t.heading_rad[pair], t.velocity_mps[pair], t.length_m[pair],
+                              t.width_m[pair], t.valid[pair], horizon_s=TTC_HORIZON_S)[0, 1]  # (T,)
     return {"reactor_speed_mps": speed, "gap_m": gap, "ttc_s": np.where(np.isfinite(ttc), ttc, np.nan)}
 
 
@@ -357,8 +356,8 @@ def recording_id(rollouts: Mapping[str, Rollout]) -> str:
     digest = hashlib.sha256()
     for variant, result in rollouts.items():
         digest.update(f"{variant}\0{result.scene_name}\0{result.names}\0{result.policies}\0".encode())
-        for array in (result.x_m, result.y_m, result.heading_rad, result.vx_mps, result.vy_mps, result.valid,
-                      result.influencer_plan.x_m, result.influencer_plan.y_m):
+        states = [getattr(result.tracks, name) for name in STATE_FIELDS]
+        for array in (*states, result.influencer_plan.x_m, result.influencer_plan.y_m):
             digest.update(np.ascontiguousarray(array).tobytes())
         digest.update(f"{len(result.replans)}\0{[(e.step, e.text) for e in result.events]}".encode())
     name = next(iter(rollouts.values())).scene_name if rollouts else "empty"

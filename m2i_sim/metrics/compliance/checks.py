@@ -7,25 +7,12 @@ match it, and their entries at invalid steps may hold anything (NaN included): t
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import numpy as np
 
 from m2i_sim.arrays import Dim, check_array
 from m2i_sim.errors import ScenarioError
-
-
-@dataclasses.dataclass(frozen=True)
-class CheckedTracks:
-    """Checked tracks of one rollout; entries of invalid steps are replaced by 0, never NaN."""
-
-    xy_m: np.ndarray  # (A, T, 2)
-    heading_rad: np.ndarray  # (A, T)
-    length_m: np.ndarray  # (A,), 1.0 for agents never valid
-    width_m: np.ndarray  # (A,)
-    valid: np.ndarray  # (A, T) bool
-    velocity_mps: np.ndarray | None  # (A, T, 2)
 
 
 def check_valid(name: str, value: object, shape: tuple[str, ...], dims: dict[str, int] | None = None) -> np.ndarray:
@@ -74,10 +61,16 @@ def check_dt(name: str, value: float) -> float:
     return float(value)
 
 
+CheckedArrays = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]
+
+
 def check_tracks(xy_m: np.ndarray, heading_rad: np.ndarray, length_m: np.ndarray, width_m: np.ndarray,
-                 valid: np.ndarray, velocity_mps: np.ndarray | None = None) -> CheckedTracks:
+                 valid: np.ndarray, velocity_mps: np.ndarray | None = None) -> CheckedArrays:
     """The tracks of one rollout, checked: valid (A, T), xy_m (A, T, 2), heading_rad (A, T), sizes (A,)
-    (positive for agents valid at some step), velocity_mps (A, T, 2) when given."""
+    (positive for agents valid at some step), velocity_mps (A, T, 2) when given.
+
+    Returns (xy_m, heading_rad, length_m, width_m, valid, velocity_mps or None), new arrays whose
+    entries at invalid steps are 0 (never NaN) and whose sizes of agents never valid are 1.0."""
     dims: dict[str, int] = {}
     valid = check_valid("valid", valid, ("A", "T"), dims)
     xy = masked_floats("xy_m", xy_m, ("A", "T", 2), dims, valid)
@@ -92,7 +85,7 @@ def check_tracks(xy_m: np.ndarray, heading_rad: np.ndarray, length_m: np.ndarray
     velocity = None
     if velocity_mps is not None:
         velocity = masked_floats("velocity_mps", velocity_mps, ("A", "T", 2), dims, valid)
-    return CheckedTracks(xy, heading, sizes[0], sizes[1], valid, velocity)
+    return xy, heading, sizes[0], sizes[1], valid, velocity
 
 
 def check_index(name: str, value: int, n: int) -> int:

@@ -54,15 +54,15 @@ def overlaps(xy_m: np.ndarray, heading_rad: np.ndarray, length_m: np.ndarray, wi
     Symmetric, False on the diagonal and wherever either agent is invalid; touching is not overlapping.
     A centre-distance test (circumscribed circles) skips far pairs before the separating-axis test.
     """
-    tr = check_tracks(xy_m, heading_rad, length_m, width_m, valid)
-    n_agents, n_steps = tr.valid.shape
+    xy, heading, length, width, valid, _ = check_tracks(xy_m, heading_rad, length_m, width_m, valid)
+    n_agents, n_steps = valid.shape
     i, j = pairs(n_agents)
-    radius = 0.5 * np.hypot(tr.length_m, tr.width_m)  # (A,) circumscribed circles
-    distance = np.linalg.norm(tr.xy_m[i] - tr.xy_m[j], axis=-1)  # (P, T)
-    near = tr.valid[i] & tr.valid[j] & (distance < (radius[i] + radius[j])[:, None])
+    radius = 0.5 * np.hypot(length, width)  # (A,) circumscribed circles
+    distance = np.linalg.norm(xy[i] - xy[j], axis=-1)  # (P, T)
+    near = valid[i] & valid[j] & (distance < (radius[i] + radius[j])[:, None])
     p, t = np.nonzero(near)  # candidate (pair, step) entries
-    hit = boxes_overlap(tr.xy_m[i[p], t], tr.heading_rad[i[p], t], tr.length_m[i[p]], tr.width_m[i[p]],
-                        tr.xy_m[j[p], t], tr.heading_rad[j[p], t], tr.length_m[j[p]], tr.width_m[j[p]],
+    hit = boxes_overlap(xy[i[p], t], heading[i[p], t], length[i[p]], width[i[p]],
+                        xy[j[p], t], heading[j[p], t], length[j[p]], width[j[p]],
                         tolerance_m=TOUCH_TOLERANCE_M)
     pair_hits = np.zeros((len(i), n_steps), bool)
     pair_hits[p[hit], t[hit]] = True
@@ -78,21 +78,21 @@ def min_gap_m(xy_m: np.ndarray, heading_rad: np.ndarray, length_m: np.ndarray, w
     only at the steps that can hold a pair's minimum: a step is skipped when the circumscribed-circle
     lower bound on its gap exceeds the pair's smallest inscribed-circle upper bound.
     """
-    tr = check_tracks(xy_m, heading_rad, length_m, width_m, valid)
-    n_agents, n_steps = tr.valid.shape
+    xy, heading, length, width, valid, _ = check_tracks(xy_m, heading_rad, length_m, width_m, valid)
+    n_agents, n_steps = valid.shape
     i, j = pairs(n_agents)
-    outer = 0.5 * np.hypot(tr.length_m, tr.width_m)  # (A,) circle containing the box
-    inner = 0.5 * np.minimum(tr.length_m, tr.width_m)  # (A,) circle inside the box
-    both = tr.valid[i] & tr.valid[j]  # (P, T)
-    distance = np.linalg.norm(tr.xy_m[i] - tr.xy_m[j], axis=-1)  # (P, T)
+    outer = 0.5 * np.hypot(length, width)  # (A,) circle containing the box
+    inner = 0.5 * np.minimum(length, width)  # (A,) circle inside the box
+    both = valid[i] & valid[j]  # (P, T)
+    distance = np.linalg.norm(xy[i] - xy[j], axis=-1)  # (P, T)
     lower = distance - (outer[i] + outer[j])[:, None]
     upper = np.where(both, np.maximum(distance - (inner[i] + inner[j])[:, None], 0.0), np.inf)
     best_upper = upper.min(axis=1, initial=np.inf)  # (P,)
     p, t = np.nonzero(both & (lower <= best_upper[:, None]))
-    fp_i = footprints(tr.xy_m[i[p], t, 0], tr.xy_m[i[p], t, 1], tr.heading_rad[i[p], t], tr.length_m[i[p]],
-                      tr.width_m[i[p]])
-    fp_j = footprints(tr.xy_m[j[p], t, 0], tr.xy_m[j[p], t, 1], tr.heading_rad[j[p], t], tr.length_m[j[p]],
-                      tr.width_m[j[p]])
+    fp_i = footprints(xy[i[p], t, 0], xy[i[p], t, 1], heading[i[p], t], length[i[p]],
+                      width[i[p]])
+    fp_j = footprints(xy[j[p], t, 0], xy[j[p], t, 1], heading[j[p], t], length[j[p]],
+                      width[j[p]])
     gaps = np.full((len(i), n_steps), np.inf)
     gaps[p, t] = shapely.distance(fp_i, fp_j)
     return symmetric(gaps.min(axis=1, initial=np.inf), i, j, n_agents, np.inf)

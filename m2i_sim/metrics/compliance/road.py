@@ -45,15 +45,15 @@ def off_road(xy_m: np.ndarray, heading_rad: np.ndarray, length_m: np.ndarray, wi
     Shapes as `overlaps`; returns (A, T) bool, False at invalid steps. `area` is prepared in place
     (shapely caches an index on it; the geometry itself does not change).
     """
-    tr = check_tracks(xy_m, heading_rad, length_m, width_m, valid)
+    xy, heading, length, width, valid, _ = check_tracks(xy_m, heading_rad, length_m, width_m, valid)
     if not isinstance(area, shapely.Geometry):
         raise ScenarioError(f"area: expected a shapely geometry, got {type(area).__name__}")
     if not (math.isfinite(tolerance_m2) and tolerance_m2 >= 0):
         raise ScenarioError(f"tolerance_m2: expected >= 0, got {tolerance_m2}")
     shapely.prepare(area)
-    a, t = np.nonzero(tr.valid)
-    fps = footprints(tr.xy_m[a, t, 0], tr.xy_m[a, t, 1], tr.heading_rad[a, t], tr.length_m[a], tr.width_m[a])
-    out = np.zeros(tr.valid.shape, bool)
+    a, t = np.nonzero(valid)
+    fps = footprints(xy[a, t, 0], xy[a, t, 1], heading[a, t], length[a], width[a])
+    out = np.zeros(valid.shape, bool)
     partly_out = ~shapely.covers(area, fps)  # fully covered footprints are on the road
     outside_m2 = shapely.area(shapely.difference(fps[partly_out], area))
     out[a[partly_out], t[partly_out]] = outside_m2 > tolerance_m2

@@ -7,16 +7,18 @@ import dataclasses
 import numpy as np
 import shapely
 
+from m2i_sim.arrays import check_array
 from m2i_sim.errors import ScenarioError
 from m2i_sim.json_values import json_value
 from m2i_sim.metrics.compliance.checks import check_dt, check_index, check_tracks
 from m2i_sim.metrics.compliance.dynamics import (WAYMAX_ACCEL_LIMIT_MPS2, WAYMAX_CURVATURE_LIMIT_1PM, feasibility,
                                                  kinematics)
-from m2i_sim.metrics.compliance.overlap import min_gap_m, overlaps
+from m2i_sim.metrics.compliance.overlap import min_gap_m
 from m2i_sim.metrics.compliance.pet import PetResult, post_encroachment
 from m2i_sim.metrics.compliance.road import off_road
 from m2i_sim.metrics.compliance.ttc import time_to_collision_s
 from m2i_sim.metrics.road_edges import RoadEdges, off_road_wosac
+from m2i_sim.scenario.geometry import overlap_onsets
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,40 +70,56 @@ class ComplianceSummary:
         return out
 
 
+def _checked_onsets(value: object, n_agents: int, n_steps: int) -> np.ndarray:
+    """`collision_onsets` checked: (K, 3) int rows (a, b, t) with 0 <= a < b < n_agents, 0 <= t < n_steps."""
+    onsets = check_array("collision_onsets", value, ("K", 3), kinds="iu", error=ScenarioError).astype(np.int64)
+    bad = ~((onsets[:, 0] >= 0) & (onsets[:, 0] < onsets[:, 1]) & (onsets[:, 1] < n_agents)
+            & (onsets[:, 2] >= 0) & (onsets[:, 2] < n_steps))
+    if bad.any():
+        raise ScenarioError(f"collision_onsets: row {int(np.argmax(bad))} is {onsets[bad][0].tolist()}, expected "
+                            f"(a, b, t) with 0 <= a < b < {n_agents} and 0 <= t < {n_steps}")
+    return onsets
+
+
 def compliance_summary(xy_m: np.ndarray, heading_rad: np.ndarray, velocity_mps: np.ndarray, length_m: np.ndarray,
                        width_m: np.ndarray, valid: np.ndarray, dt_s: float, pair: tuple[int, int],
                        area: shapely.Geometry | None = None, *, ttc_horizon_s: float = 5.0,
                        paths_xy_m: tuple[np.ndarray | None, np.ndarray | None] | None = None,
                        off_road_tolerance_m2: float = 0.5, accel_limit_mps2: float = WAYMAX_ACCEL_LIMIT_MPS2,
                        curvature_limit_1pm: float = WAYMAX_CURVATURE_LIMIT_1PM,
-                       road_edges: RoadEdges | None = None) -> ComplianceSummary:
+                       road_edges: RoadEdges | None = None,
+                       collision_onsets: np.ndarray | None = None) -> ComplianceSummary:
     """Compliance of one rollout: tracks as `time_to_collision_s`, `pair` = (influencer, reactor).
     With `road_edges` the reactor's off-road steps are also counted by WOSAC's definition.
 
     `paths_xy_m` = (influencer path, reactor path), each (n, 2) or None, is passed to
     `post_encroachment` (see there: it lets a reactor that stops short still count as yielding).
+    `collision_onsets`: (K, 3) int rows (a, b, t), a < b, the first step t (counted from the first
+    of the arrays given) of each run of overlapping footprints, as a rollout's COLLISION events
+    record them (`scenario.geometry.overlap_onsets`, which is called here when None).
     """
-    tr = check_tracks(xy_m, heading_rad, length_m, width_m, valid, velocity_mps)
+    xy, heading, length, width, valid, velocity = check_tracks(xy_m, heading_rad, length_m, width_m, valid, velocity_mps)
     dt_s = check_dt("dt_s", dt_s)
-    n_agents = tr.valid.shape[0]
+    n_agents = valid.shape[0]
     if len(pair) != 2:
         raise ScenarioError(f"pair: expected (influencer, reactor), got {pair!r}")
     inf_i, rea = check_index("pair[0]", pair[0], n_agents), check_index("pair[1]", pair[1], n_agents)
     if inf_i == rea:
         raise ScenarioError(f"pair: influencer and reactor must differ, got {pair!r}")
-    args = (tr.xy_m, tr.heading_rad, tr.length_m, tr.width_m, tr.valid)
+    args = (xy, heading, length, width, valid)
 
-    hits = overlaps(*args)  # (A, A, T)
-    reactor_hits = hits[rea].any(axis=0)  # (T,)
-    collision_steps = np.flatnonzero(reactor_hits)
+    onsets = (overlap_onsets(*args) if collision_onsets is None
+              else _checked_onsets(collision_onsets, *valid.shape))  # (K, 3)
+    reactor_onset_steps = onsets[(onsets[:, 0] == rea) | (onsets[:, 1] == rea), 2]  # (K_r,)
+    pair_onsets = (onsets[:, 0] == min(inf_i, rea)) & (onsets[:, 1] == max(inf_i, rea))  # (K,)
     sub = [inf_i, rea]
-    gap = min_gap_m(tr.xy_m[sub], tr.heading_rad[sub], tr.length_m[sub], tr.width_m[sub], tr.valid[sub])
-    ttc = time_to_collision_s(tr.xy_m[sub], tr.heading_rad[sub], tr.velocity_mps[sub], tr.length_m[sub],
-                              tr.width_m[sub], tr.valid[sub], horizon_s=ttc_horizon_s)
+    gap = min_gap_m(xy[sub], heading[sub], length[sub], width[sub], valid[sub])
+    ttc = time_to_collision_s(xy[sub], heading[sub], velocity[sub], length[sub],
+                              width[sub], valid[sub], horizon_s=ttc_horizon_s)
     paths = paths_xy_m if paths_xy_m is not None else (None, None)
-    pet = post_encroachment(tr.xy_m[inf_i], tr.heading_rad[inf_i], tr.length_m[inf_i], tr.width_m[inf_i],
-                            tr.valid[inf_i], tr.xy_m[rea], tr.heading_rad[rea], tr.length_m[rea], tr.width_m[rea],
-                            tr.valid[rea], dt_s, path_a_xy_m=paths[0], path_b_xy_m=paths[1])
+    pet = post_encroachment(xy[inf_i], heading[inf_i], length[inf_i], width[inf_i],
+                            valid[inf_i], xy[rea], heading[rea], length[rea], width[rea],
+                            valid[rea], dt_s, path_a_xy_m=paths[0], path_b_xy_m=paths[1])
     off_road_steps = None
     if area is not None:
         off = off_road(*(x[[rea]] for x in args), area=area, tolerance_m2=off_road_tolerance_m2)
@@ -109,13 +127,14 @@ def compliance_summary(xy_m: np.ndarray, heading_rad: np.ndarray, velocity_mps: 
     wosac_steps = None
     if road_edges is not None:
         wosac_steps = int(off_road_wosac(*(x[[rea]] for x in args), edges=road_edges).sum())
-    feas = feasibility(kinematics(tr.xy_m[[rea]], tr.valid[[rea]], dt_s), accel_limit_mps2, curvature_limit_1pm)
+    feas = feasibility(kinematics(xy[[rea]], valid[[rea]], dt_s), accel_limit_mps2, curvature_limit_1pm)
     return ComplianceSummary(
         influencer=inf_i, reactor=rea,
-        collided=bool(reactor_hits.any()),
-        first_collision_s=float(collision_steps[0] * dt_s) if len(collision_steps) else float("nan"),
-        pair_collision=bool(hits[inf_i, rea].any()),
-        num_colliding_pairs=int(np.triu(hits.any(axis=2), 1).sum()),
+        collided=bool(len(reactor_onset_steps)),
+        first_collision_s=(float(reactor_onset_steps.min() * dt_s) if len(reactor_onset_steps)
+                           else float("nan")),
+        pair_collision=bool(pair_onsets.any()),
+        num_colliding_pairs=len({(a, b) for a, b, _ in onsets.tolist()}),
         min_gap_m=float(gap[0, 1]), min_ttc_s=float(ttc[0, 1].min(initial=np.inf)),
         pet=pet,
         reactor_off_road_steps=off_road_steps, reactor_off_road_wosac_steps=wosac_steps,

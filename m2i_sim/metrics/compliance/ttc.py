@@ -64,19 +64,19 @@ def time_to_collision_s(xy_m: np.ndarray, heading_rad: np.ndarray, velocity_mps:
     Returns (A, A, T) seconds, symmetric: 0 when overlapping now (or touching and closing), inf when
     no overlap within [0, horizon_s], when either agent is invalid at that step, and on the diagonal.
     """
-    tr = check_tracks(xy_m, heading_rad, length_m, width_m, valid, velocity_mps)
+    xy, heading, length, width, valid, velocity = check_tracks(xy_m, heading_rad, length_m, width_m, valid, velocity_mps)
     horizon_s = check_dt("horizon_s", horizon_s)
     if step_s is not None:
         step_s = check_dt("step_s", step_s)
-    n_agents, _ = tr.valid.shape
+    n_agents, _ = valid.shape
     i, j = pairs(n_agents)
-    start, end = overlap_interval_s(tr.xy_m[i], tr.heading_rad[i], tr.velocity_mps[i], tr.length_m[i, None],
-                                    tr.width_m[i, None], tr.xy_m[j], tr.heading_rad[j], tr.velocity_mps[j],
-                                    tr.length_m[j, None], tr.width_m[j, None])  # (P, T) each
+    start, end = overlap_interval_s(xy[i], heading[i], velocity[i], length[i, None],
+                                    width[i, None], xy[j], heading[j], velocity[j],
+                                    length[j, None], width[j, None])  # (P, T) each
     if step_s is None:
         ttc = np.maximum(start, 0.0)
     else:  # first grid time strictly after the start (0 when overlapping now)
         k = np.where(start < 0, 0.0, np.floor(np.where(np.isfinite(start), start, 0.0) / step_s) + 1)
         ttc = np.where(np.isposinf(start), np.inf, k * step_s)
-    hit = tr.valid[i] & tr.valid[j] & (ttc < end) & (ttc <= horizon_s)
+    hit = valid[i] & valid[j] & (ttc < end) & (ttc <= horizon_s)
     return symmetric(np.where(hit, ttc, np.inf), i, j, n_agents, np.inf)

@@ -19,7 +19,7 @@ from typing import Any
 from m2i_sim.sim.scene import SimScene
 from m2i_sim.sim.types import Rollout
 from m2i_sim.studies.escape import check_escapes
-from m2i_sim.studies.scoring import path_ahead, score_rollout
+from m2i_sim.studies.scoring import RolloutScore, SceneScoring
 from m2i_sim.studies.sweep.config import SweepConfig
 from m2i_sim.studies.sweep.grid import Variant
 
@@ -41,26 +41,11 @@ def base_row(variant: Variant, config: SweepConfig) -> dict[str, Any]:
             "policy": config.policy.value}
 
 
-def _conflict_entry_s(scene: SimScene, result: Rollout) -> tuple[float, float]:
-    """When the influencer and the reactor first enter their conflict area (seconds after now; nan:
-    never), with the same conflict area as the PET of `score_rollout`."""
-    from m2i_sim.metrics.compliance import post_encroachment
-
-    a, b = result.influencer, result.reactor
-    ci = result.current_index
-    xy, heading, valid = result.xy_m[:, ci:], result.heading_rad[:, ci:], result.valid[:, ci:]
-    pet = post_encroachment(xy[a], heading[a], float(result.length_m[a]), float(result.width_m[a]), valid[a],
-                            xy[b], heading[b], float(result.length_m[b]), float(result.width_m[b]), valid[b],
-                            float(result.t_s[1] - result.t_s[0]), path_a_xy_m=path_ahead(scene, a, result),
-                            path_b_xy_m=path_ahead(scene, b, result))
-    return pet.entry_a_s, pet.entry_b_s
-
-
-def _scores(scene: SimScene, result: Rollout, reference: Rollout | None, area: Any) -> dict[str, Any]:
-    score = score_rollout(scene, result, reference, area).as_dict()
-    influencer_entry_s, reactor_entry_s = _conflict_entry_s(scene, result)
-    score["influencer_entry_s"], score["reactor_entry_s"] = influencer_entry_s, reactor_entry_s
-    return score
+def _columns(score: RolloutScore) -> dict[str, Any]:
+    """A score's columns, with when the influencer and the reactor first enter their conflict area
+    (seconds after now; nan: never), read off the PET of its compliance."""
+    pet = score.compliance.pet
+    return {**score.as_dict(), "influencer_entry_s": pet.entry_a_s, "reactor_entry_s": pet.entry_b_s}
 
 
 def outcome_of(row: Mapping[str, Any]) -> str:
@@ -77,11 +62,17 @@ def outcome_of(row: Mapping[str, Any]) -> str:
 def scored(variant: Variant, scene: SimScene, result: Rollout, reference: Rollout | None,
            area: Any) -> tuple[dict[str, Any], dict[str, Rollout]]:
     """A variant's scores (the reactor's, against the oracle's with `reference`, and the oracle
-    reactor's own prefixed `oracle_`) and its rollouts by recording label."""
-    scores = _scores(scene, result, reference, area)
+    reactor's own prefixed `oracle_`) and its rollouts by recording label. Each rollout's compliance
+    (its PET with it) is computed once: the reference's serves its own columns and the fidelity."""
+    scoring = SceneScoring.of(scene, area)
+    compliance = scoring.compliance(result)
+    reference_compliance = (None if reference is None else
+                            compliance if reference is result else scoring.compliance(reference))
+    scores = _columns(scoring.score(result, reference, compliance=compliance, reference_pet=(
+        None if reference_compliance is None else reference_compliance.pet)))
     rollouts = {variant.id: result}
     if reference is not None:
-        own = _scores(scene, reference, None, area)
+        own = _columns(scoring.score(reference, compliance=reference_compliance))
         scores.update({f"oracle_{k}": v for k, v in own.items()})
         if reference is not result:
             rollouts[f"{variant.id}-oracle"] = reference
