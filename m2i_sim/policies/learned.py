@@ -183,7 +183,13 @@ class LearnedPolicy:
 
     def _route_progress(self, obs: Observation) -> RouteProgress:
         """The agent's progress along its route (the first projection searches the whole route, later
-        ones near the last)."""
+        ones near the last, at each replan).
+
+        The closed loop tracks the same arc length every step (`Observation.arc_length_m`), but this
+        one is not the same number: updated only at replans, it lags where the agent drives further
+        between two replans than `route_tracking.AHEAD_WINDOW_M` (faster than 24 m/s at 2 Hz), and
+        the plans start there. Reading the loop's instead changes those rollouts (braking_lead,
+        cut_in_ahead, onramp_merge), so it is a behaviour change of its own, not a refactor."""
         assert self.route is not None
         if self.progress is None:
             x, y, _, _ = obs.state(self.agent)

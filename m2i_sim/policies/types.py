@@ -8,7 +8,6 @@ whose `plan` the simulator's tracking controller follows until the next replan.
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
@@ -91,12 +90,6 @@ class Observation:
         vx, vy = float(t.vx_mps[agent, -1]), float(t.vy_mps[agent, -1])
         return (float(t.x_m[agent, -1]), float(t.y_m[agent, -1]), float(t.heading_rad[agent, -1]),
                 float(np.hypot(vx, vy)))
-
-    def arc_length_now_m(self, agent: int) -> float:
-        """The agent's arc length along its route now, as the simulator tracks it; NaN when unknown."""
-        if self.arc_length_m is None:
-            return math.nan
-        return float(self.arc_length_m[agent, -1])
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
