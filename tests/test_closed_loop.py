@@ -15,10 +15,11 @@ from m2i_sim.policies.learned import LearnedPolicyConfig, M2IReactorPolicy, Mode
 from m2i_sim.policies.perturbations import StopAndWait
 from m2i_sim.policies.plan import Plan
 from m2i_sim.policies.route_tracking import RouteProgress
+from m2i_sim.policies.scripted import ConstantVelocityPolicy
 from m2i_sim.predict.m2i import M2IPredictor
 from m2i_sim.scenario.relation_labels import graph_from_edges
-from m2i_sim.scenario.types import CURRENT_INDEX, RelationLabel
-from m2i_sim.sim.rollout import rollout, rollout_batched
+from m2i_sim.scenario.types import CURRENT_INDEX, STATE_FIELDS, RelationLabel
+from m2i_sim.sim.rollout import LoopView, closed_loop, rollout, rollout_batched
 from m2i_sim.sim.scene import PolicyKind
 from m2i_sim.sim.scene_policies import make_policies
 from m2i_sim.sim.spec import load_spec, oracle_simulation, scene_from_spec
@@ -307,3 +308,42 @@ def test_the_score_counts_the_reactors_fallback_replans(predictor):
     assert score["reactor_fallback_share"] == pytest.approx(used / len(choices))
     oracle = rollout(scene, make_policies(scene, PolicyKind.ORACLE))
     assert score_rollout(scene, oracle).as_dict()["reactor_fallback_share"] is None
+
+
+class _RecordingPolicy(ConstantVelocityPolicy):
+    """Constant velocity, keeping every observation it is given."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.seen: list = []
+
+    def act(self, observation):
+        self.seen.append(observation)
+        return super().act(observation)
+
+
+def test_observations_are_views_of_the_loops_buffers(left_turn):
+    """A replan copies no history: each observation's tracks are views of the loop's own buffers (the
+    LoopView's), up to its step; the rollout's states are those buffers (headings unwrapped)."""
+    recorder = _RecordingPolicy()
+    policies = make_policies(left_turn, PolicyKind.CV)
+    policies[left_turn.reactor] = recorder
+    view = LoopView()
+    loop = closed_loop(left_turn, policies, RolloutConfig(horizon_steps=12), view)
+    try:
+        answer = next(loop)
+        while True:
+            answer = loop.send([])
+    except StopIteration as done:
+        result = done.value
+    assert len(recorder.seen) >= 2
+    for obs in recorder.seen:
+        assert obs.tracks.num_steps == obs.step + 1
+        for name in STATE_FIELDS:
+            assert np.shares_memory(getattr(obs.tracks, name), getattr(view.tracks, name)), name
+            np.testing.assert_array_equal(getattr(obs.tracks, name), getattr(view.tracks, name)[:, :obs.step + 1])
+    assert result.tracks.x_m is view.tracks.x_m and result.tracks.valid is view.tracks.valid
+    np.testing.assert_array_equal(result.tracks.heading_rad, np.unwrap(view.tracks.heading_rad, axis=1))
+    np.testing.assert_array_equal(result.tracks.track_id, left_turn.history.track_id)
+    np.testing.assert_array_equal(result.tracks.agent_type, left_turn.context.agent_type)
+    assert answer == []
