@@ -1,15 +1,22 @@
 """A simple, strong relation baseline: hand-made pair features and a small MLP.
 
-    python benchmarks/relation_baseline.py --train runs/big/data --heldout runs/heldout \\
-        [--train-sizes 3200 12800] [--seeds 0 1 2] [--epochs 60] [--cache runs/relation_baseline]
+    python benchmarks/relation_baseline.py --train runs/big/data [MORE_DATA ...] --heldout runs/heldout \\
+        [--train-sizes 3200 12800] [--seeds 0 1 2] [--epochs 60] [--hidden 128] [--cache runs/relation_baseline]
 
 Where is the relation model's gap to what the history allows (`relation_ceiling.py`)? This fits a
 classifier to the `features.pair_geometry` numbers of each ordered pair (lane paths, where they meet,
-when each agent gets there, kinematics; from the 1.1 s history and the map only), on the TRAIN split
-of `--train` cut to each of `--train-sizes` scenes (a learning curve), each pair in both orders, and
+when each agent gets there, kinematics; from the 1.1 s history and the map only), on the TRAIN splits
+of the `--train` datasets (in the order given, so a learning curve can grow past one dataset with
+another of other seeds) cut to each of `--train-sizes` scenes (a learning curve), each pair in both orders, and
 scores it on every scene of `--heldout` (the prediction for (a, b) averages the probabilities of
 (a, b) and of (b, a) with the labels swapped). It prints accuracy overall, by family and by true
 label, each as the mean and the worst over `--seeds` (the MLP's initialisation and batch order).
+
+`--traffic-features` adds, for each agent of the pair, numbers about the traffic the 29 leave out
+(`TRAFFIC_FEATURE_NAMES`: the gap to the nearest other agent ahead on its lane paths, that agent's
+speed and the closing speed, how many other agents are on its paths before the pair's meeting point,
+and where its partner is on its paths): issue 14's question whether a car in between explains the
+NONE errors.
 
 The features of a dataset are computed once and kept in `--cache` (one .npz per dataset and split).
 One thread; a 12,800-scene training set takes about 4 minutes of features here, then seconds per fit.
@@ -31,10 +38,96 @@ import torch  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from m2i_sim import load_dataset  # noqa: E402
-from m2i_sim.features.pair_geometry import FEATURE_NAMES, pair_features  # noqa: E402
-from m2i_sim.scenario.types import RelationLabel  # noqa: E402
+from m2i_sim.features.pair_geometry import (FAR_M, FEATURE_NAMES, agent_now, lane_paths,  # noqa: E402
+                                            pair_features, path_meeting)
+from m2i_sim.scenario.types import RelationLabel, Scenario  # noqa: E402
 
 SWAP = np.array([int(RelationLabel.SECOND_INFLUENCES), int(RelationLabel.FIRST_INFLUENCES), int(RelationLabel.NONE)])
+
+
+ON_PATH_M = 2.0  # an agent this close to a lane path (centre to centre line) is on it
+PATH_STEP_M = 1.0  # lane paths are sampled this finely to find who is on them
+AGENT_TRAFFIC = ("leader_gap_m", "leader_speed_mps", "closing_speed_mps", "agents_before_meeting",
+                 "partner_on_path_s_m")
+TRAFFIC_FEATURE_NAMES = tuple(f"{name}_{who}" for who in ("a", "b") for name in AGENT_TRAFFIC)
+
+
+def _path_points(path: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 2) points every PATH_STEP_M along a lane path (n, 2), and their (N,) arc lengths."""
+    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])
+    grid = np.arange(0.0, s[-1] + 1e-9, PATH_STEP_M)
+    return np.stack([np.interp(grid, s, path[:, 0]), np.interp(grid, s, path[:, 1])], axis=-1), grid
+
+
+def _agent_traffic(scene: Scenario, agent: int, partner: int, paths: list[np.ndarray],
+                   meeting_s_m: float) -> list[float]:
+    """`AGENT_TRAFFIC` of one agent of the pair, from the current step (FAR_M where there is nothing)."""
+    t, now = scene.tracks, scene.current_index
+    speed = agent_now(scene, agent).speed_mps
+    others = [k for k in range(t.valid.shape[0]) if k not in (agent, partner) and t.valid[k, now]]
+    xy = np.array([[t.x_m[k, now], t.y_m[k, now]] for k in others], np.float64).reshape(-1, 2)  # (K, 2)
+    partner_xy = np.array([t.x_m[partner, now], t.y_m[partner, now]], np.float64)
+    gap, leader_speed, before, partner_s = FAR_M, speed, 0, FAR_M
+    for path in paths:
+        points, arc = _path_points(path)  # (N, 2), (N,)
+        if len(others):
+            d = np.hypot(xy[:, None, 0] - points[None, :, 0], xy[:, None, 1] - points[None, :, 1])  # (K, N)
+            nearest = d.argmin(axis=1)  # (K,)
+            on = (d[np.arange(len(others)), nearest] < ON_PATH_M) & (arc[nearest] > 1.0)  # (K,) ahead on it
+            for k in np.flatnonzero(on):
+                g = float(arc[nearest[k]]) - 0.5 * float(t.length_m[agent] + t.length_m[others[k]])
+                if g < gap:
+                    gap = g
+                    leader_speed = float(np.hypot(t.vx_mps[others[k], now], t.vy_mps[others[k], now]))
+            before = max(before, int((on & (arc[nearest] < meeting_s_m)).sum()))
+        d_partner = np.hypot(*(points - partner_xy).T)  # (N,)
+        j = int(d_partner.argmin())
+        if d_partner[j] < ON_PATH_M and arc[j] > 1.0:
+            partner_s = min(partner_s, float(arc[j]))
+    return [min(gap, FAR_M), leader_speed, speed - leader_speed, float(before), partner_s]
+
+
+def traffic_features(scene: Scenario, first: int, second: int) -> np.ndarray:
+    """(len(TRAFFIC_FEATURE_NAMES),) the traffic around the ordered pair: the first agent's, then the second's."""
+    paths = [lane_paths(scene.road, agent_now(scene, agent)) for agent in (first, second)]
+    meeting = (FAR_M, FAR_M)
+    if paths[0] and paths[1]:
+        met = path_meeting(paths[0], paths[1])
+        k = np.unravel_index(int(met.closest_m.argmin()), met.closest_m.shape)
+        meeting = (float(met.s_a_m[k]), float(met.s_b_m[k]))
+    return np.array(_agent_traffic(scene, first, second, paths[0], meeting[0])
+                    + _agent_traffic(scene, second, first, paths[1], meeting[1]))
+
+
+def _swap_agents(features: np.ndarray) -> np.ndarray:
+    """Traffic features of (a, b) -> those of (b, a): the two agents' halves exchanged."""
+    half = len(AGENT_TRAFFIC)
+    return np.concatenate([features[..., half:], features[..., :half]], axis=-1)
+
+
+def dataset_traffic(path: Path, split: str | None, cache: Path | None) -> np.ndarray:
+    """(S, len(TRAFFIC_FEATURE_NAMES)) traffic features of (a, b) of every labelled scene, as
+    `dataset_features` orders them; cached like them."""
+    manifest = (path / "manifest.json").read_bytes()
+    key = hashlib.sha256(manifest + str(split).encode() + ",".join(TRAFFIC_FEATURE_NAMES).encode()).hexdigest()[:16]
+    file = None if cache is None else cache / f"traffic-{path.name}-{split or 'all'}-{key}.npy"
+    if file is not None and file.is_file():
+        return np.load(file)
+    rows = [traffic_features(scene, *map(int, scene.interacting))
+            for scene in tqdm(load_dataset(path, split), desc=f"traffic {path.name}/{split or 'all'}", unit="scene")
+            if scene.relation is not None]
+    out = np.array(rows).reshape(len(rows), len(TRAFFIC_FEATURE_NAMES))
+    if file is not None:
+        file.parent.mkdir(parents=True, exist_ok=True)
+        tmp = file.with_suffix(".tmp.npy")
+        np.save(tmp, out)
+        tmp.replace(file)
+    return out
+
+
+def with_traffic(data: dict[str, np.ndarray], traffic: np.ndarray) -> dict[str, np.ndarray]:
+    """`dataset_features` output with the traffic features appended to both orders."""
+    return {**data, "ab": np.hstack([data["ab"], traffic]), "ba": np.hstack([data["ba"], _swap_agents(traffic)])}
 
 
 def dataset_features(path: Path, split: str | None, cache: Path | None) -> dict[str, np.ndarray]:
@@ -125,20 +218,28 @@ def scores(predicted: np.ndarray, data: dict[str, np.ndarray]) -> dict[str, floa
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--train", type=Path, required=True, help="a dataset from m2i-sim generate (its train split)")
+    parser.add_argument("--train", type=Path, nargs="+", required=True,
+                        help="datasets from m2i-sim generate (their train splits, concatenated in this order)")
     parser.add_argument("--heldout", type=Path, required=True, help="a dataset of fresh scenes (every split)")
     parser.add_argument("--train-sizes", type=int, nargs="+", default=[3200, 12800])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--epochs", type=int, default=60)
     parser.add_argument("--hidden", type=int, default=128)
     parser.add_argument("--cache", type=Path, default=Path("runs/relation_baseline"))
+    parser.add_argument("--traffic-features", action="store_true",
+                        help="also the traffic features (TRAFFIC_FEATURE_NAMES) of each agent of the pair")
     parser.add_argument("--json", type=Path, help="also write the results here")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    train = dataset_features(args.train, "train", args.cache)
-    heldout = dataset_features(args.heldout, None, args.cache)
+    def features(path: Path, split: str | None) -> dict[str, np.ndarray]:
+        data = dataset_features(path, split, args.cache)
+        return with_traffic(data, dataset_traffic(path, split, args.cache)) if args.traffic_features else data
+
+    parts = [features(path, "train") for path in args.train]
+    train = {key: np.concatenate([part[key] for part in parts]) for key in parts[0]}
+    heldout = features(args.heldout, None)
     print(f"{len(train['label'])} training scenes, {len(heldout['label'])} held-out scenes, "
-          f"{len(FEATURE_NAMES)} features")
+          f"{train['ab'].shape[1]} features")
     results = {}
     for size in args.train_sizes:
         if size > len(train["label"]):
