@@ -186,9 +186,9 @@ def main() -> None:
 
     make_features = FeatureConfig.paper if args.preset == "paper" else FeatureConfig.cpu
     make_model = ModelConfig.paper if args.preset == "paper" else ModelConfig.cpu
-    marginal_f, conditional_f = make_features(False), make_features(True)
-    marginal_c = make_model(NUM_CHANNELS, marginal_f.raster_channels)
-    conditional_c = make_model(NUM_CHANNELS, conditional_f.raster_channels)
+    marginal_f, conditional_f = make_features(conditional=False), make_features(conditional=True)
+    marginal_c = make_model(vector_channels=NUM_CHANNELS, raster_channels=marginal_f.raster_channels)
+    conditional_c = make_model(vector_channels=NUM_CHANNELS, raster_channels=conditional_f.raster_channels)
     relation = RelationPredictor(marginal_c).eval()
     marginal = TrajectoryPredictor(marginal_c).eval()
     conditional = TrajectoryPredictor(conditional_c).eval()
