@@ -4,6 +4,7 @@ damaged or foreign file is a `FormatError` naming the file and what is wrong."""
 
 from __future__ import annotations
 
+import io
 import json
 import pickle
 import zipfile
@@ -118,13 +119,19 @@ def test_the_file_is_plain_arrays_and_json(tmp_path, runs):
     assert members["r0/x_m"].shape == runs["m2i"].tracks.x_m.shape
 
 
-def _rewrite(source: Path, target: Path, drop: str | None = None, meta: dict | None = None) -> Path:
-    """A copy of a rollouts file without member `drop`, or with another meta.json."""
+def _rewrite(source: Path, target: Path, drop: str | None = None, meta: dict | None = None,
+             replace: tuple[str, np.ndarray] | None = None) -> Path:
+    """A copy of a rollouts file without member `drop`, with another meta.json, or with member
+    `replace[0]` holding the array `replace[1]`."""
     with zipfile.ZipFile(source) as src, zipfile.ZipFile(target, "w") as dst:
         for info in src.infolist():
             if info.filename == drop:
                 continue
             data = json.dumps(meta).encode() if meta is not None and info.filename == META_MEMBER else src.read(info)
+            if replace is not None and info.filename == replace[0]:
+                buffer = io.BytesIO()
+                np.lib.format.write_array(buffer, replace[1], allow_pickle=False)
+                data = buffer.getvalue()
             dst.writestr(info.filename, data)
     return target
 
@@ -143,10 +150,14 @@ def test_damaged_or_foreign_files_are_format_errors(tmp_path, runs):
     missing = _rewrite(good, tmp_path / "missing.npz", drop="r0/valid.npy")
     broken_meta = dict(meta, rollouts=[dict(meta["rollouts"][0], reactor=17)])
     bad_index = _rewrite(good, tmp_path / "bad_index.npz", meta=broken_meta)
+    x = runs["m2i"].tracks.x_m.copy()
+    x[1, 4] = np.nan
+    non_finite = _rewrite(good, tmp_path / "non_finite.npz", replace=("r0/x_m.npy", x))
     cases = [(truncated, "not a rollouts file"), (pickled, "not a rollouts file"),
              (foreign, "no meta.json member"), (newer, "version 99"),
              (missing, r"rollout 0 \('v0001'\): member r0/valid.npy is missing"),
-             (bad_index, r"rollout 0 \('v0001'\): 'reactor' is 17, outside 0..")]
+             (bad_index, r"rollout 0 \('v0001'\): 'reactor' is 17, outside 0.."),
+             (non_finite, r"rollout 0 \('v0001'\): not valid tracks \(Tracks.x_m: non-finite value at index \(1, 4\)")]
     for path, message in cases:
         with pytest.raises(FormatError, match=message) as caught:
             load_rollouts(path)
