@@ -73,3 +73,24 @@ def test_ttc_keeps_the_definitions_unwrapped_heading_difference():
     x_ahead = -(LENGTH_M + 10.0)  # ahead of a west-heading car
     assert ttc((x_ahead, 0.0), 15.0, 10.0, heading_a=west, heading_b=west) == pytest.approx(2.0, rel=1e-3)
     assert ttc((x_ahead, 0.0), 15.0, 10.0, heading_a=west, heading_b=-west) == MAX_TTC_S
+
+
+@pytest.mark.parametrize("spec", ["braking_lead", "cut_in_ahead"])
+def test_rollout_scores_carry_the_wosac_keys(spec):
+    from pathlib import Path
+
+    from m2i_sim.sim.rollout import rollout
+    from m2i_sim.sim.scene import PolicyKind
+    from m2i_sim.sim.scene_policies import make_policies
+    from m2i_sim.sim.spec import load_spec
+    from m2i_sim.studies.scoring import score_rollout
+
+    scene = load_spec(Path(__file__).resolve().parents[1] / "scenarios" / f"{spec}.toml")
+    score = score_rollout(scene, rollout(scene, make_policies(scene, PolicyKind.CV))).as_dict()
+    # a rounded box lies inside the sharp one: a WOSAC collision is always a collision of the project's test
+    assert isinstance(score["reactor_collided_wosac"], bool)
+    assert not score["reactor_collided_wosac"] or score["reactor_collided"]
+    # constant velocity does not brake for the slower car ahead: a rear-end collision by both tests, with
+    # a WOSAC TTC under a second just before it (the project's TTC is 0 once the boxes touch)
+    assert score["reactor_collided"] and score["reactor_collided_wosac"]
+    assert 0.0 < score["min_ttc_wosac_s"] < 1.0

@@ -14,6 +14,7 @@ import shapely
 from m2i_sim.metrics.compliance import ComplianceSummary, PetResult, compliance_summary, post_encroachment
 from m2i_sim.metrics.counterfactual import CounterfactualComparison, counterfactual_comparison
 from m2i_sim.metrics.road_edges import RoadEdges
+from m2i_sim.metrics.wosac_interaction import rounded_box_collisions, ttc_to_object_in_front_s
 from m2i_sim.scenario.types import Tracks
 from m2i_sim.sim.types import EventKind, Rollout
 
@@ -62,3 +63,15 @@ def rollout_fidelity(rollout: Rollout, reference: Rollout, pet: PetResult,
     r = rollout.reactor
     mine, theirs = closed_loop_tracks(rollout), closed_loop_tracks(reference)
     return counterfactual_comparison(mine.xy_m[r], mine.valid[r], theirs.xy_m[r], theirs.valid[r], pet, reference_pet)
+
+
+def rollout_wosac_interaction(rollout: Rollout) -> tuple[bool, float]:
+    """The reactor by WOSAC's interaction definitions over the closed-loop part (`metrics.wosac_interaction`):
+    whether its rounded box collides with another object, and its least time to collision with the object
+    in front, seconds (capped at `MAX_TTC_S`)."""
+    t, r = closed_loop_tracks(rollout), rollout.reactor
+    length, width = t.length_m.astype(np.float64), t.width_m.astype(np.float64)
+    collided = rounded_box_collisions(t.xy_m, t.heading_rad, length, width, t.valid, [r])  # (1, F)
+    speed = np.hypot(t.vx_mps, t.vy_mps)  # (A, F)
+    ttc = ttc_to_object_in_front_s(t.xy_m, t.heading_rad, speed, length, width, t.valid, [r])  # (1, F)
+    return bool(collided.any()), float(ttc.min())

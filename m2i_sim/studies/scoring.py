@@ -21,7 +21,8 @@ from m2i_sim.metrics.compliance import ComplianceSummary, PetResult
 from m2i_sim.metrics.counterfactual import CounterfactualComparison
 from m2i_sim.metrics.road_edges import RoadEdges
 from m2i_sim.metrics.rollout_events import fallback_share
-from m2i_sim.metrics.rollout_metrics import Paths, rollout_compliance, rollout_fidelity, rollout_pet
+from m2i_sim.metrics.rollout_metrics import (Paths, rollout_compliance, rollout_fidelity, rollout_pet,
+                                             rollout_wosac_interaction)
 from m2i_sim.sim.scene import SimScene
 from m2i_sim.sim.types import Rollout
 
@@ -53,6 +54,9 @@ class RolloutScore:
     wall_time_s: float
     real_time_factor: float
     fallback_share: float | None = None  # share of a learned reactor's replans that took a fallback plan
+    # WOSAC's definitions (metrics.wosac_interaction): rounded-corner collision, TTC to the object in front
+    reactor_collided_wosac: bool = False
+    min_ttc_wosac_s: float = math.inf
 
     def as_dict(self) -> dict[str, object]:
         c = self.compliance.as_dict()
@@ -64,6 +68,7 @@ class RolloutScore:
                                 else self.compliance.reactor_off_road_steps > 0),
             "reactor_offroad_wosac": (None if self.compliance.reactor_off_road_wosac_steps is None
                                       else self.compliance.reactor_off_road_wosac_steps > 0),
+            "reactor_collided_wosac": self.reactor_collided_wosac, "min_ttc_wosac_s": self.min_ttc_wosac_s,
             "reactor_feasible": bool(self.compliance.reactor_accel_ok and self.compliance.reactor_curvature_ok),
             "reactor_max_accel_mps2": c["reactor_max_accel_mps2"],
             "reactor_max_abs_curvature_1pm": c["reactor_max_abs_curvature_1pm"],
@@ -116,8 +121,10 @@ class SceneScoring:
         errors = rollout.tracking_error_m[rollout.reactor]
         tracking = float(np.nanmean(errors)) if np.isfinite(errors).any() else float("nan")
         horizon_s = float(rollout.t_s[-1] - rollout.t_s[rollout.current_index])
+        collided_wosac, ttc_wosac_s = rollout_wosac_interaction(rollout)
         return RolloutScore(compliance, fidelity, bool(compliance.collided), tracking, rollout.wall_time_s,
-                            horizon_s / max(rollout.wall_time_s, 1e-9), fallback_share(rollout))
+                            horizon_s / max(rollout.wall_time_s, 1e-9), fallback_share(rollout),
+                            collided_wosac, ttc_wosac_s)
 
 
 def score_rollout(scene: SimScene, rollout: Rollout, reference: Rollout | None = None,
