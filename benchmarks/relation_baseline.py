@@ -38,8 +38,8 @@ import torch  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from m2i_sim import load_dataset  # noqa: E402
-from m2i_sim.features.pair_geometry import (FAR_M, FEATURE_NAMES, agent_now, lane_paths,  # noqa: E402
-                                            pair_features, path_meeting)
+from m2i_sim.features.pair_geometry import (FAR_M, FEATURE_NAMES, AgentNow, _densify,  # noqa: E402
+                                            agent_now, lane_paths, pair_features, path_meeting)
 from m2i_sim.scenario.types import RelationLabel, Scenario  # noqa: E402
 
 SWAP = np.array([int(RelationLabel.SECOND_INFLUENCES), int(RelationLabel.FIRST_INFLUENCES), int(RelationLabel.NONE)])
@@ -52,24 +52,18 @@ AGENT_TRAFFIC = ("leader_gap_m", "leader_speed_mps", "closing_speed_mps", "agent
 TRAFFIC_FEATURE_NAMES = tuple(f"{name}_{who}" for who in ("a", "b") for name in AGENT_TRAFFIC)
 
 
-def _path_points(path: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(N, 2) points every PATH_STEP_M along a lane path (n, 2), and their (N,) arc lengths."""
-    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])
-    grid = np.arange(0.0, s[-1] + 1e-9, PATH_STEP_M)
-    return np.stack([np.interp(grid, s, path[:, 0]), np.interp(grid, s, path[:, 1])], axis=-1), grid
-
-
-def _agent_traffic(scene: Scenario, agent: int, partner: int, paths: list[np.ndarray],
+def _agent_traffic(scene: Scenario, agent: int, partner: int, state: AgentNow, paths: list[np.ndarray],
                    meeting_s_m: float) -> list[float]:
-    """`AGENT_TRAFFIC` of one agent of the pair, from the current step (FAR_M where there is nothing)."""
+    """`AGENT_TRAFFIC` of one agent of the pair (`state`: its `agent_now`), from the current step (FAR_M
+    where there is nothing)."""
     t, now = scene.tracks, scene.current_index
-    speed = agent_now(scene, agent).speed_mps
+    speed = state.speed_mps
     others = [k for k in range(t.valid.shape[0]) if k not in (agent, partner) and t.valid[k, now]]
     xy = np.array([[t.x_m[k, now], t.y_m[k, now]] for k in others], np.float64).reshape(-1, 2)  # (K, 2)
     partner_xy = np.array([t.x_m[partner, now], t.y_m[partner, now]], np.float64)
     gap, leader_speed, before, partner_s = FAR_M, speed, 0, FAR_M
     for path in paths:
-        points, arc = _path_points(path)  # (N, 2), (N,)
+        points, arc = _densify(path, PATH_STEP_M)  # (N, 2), (N,)
         if len(others):
             d = np.hypot(xy[:, None, 0] - points[None, :, 0], xy[:, None, 1] - points[None, :, 1])  # (K, N)
             nearest = d.argmin(axis=1)  # (K,)
@@ -89,14 +83,15 @@ def _agent_traffic(scene: Scenario, agent: int, partner: int, paths: list[np.nda
 
 def traffic_features(scene: Scenario, first: int, second: int) -> np.ndarray:
     """(len(TRAFFIC_FEATURE_NAMES),) the traffic around the ordered pair: the first agent's, then the second's."""
-    paths = [lane_paths(scene.road, agent_now(scene, agent)) for agent in (first, second)]
+    states = [agent_now(scene, agent) for agent in (first, second)]
+    paths = [lane_paths(scene.road, state) for state in states]
     meeting = (FAR_M, FAR_M)
     if paths[0] and paths[1]:
         met = path_meeting(paths[0], paths[1])
         k = np.unravel_index(int(met.closest_m.argmin()), met.closest_m.shape)
         meeting = (float(met.s_a_m[k]), float(met.s_b_m[k]))
-    return np.array(_agent_traffic(scene, first, second, paths[0], meeting[0])
-                    + _agent_traffic(scene, second, first, paths[1], meeting[1]))
+    return np.array(_agent_traffic(scene, first, second, states[0], paths[0], meeting[0])
+                    + _agent_traffic(scene, second, first, states[1], paths[1], meeting[1]))
 
 
 def _swap_agents(features: np.ndarray) -> np.ndarray:

@@ -70,8 +70,7 @@ def rollout_wosac_interaction(rollout: Rollout) -> tuple[bool, float]:
     whether its rounded box collides with another object, and its least time to collision with the object
     in front, seconds (capped at `MAX_TTC_S`)."""
     t, r = closed_loop_tracks(rollout), rollout.reactor
-    length, width = t.length_m.astype(np.float64), t.width_m.astype(np.float64)
-    collided = rounded_box_collisions(t.xy_m, t.heading_rad, length, width, t.valid, [r])  # (1, F)
-    speed = np.hypot(t.vx_mps, t.vy_mps)  # (A, F)
-    ttc = ttc_to_object_in_front_s(t.xy_m, t.heading_rad, speed, length, width, t.valid, [r])  # (1, F)
+    xy = t.xy_m  # (A, F, 2)
+    collided = rounded_box_collisions(xy, t.heading_rad, t.length_m, t.width_m, t.valid, [r])  # (1, F)
+    ttc = ttc_to_object_in_front_s(xy, t.heading_rad, t.speed_mps, t.length_m, t.width_m, t.valid, [r])  # (1, F)
     return bool(collided.any()), float(ttc.min())

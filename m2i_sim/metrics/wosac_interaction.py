@@ -29,33 +29,15 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
+import shapely
 
-from m2i_sim.scenario.geometry import box_corners, boxes_overlap
+from m2i_sim.metrics.compliance.overlap import footprints
 
 CORNER_ROUNDING_FACTOR = 0.7
 MAX_TTC_S = 5.0
 MAX_HEADING_DIFF_RAD = math.radians(75.0)
 SMALL_OVERLAP_HEADING_DIFF_RAD = math.radians(10.0)
 SMALL_OVERLAP_M = 0.5  # lateral overlap (metres) below which the tighter heading condition applies
-
-
-def _segment_distances(points: np.ndarray, start: np.ndarray, end: np.ndarray) -> np.ndarray:
-    """Distances from points (..., P, 2) to segments (..., S, 2)-(..., S, 2) -> (..., P, S)."""
-    seg = end - start  # (..., S, 2)
-    rel = points[..., :, None, :] - start[..., None, :, :]  # (..., P, S, 2)
-    length2 = np.maximum((seg ** 2).sum(-1), 1e-12)[..., None, :]  # (..., 1, S)
-    u = np.clip((rel * seg[..., None, :, :]).sum(-1) / length2, 0.0, 1.0)  # (..., P, S)
-    foot = start[..., None, :, :] + u[..., None] * seg[..., None, :, :]  # (..., P, S, 2)
-    return np.hypot(*np.moveaxis(points[..., :, None, :] - foot, -1, 0))  # (..., P, S)
-
-
-def _core_gap_m(corners_a: np.ndarray, corners_b: np.ndarray) -> np.ndarray:
-    """Distance between disjoint convex quadrilaterals (..., 4, 2): the least corner-to-edge distance
-    either way (for overlapping ones the value is meaningless; test overlap first)."""
-    a_next, b_next = np.roll(corners_a, -1, axis=-2), np.roll(corners_b, -1, axis=-2)
-    a_to_b = _segment_distances(corners_a, corners_b, b_next)  # (..., 4, 4)
-    b_to_a = _segment_distances(corners_b, corners_a, a_next)  # (..., 4, 4)
-    return np.minimum(a_to_b.min(axis=(-1, -2)), b_to_a.min(axis=(-1, -2)))
 
 
 def rounded_box_collisions(xy_m: np.ndarray, heading_rad: np.ndarray, length_m: np.ndarray, width_m: np.ndarray,
@@ -79,12 +61,10 @@ def rounded_box_collisions(xy_m: np.ndarray, heading_rad: np.ndarray, length_m: 
         if not len(o):
             continue
         k = others[o]
-        overlap = boxes_overlap(xy_m[agent, t], heading_rad[agent, t], core_length[agent], core_width[agent],
-                                xy_m[k, t], heading_rad[k, t], core_length[k], core_width[k])  # (N,)
-        corners_a = box_corners(xy_m[agent, t, 0], xy_m[agent, t, 1], heading_rad[agent, t],
-                                np.full(len(t), core_length[agent]), np.full(len(t), core_width[agent]))  # (N, 4, 2)
-        corners_b = box_corners(xy_m[k, t, 0], xy_m[k, t, 1], heading_rad[k, t], core_length[k], core_width[k])
-        hit = overlap | (_core_gap_m(corners_a, corners_b) < radius[agent] + radius[k])  # (N,)
+        core_a = footprints(xy_m[agent, t, 0], xy_m[agent, t, 1], heading_rad[agent, t], core_length[agent],
+                            core_width[agent])  # (N,) polygons
+        core_b = footprints(xy_m[k, t, 0], xy_m[k, t, 1], heading_rad[k, t], core_length[k], core_width[k])
+        hit = shapely.distance(core_a, core_b) < radius[agent] + radius[k]  # (N,); overlapping cores: 0
         np.logical_or.at(out[row], t, hit)
     return out
 
