@@ -114,8 +114,8 @@ def _rollout(args: argparse.Namespace) -> int:
           f"{scene.names[scene.reactor]} (reactor, {kind.value}); {steps} steps "
           f"in {result.wall_time_s:.2f} s ({score['real_time_factor']:.0f}x real time)")
     if run.reference_kind is PolicyKind.LOG:
-        print("fidelity vs the log: a real scene has no oracle, so the reference (the 'oracle' columns) is the "
-              "reactor's logged track, the only reference a log gives")
+        print("fidelity vs the log: on a real scene the reference (the 'oracle' columns) is the reactor's logged "
+              "track (the oracle on a real map is a model; `sweep --oracle` uses it and checks it against the log)")
     print(table([{"policy": kind.value, **score}], ROLLOUT_COLUMNS))
     for step, kind_name, text in run.timeline():
         print(f"  t = {result.t_s[step]:5.1f} s  {kind_name}: {text}")
@@ -179,6 +179,11 @@ def _sweep(args: argparse.Namespace) -> int:
         fidelity = summary["fidelity"]
         shown = {k: "-" if v is None else f"{v:.3f}" for k, v in fidelity.items()}
         print(f"against the oracle: order agreement {shown['order_agreement']}, mean ADE {shown['mean_ade_m']} m")
+    check = summary.get("oracle_check")
+    if check is not None:
+        print(f"the oracle on this real map {'reproduces' if check['reproduces_log'] else 'does NOT reproduce'} the "
+              f"log's outcome under the logged plan (logged order: {check['order_agrees']}, collided: "
+              f"{check['collided']}, ADE vs the log {check['ade_m']:.2f} m)")
     print(f"results written to {result.out_dir} (report.md, results.csv, results.parquet, summary.json, plots/"
           f"{', sweep.rrd' if 'sweep.rrd' in summary['files'] else ''})")
     return 0

@@ -8,6 +8,7 @@ whose `plan` the simulator's tracking controller follows until the next replan.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
@@ -18,7 +19,53 @@ from m2i_sim.scenario.types import RoadMap, Tracks
 
 if TYPE_CHECKING:  # annotations only: importing the policy interface does not load the synthetic generator
     from m2i_sim.scenario.synthetic.generator import SceneSetup, Simulation
+    from m2i_sim.scenario.synthetic.oracle import DriverParams
     from m2i_sim.scenario.synthetic.routes import Route, RouteTables
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class SignalStops:
+    """Traffic-signal stop lines on the oracle members' routes: signal k stops member `member[k]` at arc
+    length `s_m[k]` at the steps where `red[:, k]` holds ((T, K) bool, scene steps from 0)."""
+
+    member: np.ndarray
+    s_m: np.ndarray
+    red: np.ndarray
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class OracleWorld:
+    """What the oracle driver perceives of a scene; (M,) arrays over its members.
+
+    Attributes:
+      tables:      route tables over the members' routes.
+      members:     the scene agent index of each member (the agents the oracle drives among them).
+      route_index: each member's route in `tables`.
+      length_m, width_m: member sizes.
+      driver:      member driver parameters (only the driven members' matter).
+      tracked:     (M,) bool, the member's route is its `SceneContext.routes` entry, so the simulator's
+                   arc length along it applies; other members are projected onto their route.
+      always_present: every member is in the scene at every step (synthetic scenes); else a member is
+                   perceived only at the steps its track is valid.
+      signals:     red-light stop lines, or None.
+    """
+
+    tables: RouteTables
+    members: np.ndarray
+    route_index: np.ndarray
+    length_m: np.ndarray
+    width_m: np.ndarray
+    driver: DriverParams
+    tracked: np.ndarray
+    always_present: bool
+    signals: SignalStops | None = None
+
+
+@runtime_checkable
+class OracleWorlds(Protocol):
+    """Makes the oracle's world of a scene for a set of driven agents (scene indices, sorted)."""
+
+    def world(self, drivers: tuple[int, ...]) -> OracleWorld: ...
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -30,6 +77,16 @@ class SyntheticRoutes:
     tables: RouteTables
     setup: SceneSetup
     history: Simulation
+
+    def world(self, drivers: tuple[int, ...]) -> OracleWorld:
+        """Every agent of the scene, on its family route, always present (whoever drives)."""
+        return self._world
+
+    @functools.cached_property
+    def _world(self) -> OracleWorld:
+        setup = self.setup
+        return OracleWorld(self.tables, np.arange(setup.num_agents), setup.route_index, setup.length_m,
+                           setup.width_m, setup.driver, np.ones(setup.num_agents, bool), always_present=True)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -43,8 +100,9 @@ class SceneContext:
       routes:      each agent's route (None where unknown, e.g. a logged WOMD agent).
       dt_s:        simulation step.
       current_index: history steps before the closed loop starts (the scene's "now" is this step).
-      synthetic:   route tables and setup when the scene comes from the synthetic families (the
-                   oracle needs them), else None.
+      synthetic:   route tables and setup when the scene comes from the synthetic families, else None.
+      oracle:      what the oracle driver needs to drive agents of this scene (the synthetic routes, or a
+                   real scene's worlds made from its lane routes and logs), or None where it cannot.
     """
 
     road: RoadMap
@@ -55,6 +113,7 @@ class SceneContext:
     dt_s: float
     current_index: int
     synthetic: SyntheticRoutes | None = None
+    oracle: OracleWorlds | None = None
 
     @property
     def num_agents(self) -> int:

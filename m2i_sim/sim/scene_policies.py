@@ -27,8 +27,8 @@ def make_policies(scene: SimScene, reactor: PolicyKind | None = None, *, predict
     kinds = list(scene.policies)
     if reactor is not None:
         kinds[scene.reactor] = reactor
-    traffic = OracleTraffic(scene.context) if PolicyKind.ORACLE in kinds[:scene.influencer] + kinds[scene.influencer + 1:] \
-        else None
+    drivers = tuple(a for a, kind in enumerate(kinds) if kind is PolicyKind.ORACLE and a != scene.influencer)
+    traffic = OracleTraffic(scene.context, drivers) if drivers else None
     out: dict[int, Policy] = {}
     for agent, kind in enumerate(kinds):
         if agent == scene.influencer:

@@ -65,6 +65,7 @@ from m2i_sim.scenario.types import CURRENT_INDEX, DT_S, AgentType, Relation
 from m2i_sim.sim.scene import PolicyKind, SimScene
 from m2i_sim.sim.womd_scene import (
     DEFAULT_HORIZON_S,
+    TRAFFIC_POLICIES,
     scene_from_womd,
     womd_scenario,
     womd_scenario_ids,
@@ -269,7 +270,7 @@ def load_spec(path: str | Path) -> SimScene:
 
 
 WOMD_TOP_FIELDS = ("name", "description", "womd", "horizon_s")
-WOMD_FIELDS = ("file", "scenario_id", "influencer", "reactor", "horizon_s")
+WOMD_FIELDS = ("file", "scenario_id", "influencer", "reactor", "horizon_s", "traffic")
 
 
 def _womd_scene(data: Mapping[str, Any], where: str) -> SimScene:
@@ -282,8 +283,10 @@ def _womd_scene(data: Mapping[str, Any], where: str) -> SimScene:
         influencer = 2694                 # optional track ids (default: the interacting pair,
         reactor = 625                     #   ordered by its relation; see sim.womd_scene)
         horizon_s = 8.0                   # optional, here or at the top level; at most the log's 8 s
+        traffic = "log"                   # optional: "log" (replay), or "idm" / "oracle" (reactive traffic)
 
-    The influencer follows its logged future, every other agent replays its log, the reactor's
+    The influencer follows its logged future, the other agents replay their logs (with `traffic`
+    "idm" or "oracle", that policy drives every routed vehicle that moves in its log), the reactor's
     policy is m2i (commands may override it). See `sim.womd_scene.scene_from_womd`.
     """
     for key in ("family", "agents", "plan", "relations", "seed"):
@@ -306,11 +309,15 @@ def _womd_scene(data: Mapping[str, Any], where: str) -> SimScene:
         raise SpecError(f"{table.field('scenario_id')}: missing (the file holds: {found})")
     scenario_id = table.get("scenario_id", str)
     pair = {key: table.get(key, int, None) for key in ("influencer", "reactor")}
+    traffic_name = table.get("traffic", str, PolicyKind.LOG.value)
+    choices = {k.value: k for k in TRAFFIC_POLICIES}
+    if traffic_name not in choices:
+        raise SpecError(f"{table.field('traffic')}: expected one of {', '.join(choices)}, got {traffic_name!r}")
     name = top.get("name", str, Path(where).stem)
     try:
         scenario = womd_scenario(file, scenario_id)
         return scene_from_womd(scenario, influencer=pair["influencer"], reactor=pair["reactor"],
-                               horizon_s=horizon_s, name=name, source=f"{where} ({scenario.source}#{scenario_id})")
+                               horizon_s=horizon_s, traffic=choices[traffic_name], name=name, source=f"{where} ({scenario.source}#{scenario_id})")
     except SpecError as err:  # "<field>: why" from the loader -> "<file>: womd.<field>: why"
         message = str(err)
         raise SpecError((at if message.startswith("horizon_s") else table).field(message)) from None
@@ -382,9 +389,10 @@ def scene_from_spec(data: Mapping[str, Any], where: str = "spec") -> SimScene:
 
     layout = layout_for(family)
     routes = tuple(tables.routes[r] for r in route_index)
+    synthetic = SyntheticRoutes(tables, setup, history)
     context = SceneContext(road=layout.road_map, length_m=length.astype(np.float32), width_m=width.astype(np.float32),
                            agent_type=np.full(len(agents), int(AgentType.VEHICLE), np.int8), routes=routes,
-                           dt_s=DT_S, current_index=CURRENT_INDEX, synthetic=SyntheticRoutes(tables, setup, history))
+                           dt_s=DT_S, current_index=CURRENT_INDEX, synthetic=synthetic, oracle=synthetic)
     return SimScene(name=top.get("name", str, Path(where).stem), context=context, network=layout.network,
                     history=tracks_from_simulation(setup, tables, history, first_step=0, dtype=np.float64),
                     influencer=influencer, reactor=reactor, influencer_plan=plan, relations=tuple(relations),

@@ -29,6 +29,10 @@ The scene (`scene_from_womd`):
   such agent; pedestrians and agents not valid now have none. Names "<type>-<track id>" (e.g.
   "vehicle-625").
 
+- the oracle (`sim.womd_oracle.RealOracle`, the scene context's `oracle`): any routed agent can be driven
+  by the oracle driver, which perceives the others on their logged paths and yields at the conflict
+  zones between its lane route and their paths, stops at red lights and stop-sign approaches give way.
+
 The drivable area of such a scene (for the off-road check) is `studies.drivable_area.womd_drivable_area`.
 """
 
@@ -62,15 +66,17 @@ from m2i_sim.scenario.types import (
 )
 from m2i_sim.scenario.womd import iter_womd
 from m2i_sim.sim.scene import REACTOR_POLICIES, PolicyKind, SimScene
+from m2i_sim.sim.womd_oracle import RealOracle, logged_path
 
 LANE_WIDTH_M = 4.0
 DEFAULT_HORIZON_S = 8.0
 ROUTE_AHEAD_M = 250.0  # a route runs at least this far past where its agent is now (8 s at 30 m/s, and more)
 ROUTE_BEHIND_M = 30.0  # ... and starts this far behind, where the lanes allow
 LANE_ROUTE_FIT_M = 1.5  # a matched lane sequence is the route when the log lies this close to it on average
-LOG_SMOOTHING_STEPS = 5  # a logged path is smoothed over this many steps before it becomes a route
 ROUTED_TYPES = (AgentType.VEHICLE, AgentType.CYCLIST)
 TURN_RAD = np.deg2rad(45.0)  # a route whose heading turns more than this is a left / right turn
+TRAFFIC_POLICIES = (PolicyKind.LOG, PolicyKind.IDM, PolicyKind.ORACLE)
+TRAFFIC_MOVES_M = 2.0  # reactive traffic drives the agents whose log moves at least this far
 
 LaneIndex = tuple[str, str, int]
 
@@ -290,22 +296,11 @@ def _maneuver(points: np.ndarray) -> Maneuver:
     return Maneuver.LEFT if turn > TURN_RAD else Maneuver.RIGHT if turn < -TURN_RAD else Maneuver.STRAIGHT
 
 
-def _logged_path(tracks: Tracks, agent: int, current_index: int) -> np.ndarray:
-    """(n, 2) the agent's logged positions at its valid steps (smoothed), or a 1 m stub along its heading now
-    for an agent that never moves."""
+def _moves_m(tracks: Tracks, agent: int) -> float:
+    """How far the agent's logged position ever gets from its first valid one."""
     valid = tracks.valid[agent]
     xy = np.stack([tracks.x_m[agent, valid], tracks.y_m[agent, valid]], axis=1).astype(np.float64)
-    if len(xy) >= LOG_SMOOTHING_STEPS:
-        kernel = np.ones(LOG_SMOOTHING_STEPS) / LOG_SMOOTHING_STEPS
-        pad = LOG_SMOOTHING_STEPS // 2
-        xy = np.stack([np.convolve(np.pad(xy[:, i], pad, mode="edge"), kernel, mode="valid") for i in (0, 1)], 1)
-    keep = np.concatenate([[True], np.linalg.norm(np.diff(xy, axis=0), axis=1) > 0.05])
-    xy = xy[keep]
-    if len(xy) >= 2 and np.linalg.norm(xy[-1] - xy[0]) >= 1.0:
-        return xy
-    heading = float(tracks.heading_rad[agent, current_index])
-    here = np.array([tracks.x_m[agent, current_index], tracks.y_m[agent, current_index]], np.float64)
-    return np.stack([here, here + [np.cos(heading), np.sin(heading)]])
+    return float(np.linalg.norm(xy - xy[0], axis=1).max()) if len(xy) else 0.0
 
 
 def logged_routes(tracks: Tracks, road: WomdRoad, graph: LaneGraph, current_index: int) -> tuple[Route | None, ...]:
@@ -325,7 +320,7 @@ def logged_routes(tracks: Tracks, road: WomdRoad, graph: LaneGraph, current_inde
         lanes = graph.route_of(here, heading, future, past, ahead_m=ROUTE_AHEAD_M, behind_m=ROUTE_BEHIND_M)
         points = graph.polyline(lanes) if lanes else None
         if points is None or float(distances_to_polyline(future, points).mean()) > LANE_ROUTE_FIT_M:
-            points, origin = _logged_path(tracks, agent, ci), "log"
+            points, origin = logged_path(tracks, agent, ci), "log"
             lane_indices = (road.network.get_closest_lane_index(here, heading),)
         else:
             origin, lane_indices = "lanes", tuple(road.lane_index[lane] for lane in lanes)
@@ -338,15 +333,21 @@ def logged_routes(tracks: Tracks, road: WomdRoad, graph: LaneGraph, current_inde
 
 def scene_from_womd(scenario: Scenario, *, influencer: int | None = None, reactor: int | None = None,
                     horizon_s: float = DEFAULT_HORIZON_S, reactor_policy: PolicyKind = PolicyKind.M2I,
-                    name: str | None = None, source: str | None = None) -> SimScene:
+                    traffic: PolicyKind = PolicyKind.LOG, name: str | None = None,
+                    source: str | None = None) -> SimScene:
     """A closed-loop scene from a real (WOMD) scenario (see the module docstring).
 
     `influencer` / `reactor` are track ids (default: the interacting pair, ordered by its relation);
     giving one of the pair picks the other as its partner. Both must be valid "now". `horizon_s`
-    may not run past the log. Errors are `SpecError`s naming the argument.
+    may not run past the log. `traffic` drives the other agents: LOG replays them all; IDM or ORACLE
+    drives every vehicle and cyclist with a route that moves at least `TRAFFIC_MOVES_M` in its log (the
+    others, parked cars and pedestrians among them, replay theirs). Errors are `SpecError`s naming the
+    argument.
     """
     if not isinstance(reactor_policy, PolicyKind) or reactor_policy not in REACTOR_POLICIES + (PolicyKind.LOG,):
         raise SpecError(f"reactor_policy: expected a reactor PolicyKind, got {reactor_policy!r}")
+    if not isinstance(traffic, PolicyKind) or traffic not in TRAFFIC_POLICIES:
+        raise SpecError(f"traffic: expected one of {', '.join(k.value for k in TRAFFIC_POLICIES)}, got {traffic!r}")
     tracks, ci, dt = scenario.tracks, int(scenario.current_index), float(scenario.dt_s)
     if not (isinstance(horizon_s, int | float) and np.isfinite(horizon_s) and horizon_s > 0):
         raise SpecError(f"horizon_s: expected a positive number of seconds, got {horizon_s!r}")
@@ -371,9 +372,17 @@ def scene_from_womd(scenario: Scenario, *, influencer: int | None = None, reacto
     names = tuple(agent_name(t, i) for t, i in zip(log.agent_type, log.track_id))
     road = build_road(scenario.road)
     routes = logged_routes(log, road, LaneGraph.from_road(scenario.road), ci)
+    if traffic is not PolicyKind.LOG:
+        for agent, route in enumerate(routes):
+            if route is not None and agent not in (where[inf], where[rea]) and _moves_m(log, agent) >= TRAFFIC_MOVES_M:
+                policies[agent] = traffic
+    lane_of = {index: lane for lane, index in road.lane_index.items()}
+    route_lanes = {agent: tuple(lane_of[i] for i in route.spec.lanes if i in lane_of)
+                   for agent, route in enumerate(routes) if route is not None and route.spec.origin == "lanes"}
+    oracle = RealOracle(log, routes, names, scenario.road, route_lanes, scenario.traffic_lights, ci)
     context = SceneContext(road=scenario.road, length_m=log.length_m.astype(np.float32),
                            width_m=log.width_m.astype(np.float32), agent_type=log.agent_type.copy(),
-                           routes=routes, dt_s=dt, current_index=ci, synthetic=None)
+                           routes=routes, dt_s=dt, current_index=ci, synthetic=None, oracle=oracle)
     return SimScene(name=name or scenario.scenario_id, context=context,
                     network=road.network, history=history,
                     influencer=where[inf], reactor=where[rea], influencer_plan=plan,

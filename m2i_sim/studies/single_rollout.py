@@ -1,8 +1,9 @@
 """One scene rolled out with one reactor policy beside its reference, scored: what `m2i-sim rollout` runs.
 
-The reference is the reactor the fidelity is measured against: the oracle driver on synthetic scenes;
-a real (WOMD) scene has no oracle, so there it is the reactor replaying its logged track, the only
-reference a log gives (`reference_kind`). The timeline merges the rollout's events (those among
+The reference is the reactor the fidelity is measured against: the oracle driver on synthetic scenes,
+where it is the ground truth; on a real (WOMD) scene the reactor replaying its logged track
+(`reference_kind`): what happened is the truth there, and the oracle on a real map is only a model of
+it (`sweep --oracle` takes it as the counterfactual reference, checked by `studies.oracle_check`). The timeline merges the rollout's events (those among
 log-replayed agents only are left out: what they do among themselves is in the log, not the closed
 loop's doing) with the reactor's fallback plans, yields and resumes, in time order.
 """
@@ -23,7 +24,7 @@ from m2i_sim.studies.scoring import RolloutScore, score_rollout
 
 
 def reference_kind(scene: SimScene) -> PolicyKind:
-    """The oracle on synthetic scenes, the log on real ones (they have no oracle)."""
+    """The oracle on synthetic scenes, the log on real ones."""
     return PolicyKind.LOG if scene.context.synthetic is None else PolicyKind.ORACLE
 
 

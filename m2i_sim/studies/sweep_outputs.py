@@ -297,6 +297,13 @@ def report_markdown(rows: Sequence[Mapping[str, Any]], axes: Sequence[SweptAxis]
         f = summary["fidelity"]
         lines.append(f"- against the oracle reactor: order agreement {_md_cell(f['order_agreement'])}, mean ADE "
                      f"{_md_cell(f['mean_ade_m'])} m, mean |dPET| {_md_cell(f['mean_pet_abs_difference_s'])} s")
+    check = summary.get("oracle_check")
+    if check is not None:
+        verdict = ("reproduces the log's outcome" if check["reproduces_log"] else
+                   "does NOT reproduce the log's outcome: treat its counterfactuals with care")
+        lines.append(f"- the oracle on this real map, under the logged plan, {verdict} (logged order "
+                     f"{_md_cell(check['order_agrees'])}, collided {_md_cell(check['collided'])}, ADE vs the log "
+                     f"{_md_cell(check['ade_m'])} m)")
     lines += ["", *_legend(oracle), ""]
     lines += ["| " + " | ".join(h for _, h in columns) + " |", "|" + "---|" * len(columns)]
     axis_names = {a.name for a in axes}
@@ -354,15 +361,19 @@ def write_sweep_recording(layout: SweepLayout, scene: SimScene, rows: Sequence[M
 
 
 def write_outputs(layout: SweepLayout, scene: SimScene, axes: Sequence[SweptAxis], rows: Sequence[Mapping[str, Any]],
-                  definition: Mapping[str, Any], recording: bool = True) -> dict[str, Any]:
+                  definition: Mapping[str, Any], recording: bool = True,
+                  oracle_check: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """results.csv / .parquet, plots, sweep.rrd (with `recording`), report.md from all rows (in
-    variant order) and the sweep's definition (`sweep.sweep_definition`); returns the summary."""
+    variant order) and the sweep's definition (`sweep.sweep_definition`); returns the summary (with
+    `oracle_check`, on a real scene, `studies.oracle_check.oracle_log_check`)."""
     columns = table_columns(rows, axes)
     text = csv_text(rows, columns)
     write_atomically(layout.file("results.csv"), lambda handle: handle.write(text), mode="w")
     data = parquet_bytes(rows, columns)
     write_atomically(layout.file("results.parquet"), lambda handle: handle.write(data))
     summary = summarise(rows, definition)
+    if oracle_check is not None:
+        summary["oracle_check"] = dict(oracle_check)
     plots = plot_sweep(rows, axes, str(definition["policy"]), bool(definition["oracle"]), layout.plots)
     files = ["results.csv", "results.parquet", "summary.json", "report.md",
              *[p.relative_to(layout.root).as_posix() for p in plots]]

@@ -208,13 +208,18 @@ class OracleDriver:
         hits = np.nonzero((self.zone_i == b.agent) & (self.zone_j == b.partner))[0]
         return int(hits[np.argmin(self.i_enter_m[hits])]) if hits.size else -1
 
-    def _perceived(self, step: int, s_hist: np.ndarray, v_hist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(A, A) arc length and speed of agent j as perceived by driver i (delayed, extrapolated)."""
+    def _rows_seen(self, step: int) -> tuple[np.ndarray, np.ndarray]:
+        """The history row each driver perceives now ((A,)), and its delay ((A, 1) seconds)."""
         if step >= self._max_reaction_steps:  # every driver's full delay fits in the history (all but the start)
             rows, lag_s = step - self.params.reaction_steps, self._reaction_s
         else:
             lag = np.minimum(self.params.reaction_steps, step)  # (A,)
             rows, lag_s = step - lag, (lag * self.dt_s)[:, None]
+        return rows, lag_s
+
+    def _perceived(self, step: int, s_hist: np.ndarray, v_hist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(A, A) arc length and speed of agent j as perceived by driver i (delayed, extrapolated)."""
+        rows, lag_s = self._rows_seen(step)
         s_seen, v_seen = s_hist[rows], v_hist[rows]  # (A, A): row i is what driver i saw
         return s_seen + v_seen * lag_s, v_seen
 
@@ -222,12 +227,21 @@ class OracleDriver:
         return DriverState(go_locked=np.zeros(len(self.zone_i), bool))
 
     def accelerations(self, step: int, s_hist: np.ndarray, v_hist: np.ndarray,
-                      state: DriverState) -> tuple[np.ndarray, np.ndarray]:
+                      state: DriverState, present_hist: np.ndarray | None = None,
+                      stop_line_m: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(A,) accelerations at `step` given all arc lengths and speeds so far ((steps, A)), and
-        the new (N,) go-locks to carry into `advance`."""
+        the new (N,) go-locks to carry into `advance`.
+
+        `present_hist` ((steps, A) bool, optional): whether each agent was in the scene at each step (a
+        real scene's agents appear and leave as in their log). A driver ignores an agent it did not see
+        present (at the step it perceives); without it every agent is always present.
+        `stop_line_m` ((A,), optional): an arc length where each driver must stop now (a red light; inf
+        for none). A driver that can no longer stop comfortably before it goes on, as at a yield.
+        """
         p, b = self.params, self.behaviour
         s, v = s_hist[step], v_hist[step]
         s_seen, v_seen = self._perceived(step, s_hist, v_hist)
+        seen = None if present_hist is None else present_hist[self._rows_seen(step)[0]]  # (A, A)
         time_s = step * self.dt_s
 
         # The parameters as the behaviour changes them now (copied only then: they are read-only below).
@@ -248,12 +262,20 @@ class OracleDriver:
         free = np.maximum(free, self._neg_comfort_decel)
 
         # Obstacles: (agent, gap_m, speed of the obstacle along the agent's path).
-        obst_agent, obst_gap, obst_speed = self._leaders(s, v, s_seen, v_seen)
-        yield_agent, yield_gap, go_locked = self._yields(s, v, s_seen, v_seen, desired, max_accel, critical_gap, state)
-        merge_agent, merge_gap, merge_speed, merge_need = self._merge_leaders(s, v, s_seen, v_seen, critical_gap)
+        obst_agent, obst_gap, obst_speed = self._leaders(s, v, s_seen, v_seen, seen)
+        yield_agent, yield_gap, go_locked = self._yields(s, v, s_seen, v_seen, desired, max_accel, critical_gap, state,
+                                                         seen)
+        merge_agent, merge_gap, merge_speed, merge_need = self._merge_leaders(s, v, s_seen, v_seen, critical_gap, seen)
         obst_agent = np.concatenate([obst_agent, yield_agent, merge_agent])
         obst_gap = np.concatenate([obst_gap, yield_gap, merge_gap])
         obst_speed = np.concatenate([obst_speed, np.zeros(len(yield_agent)), merge_speed])
+        if stop_line_m is not None:
+            front_gap = stop_line_m - s - 0.5 * self.length_m  # (A,) from the vehicle's front to the line
+            can_stop = v**2 / (2 * 1.5 * p.comfort_decel_mps2) <= front_gap + 0.5
+            stops = np.flatnonzero(np.isfinite(front_gap) & (front_gap > 0) & can_stop)
+            obst_agent = np.concatenate([stops, obst_agent])
+            obst_gap = np.concatenate([front_gap[stops], obst_gap])
+            obst_speed = np.concatenate([np.zeros(len(stops)), obst_speed])
 
         accel = free.copy()
         if len(obst_agent):
@@ -272,7 +294,8 @@ class OracleDriver:
         accel = self._late_brake(accel, s, v, state)
         return np.minimum(np.maximum(accel, -MAX_DECEL_MPS2), max_accel), go_locked
 
-    def _leaders(self, s: np.ndarray, v: np.ndarray, s_seen: np.ndarray, v_seen: np.ndarray):
+    def _leaders(self, s: np.ndarray, v: np.ndarray, s_seen: np.ndarray, v_seen: np.ndarray,
+                 seen: np.ndarray | None = None):
         """Agents occupying each driver's path ahead: (driver, gap_m, speed along the driver's path)."""
         i = self.pair_i
         s_ij, v_ij = s_seen.take(self._pair_flat), v_seen.take(self._pair_flat)  # s_seen[i, j], v_seen[i, j]
@@ -292,10 +315,13 @@ class OracleDriver:
         occupies = lateral < self._pair_half_width_i + across_j + LATERAL_CLEARANCE_M
         gap = ahead_m - self._pair_half_length_i - along_j
         keep = occupies & (ahead_m > 0) & (gap < LOOKAHEAD_M)
+        if seen is not None:
+            keep &= seen.take(self._pair_flat)
         speed_along = np.maximum(v_ij * cos_signed, 0.0)
         return i[keep], gap[keep], speed_along[keep]
 
-    def _yields(self, s, v, s_seen, v_seen, desired, max_accel, critical_gap, state: DriverState):
+    def _yields(self, s, v, s_seen, v_seen, desired, max_accel, critical_gap, state: DriverState,
+                seen: np.ndarray | None = None):
         """Stop lines of the drivers that must yield at a conflict zone: (driver, gap_m to the line)."""
         i = self.zone_i
         if not len(i):
@@ -304,6 +330,8 @@ class OracleDriver:
         s_j, v_j = s_seen.take(self._zone_flat), v_seen.take(self._zone_flat)  # s_seen[i, j], v_seen[i, j]
         to_line = self.i_enter_m - s_i
         active = (s_i < self.i_exit_m) & (s_j < self.j_exit_m) & (to_line < LOOKAHEAD_M)
+        if seen is not None:
+            active &= seen.take(self._zone_flat)
         i_inside = s_i >= self.i_enter_m
         j_inside = s_j >= self.j_enter_m
         v_i2 = v_i**2
@@ -346,7 +374,7 @@ class OracleDriver:
         return i[yields], to_line[yields] + ZONE_ENTRY_MARGIN_M, go_locked
 
     def _merge_leaders(self, s: np.ndarray, v: np.ndarray, s_seen: np.ndarray, v_seen: np.ndarray,
-                       critical_gap: np.ndarray):
+                       critical_gap: np.ndarray, seen: np.ndarray | None = None):
         """Virtual leaders at merges, measured by distance to the merge point.
 
         Before the merge point the two are in different lanes, where plain car following cannot
@@ -375,6 +403,8 @@ class OracleDriver:
                                 np.where(mg["j_minor"], ~((t_j + 0.5 < t_i) & (ahead_by > half)), t_i < t_j))
         keep = ((to_merge_i > 0) & (to_merge_i < LOOKAHEAD_M) & (to_merge_j > -LOOKAHEAD_M)
                 & (t_j < MERGE_HORIZON_S) & ~i_goes_first)
+        if seen is not None:
+            keep &= seen.take(mg["flat"])
         gap = ahead_by - half
         # Falling back behind the leader only has to be done by the time the merge point is reached.
         time_left = np.maximum(t_i, 0.5)

@@ -28,6 +28,8 @@ MERGE_POINT_DISTANCE_M = 1.0  # centre lines closer than this: the routes have m
 MIN_SHARED_LENGTH_M = 10.0  # routes within MERGE_POINT_DISTANCE_M for this long share a lane: a merge
 MAX_ZONES = 4
 MINOR_TURN_MARGIN_RAD = 0.05  # a merging side must bend this much more than the other to be the minor one
+PAIR_REACH_MARGIN_M = 5.0  # `tables_for` with drivers: routes whose boxes are farther apart than a body's reach
+#                            plus this never meet
 
 
 class ZoneKind(enum.IntEnum):
@@ -117,7 +119,7 @@ def route_through(spec: RouteSpec, points_m: np.ndarray) -> Route:
     xy = _resample(np.asarray(points_m, np.float64), ROUTE_STEP_M)
     tangent = np.gradient(xy, axis=0)
     heading = np.unwrap(np.arctan2(tangent[:, 1], tangent[:, 0]))
-    curvature = np.convolve(np.gradient(heading) / ROUTE_STEP_M, np.ones(3) / 3, mode="same")
+    curvature = np.convolve(np.gradient(heading) / ROUTE_STEP_M, np.ones(3) / 3, mode="same")[:len(xy)]  # (n,)
     limit = np.minimum(np.sqrt(MAX_LATERAL_ACCEL_MPS2 / np.maximum(np.abs(curvature), 1e-6)), MAX_ROUTE_SPEED_MPS)
     cap = limit.copy()
     for k in range(len(cap) - 2, -1, -1):  # backward pass: brake comfortably for what comes
@@ -208,6 +210,19 @@ def route_tables(family: Family) -> RouteTables:
     """The (memoised) routes and pairwise conflict tables of a family."""
     layout = layout_for(family)
     routes = tuple(build_route(layout, spec) for spec in layout.routes)
+    return tables_for(routes, np.array([r.spec.priority for r in routes]))
+
+
+def tables_for(routes: tuple[Route, ...], priority: np.ndarray, drivers: tuple[int, ...] | None = None,
+               still: tuple[int, ...] = ()) -> RouteTables:
+    """The pairwise tables of any routes, with (R,) right of way `priority`.
+
+    With `drivers` (route indices) only the pairs a driver takes part in are computed, and of those only
+    pairs whose bounding boxes come within reach of each other: the others keep "no relation" (projection
+    distance inf, no zones). That is all the oracle reads when only the drivers' decisions are used (a real
+    scene: the other agents replay their logs). Without it every pair is computed (the synthetic families).
+    Routes in `still` (of agents that do not move) get no conflict zones: they are obstacles to follow.
+    """
     num = len(routes)
     n_max = max(len(r.xy_m) for r in routes)
     proj_index = np.zeros((num, num, n_max), np.int32)
@@ -216,13 +231,20 @@ def route_tables(family: Family) -> RouteTables:
     zone_a = np.zeros((num, num, MAX_ZONES, 2))
     zone_b = np.zeros((num, num, MAX_ZONES, 2))
     zone_minor = np.zeros((num, num, MAX_ZONES), bool)
+    driving = None if drivers is None else set(drivers)
+    low = np.array([r.xy_m.min(axis=0) for r in routes])  # (R, 2) bounding boxes
+    high = np.array([r.xy_m.max(axis=0) for r in routes])
+    reach_m = float(np.hypot(ZONE_BODY_LENGTH_M, ZONE_BODY_WIDTH_M)) + PAIR_REACH_MARGIN_M
     for a, route_a in enumerate(routes):
         for b, route_b in enumerate(routes):
+            if driving is not None and (a not in driving and b not in driving or
+                                        (np.maximum(low[a], low[b]) - np.minimum(high[a], high[b]) > reach_m).any()):
+                continue
             dist = np.linalg.norm(route_a.xy_m[:, None, :] - route_b.xy_m[None, :, :], axis=-1)  # (n_a, n_b)
             nearest = dist.argmin(axis=0)
             proj_index[a, b, : len(nearest)] = nearest
             proj_dist[a, b, : len(nearest)] = dist[nearest, np.arange(len(nearest))]
-            if a >= b:
+            if a >= b or a in still or b in still:
                 continue  # zones are found once per unordered pair; (b, a) holds the same zones swapped
             for z, (kind, a_in, a_out, b_in, b_out) in enumerate(_zones(route_a, route_b, dist)):
                 zone_kind[a, b, z] = zone_kind[b, a, z] = kind
@@ -242,7 +264,7 @@ def route_tables(family: Family) -> RouteTables:
         zone_a_m=zone_a,
         zone_b_m=zone_b,
         zone_a_minor=zone_minor,
-        priority=np.array([r.spec.priority for r in routes]),
+        priority=np.asarray(priority, np.int64),
         heading_rad=np.stack([np.pad(r.heading_rad, (0, n_max - len(r.xy_m)), mode="edge") for r in routes]),
         speed_cap_mps=np.stack([np.pad(r.speed_cap_mps, (0, n_max - len(r.xy_m)), mode="edge") for r in routes]),
     )

@@ -17,6 +17,7 @@ from typing import Any
 from m2i_sim.atomic_write import write_json_atomically
 from m2i_sim.json_values import json_value
 from m2i_sim.sim.spec import load_spec, perturbation_context
+from m2i_sim.studies.oracle_check import oracle_log_check
 from m2i_sim.studies.sweep.backends import BACKENDS
 from m2i_sim.studies.sweep.chunks import ChunkTask, chunk_variants
 from m2i_sim.studies.sweep.config import SweepConfig, definition_hash, sweep_definition
@@ -70,7 +71,8 @@ def run_sweep(spec_path: str | Path, grids: Sequence[str | GridAxis], config: Sw
             bar.update(len(outcomes))
     simulate_s = time.perf_counter() - simulate_started
     rows = tuple(done[v.index] for v in variants)
-    summary = write_outputs(layout, scene, axes, rows, definition, config.recording)
+    check = oracle_log_check(scene, config.rollout) if config.oracle else None
+    summary = write_outputs(layout, scene, axes, rows, definition, config.recording, oracle_check=check)
     summary["run"] = {"computed": len(computed), "reused": len(variants) - len(computed),
                       "simulate_s": simulate_s, "wall_s": time.perf_counter() - started,
                       "variants_per_s": len(computed) / simulate_s if computed and simulate_s > 0 else None,
