@@ -122,16 +122,28 @@ def test_reactive_traffic_drives_every_moving_vehicle_of_every_shared_scene(name
         after = result.tracks.xy_m[:, scene.current_index:]
         assert np.isfinite(after[driven]).all()
         for agent in driven:
-            assert scene.log.agent_type[agent] in (AgentType.VEHICLE, AgentType.CYCLIST)
+            assert agent == scene.reactor or scene.log.agent_type[agent] in (AgentType.VEHICLE, AgentType.CYCLIST)
             moved = np.linalg.norm(after[agent, -1] - after[agent, 0])
             logged = scene.log.valid[agent, scene.current_index:]
             assert moved > 0.0 or not logged.any() or np.ptp(scene.log.x_m[agent][scene.log.valid[agent]]) < 5.0
 
 
 def test_the_oracle_needs_a_route_and_names_the_agent_that_has_none(scenario):
-    scene = scene_from_womd(scenario)  # the influencer is a pedestrian: no route
-    with pytest.raises(SpecError, match=r"the oracle needs a route for pedestrian-2694"):
-        OracleTraffic(scene.context, (scene.influencer,))
+    scene = scene_from_womd(scenario)
+    absent = scene.names.index("vehicle-630")  # not valid now: no route
+    with pytest.raises(SpecError, match=r"the oracle needs a route for vehicle-630;.*not valid now"):
+        OracleTraffic(scene.context, (absent,))
+
+
+def test_a_pedestrian_reactor_walks_its_logged_path_under_idm_and_the_oracle(scenario):
+    for kind in (PolicyKind.IDM, PolicyKind.ORACLE):  # the pair reversed: the vehicle leads, the pedestrian reacts
+        scene = scene_from_womd(scenario, influencer=625, reactor=2694, reactor_policy=kind, horizon_s=4.0)
+        assert scene.context.routes[scene.reactor].spec.origin == "log"
+        result = rollout(scene, make_policies(scene))
+        walked = result.tracks.xy_m[scene.reactor, scene.current_index:]
+        assert np.isfinite(walked).all()
+        off_path = scene.context.routes[scene.reactor].project(walked)[1]
+        assert off_path.max() < 1.0, kind  # on the path it walked in the log
 
 
 def test_a_bad_traffic_field_is_named(tmp_path):

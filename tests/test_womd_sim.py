@@ -118,17 +118,19 @@ def test_closest_lane_search_finds_the_lane_under_a_point(scenario):
 def test_every_vehicle_valid_now_has_a_route_its_log_follows(scene):
     ci, log, routes = scene.current_index, scene.log, scene.context.routes
     for agent, route in enumerate(routes):
-        routed = log.agent_type[agent] in (AgentType.VEHICLE, AgentType.CYCLIST) and log.valid[agent, ci]
-        assert (route is not None) == bool(routed), agent
+        assert (route is not None) == bool(log.valid[agent, ci]), agent
         if route is None:
             continue
+        if log.agent_type[agent] not in (AgentType.VEHICLE, AgentType.CYCLIST):
+            assert route.spec.origin == "log"  # pedestrians walk their logged path
         here = np.array([log.x_m[agent, ci], log.y_m[agent, ci]])
         s_now, off_m = route.project(here)
         assert off_m <= 2.0 and route.length_m - s_now >= 250.0 - 1.5  # it starts here and runs on
         future = log.xy_m[agent, ci:][log.valid[agent, ci:]]
         assert route.project(future)[1].mean() <= 2.0, route.spec.name  # the log follows it
     reactor = routes[scene.reactor]
-    assert reactor.spec.origin == "lanes" and len(reactor.spec.lanes) > 1  # matched to the lane graph
+    assert reactor.spec.origin == "lanes" and len(reactor.spec.lanes) == 1  # matched to the lane graph, one lane
+    assert scene.network.get_lane(reactor.spec.lanes[0]).length >= reactor.length_m - 2.0  # of its own, along it
 
 
 def test_idm_and_the_route_following_m2i_reactor_drive_a_real_scene(scenario):

@@ -54,9 +54,10 @@ class RouteIDMVehicle(IDMVehicle):
     """
 
     def __init__(self, road: Road, position: np.ndarray, heading: float, speed: float, route: Route,
-                 lanes: RouteLanes, target_speed_mps: float) -> None:
+                 lanes: RouteLanes, target_speed_mps: float, dt_s: float) -> None:
         self.progress = RouteProgress(route, float(route.project(np.asarray(position, float))[0]))
         self.route_lanes = lanes
+        self.dt_s = dt_s
         lane = lanes.lane_at(self.progress.s_m)
         super().__init__(road, position, heading, speed, target_lane_index=lane, target_speed=target_speed_mps,
                          route=None, enable_lane_change=False, timer=0.0)
@@ -70,6 +71,13 @@ class RouteIDMVehicle(IDMVehicle):
         self.progress.update(float(self.position[0]), float(self.position[1]))
         self.lane_index = self.route_lanes.lane_at(self.progress.s_m)
         self.lane = self.road.network.get_lane(self.lane_index)
+
+    def act(self, action: dict | str | None = None) -> None:
+        """`IDMVehicle.act`, braking no harder than to a stop within the step: highway-env's IDM would
+        go on braking into reverse (its vehicles' speeds go down to -40 m/s)."""
+        super().act(action)
+        if self.action:
+            self.action["acceleration"] = max(self.action["acceleration"], -self.speed / self.dt_s)
 
     def step(self, dt: float) -> None:
         """`IDMVehicle.step`: the decision timer, then the bicycle model."""
@@ -102,7 +110,8 @@ class IdmPolicy:
     def make_vehicle(self, road: Road, position: np.ndarray, heading: float, speed: float) -> RouteIDMVehicle:
         assert self.route is not None, "reset() first"
         target = self.target_speed_mps if self.target_speed_mps is not None else max(speed, 1.0)
-        return RouteIDMVehicle(road, position, heading, speed, self.route, RouteLanes(self.route, road.network), target)
+        return RouteIDMVehicle(road, position, heading, speed, self.route, RouteLanes(self.route, road.network), target,
+                               self.dt_s)
 
     def act(self, observation: Observation) -> PolicyOutput:
         assert self.route is not None, "reset() first"

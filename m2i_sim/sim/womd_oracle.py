@@ -18,8 +18,8 @@ agent indices) through a real scene:
   state is red or amber (WOMD's STOP and CAUTION states, arrows included), unless it can no longer stop
   comfortably. The signals replay their log, as the other agents do.
 - driver parameters: the synthetic drivers' middle aggressiveness; the desired speed is the fastest the
-  driver drove in its log (at least `MIN_DESIRED_SPEED_MPS`, at most the routes' 30 m/s), the one
-  parameter a log identifies well.
+  driver drove in its log (at least `MIN_DESIRED_SPEED_MPS` for its type, at most the routes' 30 m/s),
+  the one parameter a log identifies well.
 """
 
 from __future__ import annotations
@@ -34,14 +34,15 @@ from m2i_sim.policies.types import OracleWorld, SignalStops
 from m2i_sim.scenario.synthetic.layouts import Maneuver, RouteSpec
 from m2i_sim.scenario.synthetic.oracle import DriverParams
 from m2i_sim.scenario.synthetic.routes import MAX_ROUTE_SPEED_MPS, Route, route_through, tables_for
-from m2i_sim.scenario.types import RoadMap, RoadType, Tracks, TrafficLights
+from m2i_sim.scenario.types import AgentType, RoadMap, RoadType, Tracks, TrafficLights
 
 MEMBER_RADIUS_M = 10.0
 STILL_PATH_M = 2.0
 STOP_SIGN_RADIUS_M = 5.0
 PRIORITY_AHEAD_M = 100.0
 SIGNAL_RADIUS_M = 2.0
-MIN_DESIRED_SPEED_MPS = 6.0
+MIN_DESIRED_SPEED_MPS = {AgentType.VEHICLE: 6.0, AgentType.CYCLIST: 3.0}  # other types: MIN_WALKING_SPEED_MPS
+MIN_WALKING_SPEED_MPS = 0.5
 LOG_SMOOTHING_STEPS = 5  # a logged path is smoothed over this many steps before it becomes a route
 RED_STATES = (1, 2, 4, 5)  # WOMD TrafficSignalLaneState: ARROW_STOP, ARROW_CAUTION, STOP, CAUTION
 
@@ -109,7 +110,7 @@ class RealOracle:
             route = self.routes[agent] if 0 <= agent < len(self.routes) else None
             if route is None:
                 raise SpecError(f"policy: the oracle needs a route for {self.names[agent]}; this scene has none "
-                                f"for it (pedestrians and agents not valid now have none)")
+                                f"for it (agents not valid now have none)")
             driver_routes.append(route)
         reach = [route.xy_m for route in driver_routes]
         members, routes, tracked = list(drivers), list(driver_routes), [True] * len(drivers)
@@ -152,7 +153,8 @@ class RealOracle:
         speed = np.hypot(log.vx_mps[members], log.vy_mps[members])  # (M, T)
         fastest = np.where(log.valid[members], speed, 0.0).max(axis=1)
         num = len(members)
-        return DriverParams(desired_speed_mps=np.clip(fastest, MIN_DESIRED_SPEED_MPS, MAX_ROUTE_SPEED_MPS),
+        least = np.array([MIN_DESIRED_SPEED_MPS.get(int(t), MIN_WALKING_SPEED_MPS) for t in log.agent_type[members]])
+        return DriverParams(desired_speed_mps=np.clip(fastest, least, MAX_ROUTE_SPEED_MPS),
                             **{name: np.full(num, value, np.int64 if name == "reaction_steps" else np.float64)
                                for name, value in MIDDLE_DRIVER.items()})
 

@@ -24,14 +24,14 @@ The scene (`scene_from_womd`):
 - routes (`logged_routes`): every vehicle and cyclist valid "now" gets the route its log follows: the
   lane sequence `scenario.lane_graph.LaneGraph.route_of` matches to its logged path when the logged
   positions lie within `LANE_ROUTE_FIT_M` of it on average, else its logged path itself (smoothed);
-  either runs on straight along its last heading to `ROUTE_AHEAD_M` past "now". So `idm` and the
-  learned reactors (which keep the model's progress and take the path from the route) run on every
-  such agent; pedestrians and agents not valid now have none. Names "<type>-<track id>" (e.g.
-  "vehicle-625").
-
+  pedestrians and other agents valid now get their logged path. Either runs on straight along its last
+  heading to `ROUTE_AHEAD_M` past "now", and is a highway-env lane of its own. So `idm`, the oracle and
+  the learned reactors (which keep the model's progress and take the path from the route) run on every
+  agent valid now; agents not valid now have none. Names "<type>-<track id>" (e.g. "vehicle-625");
 - the oracle (`sim.womd_oracle.RealOracle`, the scene context's `oracle`): any routed agent can be driven
-  by the oracle driver, which perceives the others on their logged paths and yields at the conflict
-  zones between its lane route and their paths, stops at red lights and stop-sign approaches give way.
+  by the oracle driver, which perceives the others on their logged paths, yields at the conflict zones
+  between its route and their paths, stops at red lights, and gives way on stop-sign approaches;
+- reactive traffic (`traffic`): IDM or the oracle drives every moving vehicle and cyclist but the pair.
 
 The drivable area of such a scene (for the off-road check) is `studies.drivable_area.womd_drivable_area`.
 """
@@ -147,6 +147,16 @@ class WomdRoadNetwork(RoadNetwork):
         self._points[index] = np.asarray(points_m, np.float64)
         self._seg_lane = None  # freeze() again
         return index
+
+    def add_route_lane(self, name: str, points_m: np.ndarray, width_m: float) -> LaneIndex:
+        """A lane along a route's (n, 2) centre line, from node "<name>:start" to "<name>:end", for the
+        vehicle that drives it; it joins no other lane and the closest-lane search leaves it out."""
+        pts = clean_polyline(points_m)
+        if pts is None:
+            raise SpecError(f"route {name}: its centre line is too short to drive")
+        start, end = f"{name}:start", f"{name}:end"
+        self.add_lane(start, end, PolyLaneFixedWidth([(float(x), float(y)) for x, y in pts], width=width_m))
+        return (start, end, len(self.graph[start][end]) - 1)
 
     def freeze(self) -> None:
         """Gather the lanes' segments for `get_closest_lane_index`."""
@@ -303,32 +313,36 @@ def _moves_m(tracks: Tracks, agent: int) -> float:
     return float(np.linalg.norm(xy - xy[0], axis=1).max()) if len(xy) else 0.0
 
 
-def logged_routes(tracks: Tracks, road: WomdRoad, graph: LaneGraph, current_index: int) -> tuple[Route | None, ...]:
-    """Each agent's route (see the module docstring): the matched lanes, else its logged path; None for
-    pedestrians and agents not valid now."""
+def logged_routes(tracks: Tracks, road: WomdRoad, graph: LaneGraph,
+                  current_index: int) -> tuple[tuple[Route | None, ...], dict[int, tuple[int, ...]]]:
+    """Each agent's route (see the module docstring): for vehicles and cyclists the matched lanes, else
+    their logged path; for the other agents their logged path; None for agents not valid now. Each route
+    is one highway-env lane of its own (`WomdRoadNetwork.add_route_lane`), so highway-env's IDM steers
+    along the route itself. Also returns, for each lane route, the map lane ids it follows."""
     ci = current_index
     routes: list[Route | None] = []
+    map_lanes: dict[int, tuple[int, ...]] = {}
     for agent in range(tracks.num_agents):
-        if tracks.agent_type[agent] not in ROUTED_TYPES or not tracks.valid[agent, ci]:
+        if not tracks.valid[agent, ci]:
             routes.append(None)
             continue
         here = np.array([tracks.x_m[agent, ci], tracks.y_m[agent, ci]], np.float64)
         heading = float(tracks.heading_rad[agent, ci])
         future = np.stack([tracks.x_m[agent, ci:], tracks.y_m[agent, ci:]], axis=1)[tracks.valid[agent, ci:]]
         past = np.stack([tracks.x_m[agent, :ci], tracks.y_m[agent, :ci]], axis=1)[tracks.valid[agent, :ci]]
-        # (the graph and the road clean lanes alike, `clean_lane`: every lane of a route is a built lane)
-        lanes = graph.route_of(here, heading, future, past, ahead_m=ROUTE_AHEAD_M, behind_m=ROUTE_BEHIND_M)
+        lanes = (graph.route_of(here, heading, future, past, ahead_m=ROUTE_AHEAD_M, behind_m=ROUTE_BEHIND_M)
+                 if tracks.agent_type[agent] in ROUTED_TYPES else None)
         points = graph.polyline(lanes) if lanes else None
         if points is None or float(distances_to_polyline(future, points).mean()) > LANE_ROUTE_FIT_M:
             points, origin = logged_path(tracks, agent, ci), "log"
-            lane_indices = (road.network.get_closest_lane_index(here, heading),)
         else:
-            origin, lane_indices = "lanes", tuple(road.lane_index[lane] for lane in lanes)
+            origin, map_lanes[agent] = "lanes", tuple(lanes)
         points = _extended(points, here, ROUTE_AHEAD_M)
-        spec = RouteSpec(name=f"{agent_name(tracks.agent_type[agent], tracks.track_id[agent])}-{origin}",
-                         lanes=lane_indices, maneuver=_maneuver(points), origin=origin)
-        routes.append(route_through(spec, points))
-    return tuple(routes)
+        name = f"{agent_name(tracks.agent_type[agent], tracks.track_id[agent])}-{origin}"
+        lane = road.network.add_route_lane(name, points, LANE_WIDTH_M)
+        routes.append(route_through(RouteSpec(name=name, lanes=(lane,), maneuver=_maneuver(points), origin=origin),
+                                    points))
+    return tuple(routes), map_lanes
 
 
 def scene_from_womd(scenario: Scenario, *, influencer: int | None = None, reactor: int | None = None,
@@ -371,14 +385,12 @@ def scene_from_womd(scenario: Scenario, *, influencer: int | None = None, reacto
     policies[where[rea]] = reactor_policy
     names = tuple(agent_name(t, i) for t, i in zip(log.agent_type, log.track_id))
     road = build_road(scenario.road)
-    routes = logged_routes(log, road, LaneGraph.from_road(scenario.road), ci)
+    routes, route_lanes = logged_routes(log, road, LaneGraph.from_road(scenario.road), ci)
     if traffic is not PolicyKind.LOG:
         for agent, route in enumerate(routes):
-            if route is not None and agent not in (where[inf], where[rea]) and _moves_m(log, agent) >= TRAFFIC_MOVES_M:
+            if (route is not None and log.agent_type[agent] in ROUTED_TYPES and agent not in (where[inf], where[rea])
+                    and _moves_m(log, agent) >= TRAFFIC_MOVES_M):
                 policies[agent] = traffic
-    lane_of = {index: lane for lane, index in road.lane_index.items()}
-    route_lanes = {agent: tuple(lane_of[i] for i in route.spec.lanes if i in lane_of)
-                   for agent, route in enumerate(routes) if route is not None and route.spec.origin == "lanes"}
     oracle = RealOracle(log, routes, names, scenario.road, route_lanes, scenario.traffic_lights, ci)
     context = SceneContext(road=scenario.road, length_m=log.length_m.astype(np.float32),
                            width_m=log.width_m.astype(np.float32), agent_type=log.agent_type.copy(),
