@@ -9,7 +9,9 @@ each policy, and scored against the reactor's log (`m2i-sim rollout`'s scores): 
 kinematically feasible, ADE / FDE vs the log, and the logged order where the pair has a conflict.
 
     python benchmarks/bench_real_reactors.py [FILES...] [--policies oracle,idm,cv,m2i] [--horizon-s 8]
-                                             [--traffic log|idm|oracle] [--json OUT]
+                                             [--traffic log|idm|oracle] [--reactor paper|plan_aware]
+                                             [--mode clear_of_plans|most_likely] [--replan-hz 2]
+                                             [--route-choice by_modes|given] [--json OUT]
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from m2i_sim.policies.learned import LearnedPolicyConfig, ModeChoice, Reactor, RouteChoice
 from m2i_sim.scenario.types import AgentType
 from m2i_sim.scenario.womd import iter_womd
 from m2i_sim.sim.scene import PolicyKind
@@ -59,6 +62,12 @@ def main() -> None:
     parser.add_argument("--policies", default="oracle,idm,cv,m2i")
     parser.add_argument("--horizon-s", type=float, default=8.0)
     parser.add_argument("--traffic", default="log", choices=["log", "idm", "oracle"])
+    parser.add_argument("--reactor", default=Reactor.PAPER.value, choices=[r.value for r in Reactor])
+    parser.add_argument("--mode", default=ModeChoice.CLEAR_OF_PLANS.value,
+                        choices=[ModeChoice.CLEAR_OF_PLANS.value, ModeChoice.MOST_LIKELY.value])
+    parser.add_argument("--replan-hz", type=float, default=LearnedPolicyConfig.replan_hz)
+    parser.add_argument("--route-choice", default=LearnedPolicyConfig.route_choice.value,
+                        choices=[c.value for c in RouteChoice])
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
     files = args.files or sorted(SHARED.glob("*.tfrecord"))
@@ -69,6 +78,8 @@ def main() -> None:
 
         predictor = M2IPredictor.from_checkpoints()
     config = RolloutConfig()
+    learned = LearnedPolicyConfig(replan_hz=args.replan_hz, mode=ModeChoice(args.mode), reactor=Reactor(args.reactor),
+                                  route_choice=RouteChoice(args.route_choice))
     rows = []
     for path in files:
         for scenario in iter_womd(path):
@@ -79,7 +90,8 @@ def main() -> None:
                                         horizon_s=horizon_steps * scenario.dt_s, traffic=PolicyKind(args.traffic))
                 for kind in kinds:
                     started = time.perf_counter()
-                    scores = rollout_with_reference(scene, kind, config, predictor=predictor).score.as_dict()
+                    run = rollout_with_reference(scene, kind, config, predictor=predictor, learned=learned)
+                    scores = run.score.as_dict()
                     rows.append({"file": path.name, "scenario_id": scenario.scenario_id, "influencer": influencer,
                                  "reactor": reactor, "policy": kind.value, "seconds": time.perf_counter() - started,
                                  **{key: scores.get(key) for key in KEYS}})
@@ -104,7 +116,9 @@ def main() -> None:
         text = " ".join(f"{c:8.3f}" if c is not None else f"{'-':>8}" for c in cells)
         print(f"{name:8} {s['reactors']:8d} {text} {s['with_order']:3d} {s['median_seconds']:6.2f}")
     if args.json:
-        args.json.write_text(json.dumps({"traffic": args.traffic, "horizon_s": args.horizon_s, "summary": summary,
+        args.json.write_text(json.dumps({"traffic": args.traffic, "horizon_s": args.horizon_s, "reactor": args.reactor,
+                                         "mode": args.mode, "replan_hz": args.replan_hz,
+                                         "route_choice": args.route_choice, "summary": summary,
                                          "rows": rows}, indent=1))
 
 

@@ -70,11 +70,11 @@ def _evaluate(args: argparse.Namespace) -> int:
 
 
 def _learned_config(args: argparse.Namespace):
-    from m2i_sim.policies.learned import LearnedPolicyConfig, ModeChoice, Reactor
+    from m2i_sim.policies.learned import LearnedPolicyConfig, ModeChoice, Reactor, RouteChoice
 
     return LearnedPolicyConfig(replan_hz=getattr(args, "replan_hz", 2.0), seed=getattr(args, "seed_modes", 0),
                                mode=ModeChoice(args.mode), gate_by_relation=not args.no_relation_gate,
-                               reactor=Reactor(args.reactor))
+                               reactor=Reactor(args.reactor), route_choice=RouteChoice(args.route_choice))
 
 
 def _add_learned_arguments(parser: argparse.ArgumentParser) -> None:
@@ -86,6 +86,10 @@ def _add_learned_arguments(parser: argparse.ArgumentParser) -> None:
                              "reactor model (reactor.pt), one forward per replan")
     parser.add_argument("--no-relation-gate", action="store_true",
                         help="m2i --reactor paper: always condition on the influencer (skip the relation gate)")
+    parser.add_argument("--route-choice", default="given", choices=("given", "by_modes"),
+                        help="a learned reactor drives its given route (default; on a real scene the one its log "
+                             "follows), or, where the scene offers candidate routes (a real scene: the lane graph's "
+                             "branches from the reactor's lane), the one its chosen mode follows")
 
 
 def _rollout(args: argparse.Namespace) -> int:

@@ -77,3 +77,33 @@ def test_moving_vehicles_match_routes_that_their_logs_follow(shared_scenes):
             matched += 1
             close += float(distances_to_polyline(future, graph.polyline(route)).mean()) <= 1.5
     assert matched >= 20 and close >= 0.85 * matched, (close, matched)
+
+
+@pytest.mark.parametrize("with_successors", [True, False])
+def test_branches_are_the_other_ways_from_the_fork(with_successors):
+    graph = LaneGraph.from_road(fork_map(with_successors))
+    straight = graph.route_of(np.array([10.0, 0.0]), 0.0, None, ahead_m=100.0)
+    assert graph.branches(straight, np.array([10.0, 0.0])) == ((1, 2, 5), (1, 3))  # its own way first
+    assert graph.branches(straight, np.array([10.0, 0.0]), ahead_m=30.0) == ((1, 2, 5),)  # the fork is 40 m ahead
+    assert graph.branches(straight, np.array([60.0, 0.0])) == ((1, 2, 5),)  # past the fork: no other way
+    assert graph.branches((1, 3), np.array([10.0, 0.0]), max_branches=1) == ((1, 3),)
+
+
+def test_branches_of_the_shared_scenes_vehicles(shared_scenes):
+    forks = 0
+    for scene in shared_scenes:
+        graph, t, ci = LaneGraph.from_road(scene.road), scene.tracks, scene.current_index
+        for agent in np.flatnonzero((t.agent_type == AgentType.VEHICLE) & t.valid[:, ci]):
+            here = np.array([t.x_m[agent, ci], t.y_m[agent, ci]], np.float64)
+            route = graph.route_of(here, float(t.heading_rad[agent, ci]))
+            if route is None:
+                continue
+            branches = graph.branches(route, here)
+            assert branches[0] == route and 1 <= len(branches) <= 6
+            lines = [graph.polyline(b) for b in branches]
+            for k, line in enumerate(lines):
+                assert distances_to_polyline(here[None], line)[0] <= 3.5  # each starts where the vehicle is
+                for other in lines[:k]:
+                    assert distances_to_polyline(line, other).mean() > 1.5  # and goes another way
+            forks += len(branches) > 1
+    assert forks >= 10  # urban scenes: many vehicles have a junction within 80 m

@@ -131,6 +131,14 @@ def test_every_vehicle_valid_now_has_a_route_its_log_follows(scene):
     reactor = routes[scene.reactor]
     assert reactor.spec.origin == "lanes" and len(reactor.spec.lanes) == 1  # matched to the lane graph, one lane
     assert scene.network.get_lane(reactor.spec.lanes[0]).length >= reactor.length_m - 2.0  # of its own, along it
+    # the reactor's candidate routes: its own first, then the lane graph's other ways from where it is
+    candidates = scene.context.route_candidates[scene.reactor]
+    assert candidates[0] is reactor and len(candidates) >= 2 and set(scene.context.route_candidates) == {scene.reactor}
+    here = log.xy_m[scene.reactor, ci]
+    for candidate in candidates[1:]:
+        assert candidate.spec.origin == "branch" and candidate.project(here)[1] <= 1.0
+        assert candidate.length_m - candidate.project(here)[0] >= 250.0 - 1.5
+        assert scene.network.get_lane(candidate.spec.lanes[0]).length >= candidate.length_m - 2.0
 
 
 def test_idm_and_the_route_following_m2i_reactor_drive_a_real_scene(scenario):

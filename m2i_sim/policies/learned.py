@@ -40,12 +40,15 @@ from m2i_sim.policies.route_tracking import RouteProgress
 from m2i_sim.policies.types import Observation, PolicyOutput, SceneContext
 from m2i_sim.predict.m2i import ConditionalQuery, M2IPredictor, MarginalQuery
 from m2i_sim.predict.types import AgentPrediction
+from m2i_sim.scenario.synthetic.routes import Route
 from m2i_sim.scenario.types import NUM_FUTURE_STEPS, Relation, RelationLabel, Scenario
 
 MIN_REPLAN_HZ, MAX_REPLAN_HZ = 1.0, 10.0
 CLEARANCE_M = 1.0  # CLEAR_OF_PLANS: margin around the agent's box, metres
 FALLBACK_DECEL_MPS2 = 4.0  # CLEAR_OF_PLANS: the braking of the stop plan tried when no mode is clear ...
 HARD_BRAKE_MPS2 = 7.0  # ... and, when that stop is not clear either, of a harder one (the controller brakes at up to 8)
+ROUTE_SWITCH_M = 1.0  # RouteChoice.BY_MODES: how much closer (mean distance) another candidate must fit a mode,
+ON_ROUTE_M = 1.0  # ... and how close to it the agent must be now (before the fork: a switch is no jump)
 
 
 class ModeChoice(enum.Enum):
@@ -56,6 +59,16 @@ class ModeChoice(enum.Enum):
     # holding the speed along the most likely path, if that stays clear; else the first candidate
     # clear without the margin; else the one whose first contact comes latest
     CLEAR_OF_PLANS = "clear_of_plans"
+
+
+class RouteChoice(enum.Enum):
+    """Which route a learned policy that follows routes drives."""
+
+    GIVEN = "given"  # the scene's route for the agent (`SceneContext.routes`)
+    # where the scene offers candidate routes (`SceneContext.route_candidates`, a real scene's reactor),
+    # each mode drives the candidate its predicted positions follow most closely, so the model's modes
+    # choose the way (the current route kept unless another fits by more than ROUTE_SWITCH_M)
+    BY_MODES = "by_modes"
 
 
 class Reactor(enum.Enum):
@@ -79,6 +92,8 @@ class LearnedPolicyConfig:
       it drives by when: the interactive decision) and take the path from the route, so that
       prediction noise across the lane does not accumulate in the closed loop. False: the raw
       predicted positions.
+    route_choice: with follow_route, the scene's route (default: on a real scene the one its log follows,
+      which a what-if changes the timing on, not the destination) or the candidate route the modes follow.
     """
 
     replan_hz: float = 2.0
@@ -87,6 +102,7 @@ class LearnedPolicyConfig:
     gate_by_relation: bool = True
     follow_route: bool = True
     reactor: Reactor = Reactor.PAPER
+    route_choice: RouteChoice = RouteChoice.GIVEN
 
     def __post_init__(self) -> None:
         if not MIN_REPLAN_HZ <= float(self.replan_hz) <= MAX_REPLAN_HZ:
@@ -95,6 +111,8 @@ class LearnedPolicyConfig:
             raise SpecError(f"mode: expected a ModeChoice, got {self.mode!r}")
         if not isinstance(self.reactor, Reactor):
             raise SpecError(f"reactor: expected a Reactor, got {self.reactor!r}")
+        if not isinstance(self.route_choice, RouteChoice):
+            raise SpecError(f"route_choice: expected a RouteChoice, got {self.route_choice!r}")
 
     def every_steps(self, dt_s: float) -> int:
         return max(1, round(1.0 / (self.replan_hz * dt_s)))
@@ -126,8 +144,11 @@ class LearnedPolicy:
         self.context, self.agent = context, agent
         self.replan_every_steps = self.config.every_steps(context.dt_s)
         self.rng = np.random.default_rng(np.random.SeedSequence([self.config.seed, agent]))
-        self.route = context.routes[agent] if self.config.follow_route else None
-        self.progress: RouteProgress | None = None
+        self.route = context.routes[agent] if self.config.follow_route else None  # the route driven now
+        candidates = context.route_candidates.get(agent, ()) if self.config.route_choice is RouteChoice.BY_MODES else ()
+        self.candidates: tuple[Route, ...] = ((self.route,) + tuple(r for r in candidates if r is not self.route)
+                                              if self.route is not None else ())
+        self.progress: dict[str, RouteProgress] = {}  # by route name
 
     def _scene(self) -> SceneContext:
         """The scene `reset` gave this policy; its `dt_s` is the step of every window and plan."""
@@ -159,29 +180,47 @@ class LearnedPolicy:
             return [drawn] + [k for k in ranked if k != drawn]
         return ranked
 
-    def _plan(self, obs: Observation, future: np.ndarray) -> Plan:
-        """A predicted future (T_f, 2) as a plan from the agent's current state."""
+    def _route_for(self, obs: Observation, future: np.ndarray) -> Route | None:
+        """The route a predicted future (T_f, 2) drives (`RouteChoice.BY_MODES`): of the candidates the agent
+        is on now (within ON_ROUTE_M), the one the positions lie closest to on average, unless the current
+        route fits within ROUTE_SWITCH_M of that."""
+        if len(self.candidates) < 2:
+            return self.route
+        x, y, _, _ = obs.state(self.agent)
+        best, best_fit, current_fit = self.route, np.inf, np.inf
+        for route in self.candidates:
+            if route is not self.route and abs(self._route_progress(obs, route).project(x, y)[1]) > ON_ROUTE_M:
+                continue
+            fit_m = float(route.project(future)[1].mean())
+            if route is self.route:
+                current_fit = fit_m
+            if fit_m < best_fit:
+                best, best_fit = route, fit_m
+        return self.route if current_fit <= best_fit + ROUTE_SWITCH_M else best
+
+    def _plan(self, obs: Observation, future: np.ndarray) -> tuple[Plan, Route | None]:
+        """A predicted future (T_f, 2) as a plan from the agent's current state, and the route it drives."""
         dt = self._scene().dt_s
         x, y, heading, _ = obs.state(self.agent)
         t = obs.t_s + dt * np.arange(future.shape[0] + 1)
         path = np.concatenate([[[x, y]], future])  # (T_f + 1, 2)
-        if self.route is None:
-            return Plan.from_positions(t, path, heading0_rad=heading)
+        route = self._route_for(obs, future)
+        if route is None:
+            return Plan.from_positions(t, path, heading0_rad=heading), None
         step_m = np.linalg.norm(np.diff(path, axis=0), axis=1)  # (T_f,) the model's progress per step
         # Sample noise of the predicted positions is not driving: smooth the speeds over 0.5 s.
         speed = np.convolve(np.pad(step_m / dt, (2, 2), mode="edge"), np.ones(5) / 5, mode="valid")
-        return self._route_plan(obs, t, speed)
+        return self._route_plan(obs, t, speed, route), route
 
-    def _route_plan(self, obs: Observation, t_s: np.ndarray, speed_mps: np.ndarray) -> Plan:
-        """The plan that drives the route from here at `speed_mps` ((T_f,), one per step after now)."""
-        assert self.route is not None
+    def _route_plan(self, obs: Observation, t_s: np.ndarray, speed_mps: np.ndarray, route: Route) -> Plan:
+        """The plan that drives `route` from here at `speed_mps` ((T_f,), one per step after now)."""
         dt = float(t_s[1] - t_s[0])
-        s = np.minimum(self._route_progress(obs).s_m + np.concatenate([[0.0], np.cumsum(speed_mps * dt)]),
-                       self.route.length_m)  # (T_f + 1,)
-        px, py, ph = self.route.pose_at(s)
+        s = np.minimum(self._route_progress(obs, route).s_m + np.concatenate([[0.0], np.cumsum(speed_mps * dt)]),
+                       route.length_m)  # (T_f + 1,)
+        px, py, ph = route.pose_at(s)
         return Plan(t_s, px, py, ph, np.concatenate([speed_mps[:1], speed_mps]))
 
-    def _route_progress(self, obs: Observation) -> RouteProgress:
+    def _route_progress(self, obs: Observation, route: Route) -> RouteProgress:
         """The agent's progress along its route (the first projection searches the whole route, later
         ones near the last, at each replan).
 
@@ -190,25 +229,25 @@ class LearnedPolicy:
         between two replans than `route_tracking.AHEAD_WINDOW_M` (faster than 24 m/s at 2 Hz), and
         the plans start there. Reading the loop's instead changes those rollouts (braking_lead,
         cut_in_ahead, onramp_merge), so it is a behaviour change of its own, not a refactor."""
-        assert self.route is not None
-        if self.progress is None:
+        progress = self.progress.get(route.spec.name)
+        if progress is None:
             x, y, _, _ = obs.state(self.agent)
-            self.progress = RouteProgress(self.route, float(self.route.project(np.array([x, y]))[0]))
-        return self.progress
+            progress = self.progress[route.spec.name] = RouteProgress(route, float(route.project(np.array([x, y]))[0]))
+        return progress
 
-    def _fallback_plans(self, obs: Observation, along: Plan) -> list[tuple[str, Plan]]:
+    def _fallback_plans(self, obs: Observation, along: Plan, route: Route | None) -> list[tuple[str, Plan]]:
         """What CLEAR_OF_PLANS tries when no predicted mode stays clear: braking to a stop at
         FALLBACK_DECEL_MPS2 (yield), then at HARD_BRAKE_MPS2, then holding the current speed (go),
-        all along the route (or the path of `along`, the most likely mode, where the agent has no
-        route)."""
+        all along `route`, the most likely mode's (or the path of `along`, that mode's plan, where the
+        agent has no route)."""
         _, _, _, v0 = obs.state(self.agent)
         times = along.t_s  # (T_f + 1,), now first
         mid_s = 0.5 * (times[1:] + times[:-1]) - times[0]  # (T_f,) the middle of each step, from now
         profiles = (("stop", np.maximum(v0 - FALLBACK_DECEL_MPS2 * mid_s, 0.0)),
                     ("hard_stop", np.maximum(v0 - HARD_BRAKE_MPS2 * mid_s, 0.0)),
                     ("hold_speed", np.full_like(mid_s, v0)))  # speeds over each step (T_f,)
-        if self.route is not None:
-            return [(name, self._route_plan(obs, times, speed)) for name, speed in profiles]
+        if route is not None:
+            return [(name, self._route_plan(obs, times, speed, route)) for name, speed in profiles]
         return [(name, along_path(along, times, np.concatenate([[0.0], np.cumsum(speed * np.diff(times))]),
                                   np.concatenate([speed[:1], speed]))) for name, speed in profiles]
 
@@ -227,34 +266,41 @@ class LearnedPolicy:
         return float(times[int(np.argmax(hit))] - obs.t_s) if hit.any() else np.inf
 
     def _clear_of_plans(self, obs: Observation, prediction: AgentPrediction,
-                        order: list[int]) -> tuple[int, str | None, Plan]:
-        """CLEAR_OF_PLANS: (mode, fallback name or None, plan). The first candidate in `order` (then
-        the fallbacks) that stays clear of the influencer's plan with the margin; else the first that
-        stays clear of it without the margin; else the one whose first contact comes latest."""
-        plans: list[tuple[int, str | None, Plan]] = []
+                        order: list[int]) -> tuple[int, str | None, Plan, Route | None]:
+        """CLEAR_OF_PLANS: (mode, fallback name or None, plan, its route). The first candidate in `order`
+        (then the fallbacks) that stays clear of the influencer's plan with the margin; else the first
+        that stays clear of it without the margin; else the one whose first contact comes latest."""
+        plans: list[tuple[int, str | None, Plan, Route | None]] = []
         for k in order:
-            plans.append((k, None, self._plan(obs, prediction.trajectories[k])))
+            plans.append((k, None, *self._plan(obs, prediction.trajectories[k])))
             if np.isinf(self._first_conflict_s(obs, plans[-1][2])):
                 return plans[-1]
-        for name, candidate in self._fallback_plans(obs, plans[0][2]):
-            plans.append((order[0], name, candidate))
+        first_route = plans[0][3]
+        for name, candidate in self._fallback_plans(obs, plans[0][2], first_route):
+            plans.append((order[0], name, candidate, first_route))
             if np.isinf(self._first_conflict_s(obs, candidate)):
                 return plans[-1]
-        contact_s = [self._first_conflict_s(obs, candidate, clearance_m=0.0) for _, _, candidate in plans]
+        contact_s = [self._first_conflict_s(obs, candidate, clearance_m=0.0) for _, _, candidate, _ in plans]
         return plans[int(np.argmax(contact_s))]  # the first of the latest (all clear: the first clear one)
 
     def finish(self, obs: Observation, prediction: AgentPrediction, debug: dict) -> PolicyOutput:
         """The plan from the model's samples (scene frame, the 80 steps after now)."""
         if self.route is not None:
             x, y, _, _ = obs.state(self.agent)
-            self._route_progress(obs).update(x, y)
+            self._route_progress(obs, self.route)  # (made here the first time)
+            for progress in self.progress.values():
+                progress.update(x, y)
         order = self._order(prediction)
         if self.config.mode is ModeChoice.CLEAR_OF_PLANS and self.sees_plans:
-            chosen, fallback, plan = self._clear_of_plans(obs, prediction, order)
+            chosen, fallback, plan, route = self._clear_of_plans(obs, prediction, order)
         else:
-            chosen, fallback, plan = order[0], None, self._plan(obs, prediction.trajectories[order[0]])
+            chosen, fallback = order[0], None
+            plan, route = self._plan(obs, prediction.trajectories[order[0]])
+        self.route = route
         debug = dict(debug, chosen=chosen, fallback=fallback, modes_xy_m=prediction.trajectories,
                      mode_log_probs=prediction.log_probs)
+        if route is not None and len(self.candidates) > 1:
+            debug["route"] = route.spec.name
         return PolicyOutput(plan, debug)
 
 

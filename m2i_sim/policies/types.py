@@ -103,6 +103,9 @@ class SceneContext:
       synthetic:   route tables and setup when the scene comes from the synthetic families, else None.
       oracle:      what the oracle driver needs to drive agents of this scene (the synthetic routes, or a
                    real scene's worlds made from its lane routes and logs), or None where it cannot.
+      route_candidates: agent -> the routes it could take from where it is now, its own (`routes`) first,
+                   where the scene offers a choice (a real scene's reactor: the branches of the lane graph);
+                   a learned policy may drive the one its model's modes follow.
     """
 
     road: RoadMap
@@ -114,6 +117,7 @@ class SceneContext:
     current_index: int
     synthetic: SyntheticRoutes | None = None
     oracle: OracleWorlds | None = None
+    route_candidates: Mapping[int, tuple[Route, ...]] = dataclasses.field(default_factory=dict)
 
     @property
     def num_agents(self) -> int:

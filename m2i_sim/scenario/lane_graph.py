@@ -14,6 +14,11 @@ the branch that stays closest to the logged positions not yet covered, and where
 left (or never had), the straightest one. It goes on until the route runs `ahead_m` past the vehicle or
 reaches a dead end, and walks the predecessors back for `behind_m` the same way. A lane change in the
 log is not followed (the route keeps the lane it started on where no fork leads to the new one).
+
+`LaneGraph.branches(route, xy_m)`: the other ways a vehicle on `route` could go from where it is: the
+route's lanes up to the one under the vehicle, then every lane sequence the successors allow within
+`BRANCH_AHEAD_M` (the next junction or two), each run on by its straightest successors to as far as the
+route reaches; at most `MAX_BRANCHES`, the given route first.
 """
 
 from __future__ import annotations
@@ -34,6 +39,9 @@ MATCH_HEADING_RAD = np.deg2rad(60.0)
 HEADING_WEIGHT_M = 2.0  # metres of distance one radian of heading difference is worth when matching
 COVERED_M = 2.0  # a logged position this close to the route so far is explained by it
 FORK_POINTS = 20  # how many uncovered logged positions judge a fork
+BRANCH_AHEAD_M = 80.0  # `branches`: forks this far ahead of the vehicle are taken both ways
+MAX_BRANCHES = 6
+SAME_WAY_M = 1.5  # `branches`: a branch whose centre line lies this close to one found (on average) is dropped
 
 
 def clean_lane(points: np.ndarray) -> np.ndarray | None:
@@ -185,6 +193,39 @@ class LaneGraph:
             route.insert(0, prev)
             back += self._length(prev)
         return tuple(route)
+
+    def branches(self, route: tuple[int, ...], xy_m: np.ndarray, ahead_m: float = BRANCH_AHEAD_M,
+                 max_branches: int = MAX_BRANCHES) -> tuple[tuple[int, ...], ...]:
+        """The lane sequences a vehicle at `xy_m` on `route` could drive (see the module docstring): `route`
+        first, then the others in the order a depth-first walk of the forks meets them (straightest branch
+        first), none the same way as one before it (within `SAME_WAY_M` on average)."""
+        here = np.asarray(xy_m, np.float64)
+        now = int(np.argmin([float(distances_to_polyline(here[None], self.lanes[lane])[0]) for lane in route]))
+        reach_m = self._remaining(route[now], here) + sum(self._length(lane) for lane in route[now + 1:])
+        found: list[tuple[int, ...]] = [tuple(route)]
+
+        def walk(lanes: list[int], along_m: float) -> None:
+            if len(found) >= max_branches:
+                return
+            options = [o for o in self.successors[lanes[-1]] if o not in lanes]
+            if along_m >= ahead_m or not options:
+                if tuple(route[:len(lanes)]) == tuple(lanes):
+                    return  # the way `route` itself goes
+                while along_m < reach_m:  # run on by the straightest successor
+                    nxt = self._choose(self.successors[lanes[-1]], lanes, np.zeros((0, 2)), forward=True)
+                    if nxt is None:
+                        break
+                    lanes, along_m = lanes + [nxt], along_m + self._length(nxt)
+                line = self.polyline(tuple(lanes))
+                if all(float(distances_to_polyline(line, self.polyline(other)).mean()) > SAME_WAY_M for other in found):
+                    found.append(tuple(lanes))  # (not a lane beside one found: the same way)
+                return
+            first = self._choose(tuple(options), lanes, np.zeros((0, 2)), forward=True)
+            for option in [first] + [o for o in options if o != first]:
+                walk(lanes + [option], along_m + self._length(option))
+
+        walk(list(route[:now + 1]), self._remaining(route[now], here))
+        return tuple(found[:max_branches])
 
     def polyline(self, route: tuple[int, ...]) -> np.ndarray:
         """(n, 2) the centre line of a lane sequence (shared end points once)."""

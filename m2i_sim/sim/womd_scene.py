@@ -31,7 +31,10 @@ The scene (`scene_from_womd`):
 - the oracle (`sim.womd_oracle.RealOracle`, the scene context's `oracle`): any routed agent can be driven
   by the oracle driver, which perceives the others on their logged paths, yields at the conflict zones
   between its route and their paths, stops at red lights, and gives way on stop-sign approaches;
-- reactive traffic (`traffic`): IDM or the oracle drives every moving vehicle and cyclist but the pair.
+- reactive traffic (`traffic`): IDM or the oracle drives every moving vehicle and cyclist but the pair;
+- the reactor's candidate routes (`branch_routes`, the scene context's `route_candidates`): its own and
+  the other branches of the lane graph from its lane now, among which a learned reactor picks the one its
+  model's modes follow (`policies.learned.RouteChoice`).
 
 The drivable area of such a scene (for the off-road check) is `studies.drivable_area.womd_drivable_area`.
 """
@@ -345,6 +348,25 @@ def logged_routes(tracks: Tracks, road: WomdRoad, graph: LaneGraph,
     return tuple(routes), map_lanes
 
 
+def branch_routes(tracks: Tracks, road: WomdRoad, graph: LaneGraph, current_index: int, agent: int,
+                  route: Route, lanes: tuple[int, ...] | None) -> tuple[Route, ...]:
+    """The routes `agent` could take from where it is now: its own `route` first, then the other branches
+    of the lane graph from its lane (`LaneGraph.branches`), each run on straight to `ROUTE_AHEAD_M` and a
+    highway-env lane of its own. Only `route` where it follows its logged path (`lanes` is None)."""
+    if lanes is None:
+        return (route,)
+    ci = current_index
+    here = np.array([tracks.x_m[agent, ci], tracks.y_m[agent, ci]], np.float64)
+    out = [route]
+    for k, branch in enumerate(graph.branches(lanes, here)[1:], start=1):
+        points = _extended(graph.polyline(branch), here, ROUTE_AHEAD_M)
+        name = f"{agent_name(tracks.agent_type[agent], tracks.track_id[agent])}-branch{k}"
+        lane = road.network.add_route_lane(name, points, LANE_WIDTH_M)
+        out.append(route_through(RouteSpec(name=name, lanes=(lane,), maneuver=_maneuver(points), origin="branch"),
+                                 points))
+    return tuple(out)
+
+
 def scene_from_womd(scenario: Scenario, *, influencer: int | None = None, reactor: int | None = None,
                     horizon_s: float = DEFAULT_HORIZON_S, reactor_policy: PolicyKind = PolicyKind.M2I,
                     traffic: PolicyKind = PolicyKind.LOG, name: str | None = None,
@@ -385,7 +407,9 @@ def scene_from_womd(scenario: Scenario, *, influencer: int | None = None, reacto
     policies[where[rea]] = reactor_policy
     names = tuple(agent_name(t, i) for t, i in zip(log.agent_type, log.track_id))
     road = build_road(scenario.road)
-    routes, route_lanes = logged_routes(log, road, LaneGraph.from_road(scenario.road), ci)
+    graph = LaneGraph.from_road(scenario.road)
+    routes, route_lanes = logged_routes(log, road, graph, ci)
+    reactor_routes = branch_routes(log, road, graph, ci, where[rea], routes[where[rea]], route_lanes.get(where[rea]))
     if traffic is not PolicyKind.LOG:
         for agent, route in enumerate(routes):
             if (route is not None and log.agent_type[agent] in ROUTED_TYPES and agent not in (where[inf], where[rea])
@@ -394,7 +418,8 @@ def scene_from_womd(scenario: Scenario, *, influencer: int | None = None, reacto
     oracle = RealOracle(log, routes, names, scenario.road, route_lanes, scenario.traffic_lights, ci)
     context = SceneContext(road=scenario.road, length_m=log.length_m.astype(np.float32),
                            width_m=log.width_m.astype(np.float32), agent_type=log.agent_type.copy(),
-                           routes=routes, dt_s=dt, current_index=ci, synthetic=None, oracle=oracle)
+                           routes=routes, dt_s=dt, current_index=ci, synthetic=None, oracle=oracle,
+                           route_candidates={where[rea]: reactor_routes})
     return SimScene(name=name or scenario.scenario_id, context=context,
                     network=road.network, history=history,
                     influencer=where[inf], reactor=where[rea], influencer_plan=plan,
