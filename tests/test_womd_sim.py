@@ -25,6 +25,7 @@ from m2i_sim.sim.spec import load_spec
 from m2i_sim.sim.types import RolloutConfig
 from m2i_sim.sim.womd_scene import (
     LANE_WIDTH_M,
+    RouteLane,
     build_road,
     scene_from_womd,
     womd_scenario,
@@ -293,3 +294,21 @@ def test_rollout_command_on_a_real_scene_uses_the_log_as_reference(tmp_path, cap
     metrics = json.loads(out.read_text())["metrics"]
     assert metrics["reactor_offroad"] is not None and metrics["fidelity_ade_m"] > 0.0
     assert isinstance(metrics["reactor_offroad_wosac"], bool)  # WOSAC's definition beside the default
+
+
+def test_a_route_lane_locates_positions_on_a_route_that_turns_back():
+    """A U-turn route: 100 m east, a half circle of 10 m radius, 100 m west (highway-env's own polyline lane
+    puts a car 1 m left of the first leg at 221 m, 19 m to the side)."""
+    phase = np.linspace(-np.pi / 2, np.pi / 2, 32)[1:-1]
+    points = np.concatenate([np.stack([np.linspace(0.0, 100.0, 11), np.zeros(11)], axis=1),
+                             np.stack([100.0 + 10.0 * np.cos(phase), 10.0 + 10.0 * np.sin(phase)], axis=1),
+                             np.stack([np.linspace(100.0, 0.0, 11), np.full(11, 20.0)], axis=1)])
+    lane = RouteLane(points, 4.0)
+    for s_m in (0.0, 5.0, 50.0, 99.0, 115.0, 131.0, 200.0, lane.length):
+        lon, lat = lane.local_coordinates(lane.position(s_m, 0.0))
+        assert lon == pytest.approx(s_m, abs=1e-6) and lat == pytest.approx(0.0, abs=1e-6)
+    assert lane.local_coordinates(np.array([10.0, 1.0])) == pytest.approx((10.0, 1.0))  # left of the first leg
+    assert lane.local_coordinates(np.array([10.0, 19.0])) == pytest.approx((lane.length - 10.0, 1.0))  # and the last
+    assert lane.local_coordinates(np.array([-5.0, 0.5])) == pytest.approx((-5.0, 0.5))  # before the start
+    assert lane.local_coordinates(np.array([-5.0, 20.0])) == pytest.approx((lane.length + 5.0, 0.0))  # past the end
+    assert lane.on_lane(np.array([30.0, 1.5])) and not lane.on_lane(np.array([30.0, 10.0]))

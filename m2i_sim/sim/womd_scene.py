@@ -128,6 +128,36 @@ class _Nodes:
         return f"{lane}:{'end' if side else 'start'}"
 
 
+class RouteLane(PolyLaneFixedWidth):
+    """A route's centre line as a highway-env lane, whose Frenet coordinates come from the nearest point of
+    the centre line.
+
+    highway-env's polyline lane walks its 1 m samples back from the end and takes the first one the
+    position lies ahead of: right on a lane that never turns back, far off on an urban route that turns
+    through 90 degrees or more, where a late sample can lie "behind" a position near the start (a car at
+    the start of a 330 m route was put at 419 m, 83 m to the side, and IDM steered it off the road)."""
+
+    def __init__(self, points_m: np.ndarray, width_m: float) -> None:
+        super().__init__([(float(x), float(y)) for x, y in points_m], width=width_m)
+        self._starts_m = np.asarray(points_m, np.float64)[:-1]  # (n - 1, 2) segment starts
+        steps = np.diff(np.asarray(points_m, np.float64), axis=0)
+        self._seg_m = np.linalg.norm(steps, axis=1)  # (n - 1,)
+        self._unit = steps / self._seg_m[:, None]
+        self._s_start_m = np.concatenate([[0.0], np.cumsum(self._seg_m)[:-1]])
+
+    def local_coordinates(self, position: np.ndarray) -> tuple[float, float]:
+        rel = np.asarray(position, np.float64)[:2] - self._starts_m  # (n - 1, 2)
+        along = rel[:, 0] * self._unit[:, 0] + rel[:, 1] * self._unit[:, 1]
+        on = np.clip(along, 0.0, self._seg_m)
+        gap = rel - on[:, None] * self._unit
+        k = int(np.argmin(gap[:, 0] ** 2 + gap[:, 1] ** 2))
+        last = len(self._seg_m) - 1
+        past_end = (k == 0 and along[k] < 0.0) or (k == last and along[k] > self._seg_m[k])
+        lon = self._s_start_m[k] + (along[k] if past_end else on[k])  # run on straight past either end
+        lat = self._unit[k, 0] * rel[k, 1] - self._unit[k, 1] * rel[k, 0]  # left of the lane > 0
+        return float(lon), float(lat)
+
+
 class WomdRoadNetwork(RoadNetwork):
     """A `RoadNetwork` whose closest-lane search is one numpy pass over every lane segment.
 
@@ -158,7 +188,7 @@ class WomdRoadNetwork(RoadNetwork):
         if pts is None:
             raise SpecError(f"route {name}: its centre line is too short to drive")
         start, end = f"{name}:start", f"{name}:end"
-        self.add_lane(start, end, PolyLaneFixedWidth([(float(x), float(y)) for x, y in pts], width=width_m))
+        self.add_lane(start, end, RouteLane(pts, width_m))
         return (start, end, len(self.graph[start][end]) - 1)
 
     def freeze(self) -> None:
