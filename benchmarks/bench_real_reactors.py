@@ -6,7 +6,8 @@ each vehicle or cyclist that is valid now and over the whole horizon and moves a
 the scene is rolled out with that vehicle as the reactor (the influencer: the scene's interacting-pair
 influencer, or its partner when the vehicle is that influencer; every other agent replays its log) under
 each policy, and scored against the reactor's log (`m2i-sim rollout`'s scores): collided, off-road,
-kinematically feasible, ADE / FDE vs the log, and the logged order where the pair has a conflict.
+kinematically feasible, ADE / FDE vs the log, and the logged order where the pair has a conflict; and
+for each collision who the reactor first touched (`first_contact`: a car ahead, a follower behind).
 
     python benchmarks/bench_real_reactors.py [FILES...] [--policies oracle,idm,cv,m2i] [--horizon-s 8]
                                              [--traffic log|idm|oracle] [--reactor paper|plan_aware]
@@ -17,6 +18,7 @@ kinematically feasible, ADE / FDE vs the log, and the logged order where the pai
 from __future__ import annotations
 
 import argparse
+import collections
 import json
 import time
 from pathlib import Path
@@ -54,6 +56,24 @@ def reactors(scenario, horizon_steps: int) -> list[tuple[int, int]]:
         track = int(tracks.track_id[agent])
         pairs.append((partner if track == influencer else influencer, track))
     return pairs
+
+
+def first_contact(result, reactor: int) -> dict | None:
+    """The reactor's first collision: with whom (name, what drives it), where the other was (ahead,
+    behind or beside, along the reactor's heading then) and when (s after now); None without one."""
+    hits = [e for e in result.events if e.kind.value == "collision" and reactor in e.agents]
+    if not hits:
+        return None
+    step = hits[0].step
+    other = next(a for a in hits[0].agents if a != reactor)
+    t = result.tracks
+    heading = t.heading_rad[reactor, step]
+    along_m = ((t.x_m[other, step] - t.x_m[reactor, step]) * np.cos(heading)
+               + (t.y_m[other, step] - t.y_m[reactor, step]) * np.sin(heading))
+    where = "ahead" if along_m > 1.0 else "behind" if along_m < -1.0 else "beside"
+    who = "influencer" if other == result.influencer else result.policies[other]
+    return {"with": result.names[other], "driven_by": who, "where": where,
+            "t_s": round((step - result.current_index) * result.dt_s, 2)}
 
 
 def main() -> None:
@@ -94,7 +114,8 @@ def main() -> None:
                     scores = run.score.as_dict()
                     rows.append({"file": path.name, "scenario_id": scenario.scenario_id, "influencer": influencer,
                                  "reactor": reactor, "policy": kind.value, "seconds": time.perf_counter() - started,
-                                 **{key: scores.get(key) for key in KEYS}})
+                                 **{key: scores.get(key) for key in KEYS},
+                                 "first_contact": first_contact(run.result, scene.reactor)})
                     print(json.dumps(rows[-1]), flush=True)
     summary = {}
     for kind in kinds:
@@ -108,13 +129,17 @@ def main() -> None:
             "ade_vs_log_m": float(np.mean([r["fidelity_ade_m"] for r in mine])) if mine else None,
             "fde_vs_log_m": float(np.mean([r["fidelity_fde_m"] for r in mine])) if mine else None,
             "logged_order": float(np.mean(ordered)) if ordered else None, "with_order": len(ordered),
-            "median_seconds": float(np.median([r["seconds"] for r in mine])) if mine else None}
+            "median_seconds": float(np.median([r["seconds"] for r in mine])) if mine else None,
+            "first_contacts": dict(collections.Counter(f"{c['driven_by']} {c['where']}" for c in
+                                                       (r["first_contact"] for r in mine) if c))}
     print(f"{'policy':8} {'reactors':>8} {'collides':>8} {'off-road':>8} {'feasible':>8} {'ADE m':>7} {'FDE m':>7} "
           f"{'order':>6} {'n':>3} {'s/run':>6}")
     for name, s in summary.items():
         cells = [s["collides"], s["off_road"], s["feasible"], s["ade_vs_log_m"], s["fde_vs_log_m"], s["logged_order"]]
         text = " ".join(f"{c:8.3f}" if c is not None else f"{'-':>8}" for c in cells)
         print(f"{name:8} {s['reactors']:8d} {text} {s['with_order']:3d} {s['median_seconds']:6.2f}")
+    for name, s in summary.items():
+        print(f"{name}: first contacts (what drives the other agent, where it was) {s['first_contacts']}")
     if args.json:
         args.json.write_text(json.dumps({"traffic": args.traffic, "horizon_s": args.horizon_s, "reactor": args.reactor,
                                          "mode": args.mode, "replan_hz": args.replan_hz,

@@ -168,3 +168,24 @@ def test_a_sweep_on_a_real_scene_with_the_oracle_writes_its_outputs_and_checks_t
     assert list((tmp_path / "out" / "plots").glob("*.png"))
     assert "the oracle on this real map, under the logged plan, reproduces the log's outcome" in \
         (tmp_path / "out" / "report.md").read_text()
+
+
+@pytest.mark.parametrize("family", list(Family))
+def test_idm_and_the_oracle_drive_every_layout_read_as_a_real_scene(family):
+    """A generated scene of each synthetic family read the way a WOMD scene is (its map's lanes and edges,
+    its tracks as the log): routes come from the lane graph, and IDM and the oracle drive the reactor
+    with reactive traffic around it, on a roundabout and a ramp as on the shared files' junctions."""
+    from m2i_sim.scenario.synthetic.generator import generate_scene
+
+    scenario, _ = generate_scene(family, np.random.default_rng(7), scene_seed=7)
+    scene = scene_from_womd(scenario, horizon_s=4.0, traffic=PolicyKind.ORACLE)
+    assert scene.context.routes[scene.reactor] is not None
+    for kind in (PolicyKind.IDM, PolicyKind.ORACLE):
+        result = rollout(scene, make_policies(scene, kind))
+        assert result.policies[scene.reactor] == kind.value
+        future = result.tracks.since(result.current_index)
+        assert np.isfinite(future.xy_m[future.valid]).all()
+        moved_m = np.linalg.norm(future.xy_m[scene.reactor, -1] - future.xy_m[scene.reactor, 0])
+        logged_m = np.linalg.norm(scene.log.xy_m[scene.reactor, scene.current_index + 40]
+                                  - scene.log.xy_m[scene.reactor, scene.current_index])
+        assert moved_m >= 0.3 * logged_m - 1.0  # it drives on (it does not stall where the log drove)
