@@ -3,8 +3,9 @@
 At each replan the policy turns the live history into the same 11-step `Scenario` window the
 training data uses (`features.window_from_states`), asks the model for N future samples, picks one
 (`ModeChoice`: by default the most likely one whose footprint stays clear of the influencer's plan,
-and when none does, braking to a stop or holding the speed if that stays clear; or simply the most
-likely; or one sampled, seeded) and returns it as a `Plan`.
+and, with `clear_of_leaders`, behind the agents ahead on its route, and when none does, braking to a
+stop or holding the speed if that stays clear; or simply the most likely; or one sampled, seeded) and
+returns it as a `Plan`.
 
 The `m2i` reactor conditions on its influencer's current plan: the 80 future positions the plan
 says the influencer will take from now. Two reactors answer (`Reactor`):
@@ -40,7 +41,7 @@ from m2i_sim.policies.route_tracking import RouteProgress
 from m2i_sim.policies.types import Observation, PolicyOutput, SceneContext
 from m2i_sim.predict.m2i import ConditionalQuery, M2IPredictor, MarginalQuery
 from m2i_sim.predict.types import AgentPrediction
-from m2i_sim.scenario.synthetic.routes import Route
+from m2i_sim.scenario.synthetic.routes import ROUTE_STEP_M, Route
 from m2i_sim.scenario.types import NUM_FUTURE_STEPS, Relation, RelationLabel, Scenario
 
 MIN_REPLAN_HZ, MAX_REPLAN_HZ = 1.0, 10.0
@@ -49,6 +50,13 @@ FALLBACK_DECEL_MPS2 = 4.0  # CLEAR_OF_PLANS: the braking of the stop plan tried 
 HARD_BRAKE_MPS2 = 7.0  # ... and, when that stop is not clear either, of a harder one (the controller brakes at up to 8)
 ROUTE_SWITCH_M = 1.0  # RouteChoice.BY_MODES: how much closer (mean distance) another candidate must fit a mode,
 ON_ROUTE_M = 1.0  # ... and how close to it the agent must be now (before the fork: a switch is no jump)
+# clear_of_leaders: an agent is ahead on the route when it lies within LEADER_LATERAL_M of the route,
+# up to LEADER_AHEAD_M ahead, heading along it (within LEADER_HEADING_RAD) or standing (under
+# STANDING_MPS); it is taken to go on at its speed along the route now
+LEADER_LATERAL_M = 1.5
+LEADER_AHEAD_M = 80.0
+LEADER_HEADING_RAD = np.pi / 4
+STANDING_MPS = 1.0
 
 
 class ModeChoice(enum.Enum):
@@ -57,7 +65,8 @@ class ModeChoice(enum.Enum):
     # the highest-scoring sample whose footprint, with a margin, stays clear of the influencer's plan
     # (the one plan the reactor is given); if none does, braking to a stop (gently, then hard) or
     # holding the speed along the most likely path, if that stays clear; else the first candidate
-    # clear without the margin; else the one whose first contact comes latest
+    # clear without the margin; else the one whose first contact comes latest. With
+    # LearnedPolicyConfig.clear_of_leaders, "clear" also means behind the agents ahead on its route.
     CLEAR_OF_PLANS = "clear_of_plans"
 
 
@@ -94,6 +103,10 @@ class LearnedPolicyConfig:
       predicted positions.
     route_choice: with follow_route, the scene's route (default: on a real scene the one its log follows,
       which a what-if changes the timing on, not the destination) or the candidate route the modes follow.
+    clear_of_leaders: CLEAR_OF_PLANS with a route: a plan is clear only if it also stays behind the
+      agents ahead on its route (others than the influencer, whose plan it has), each taken at constant
+      speed along the route, with the margin (or the gap it has now, if smaller). Their plans are not
+      given, so the conditional model's context is the one place they enter otherwise.
     """
 
     replan_hz: float = 2.0
@@ -103,6 +116,7 @@ class LearnedPolicyConfig:
     follow_route: bool = True
     reactor: Reactor = Reactor.PAPER
     route_choice: RouteChoice = RouteChoice.GIVEN
+    clear_of_leaders: bool = True
 
     def __post_init__(self) -> None:
         if not MIN_REPLAN_HZ <= float(self.replan_hz) <= MAX_REPLAN_HZ:
@@ -251,19 +265,62 @@ class LearnedPolicy:
         return [(name, along_path(along, times, np.concatenate([[0.0], np.cumsum(speed * np.diff(times))]),
                                   np.concatenate([speed[:1], speed]))) for name, speed in profiles]
 
-    def _first_conflict_s(self, obs: Observation, plan: Plan, clearance_m: float = CLEARANCE_M) -> float:
+    def _leaders(self, obs: Observation, route: Route) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The agents ahead on `route` now (see LEADER_*): their arc lengths along it (L,), speeds along
+        it (L,), clipped at 0, and the gaps (L,) between their boxes and this agent's along it."""
+        c, t = self._scene(), obs.tracks
+        others = t.valid[:, -1].copy()
+        others[self.agent] = False
+        if obs.influencer is not None:
+            others[obs.influencer] = False
+        index = np.flatnonzero(others)
+        if not len(index):
+            return np.zeros(0), np.zeros(0), np.zeros(0)
+        xy = np.stack([t.x_m[index, -1], t.y_m[index, -1]], axis=1).astype(np.float64)  # (N, 2)
+        s_m, off_m = route.project(xy)  # to the nearest route point (ROUTE_STEP_M apart), then along its segments
+        for k in np.flatnonzero(off_m <= LEADER_LATERAL_M + ROUTE_STEP_M):
+            s_m[k], lateral = RouteProgress(route, float(s_m[k])).project(float(xy[k, 0]), float(xy[k, 1]))
+            off_m[k] = abs(lateral)
+        s_self = self._route_progress(obs, route).s_m
+        _, _, heading = route.pose_at(s_m)
+        turn = np.abs(np.angle(np.exp(1j * (t.heading_rad[index, -1] - heading))))
+        speed = np.hypot(t.vx_mps[index, -1], t.vy_mps[index, -1])
+        gap_m = s_m - s_self - 0.5 * (c.length_m[self.agent] + c.length_m[index])
+        keep = ((s_m > s_self) & (s_m - s_self <= LEADER_AHEAD_M) & (off_m <= LEADER_LATERAL_M) & (gap_m > 0.0)
+                & ((turn <= LEADER_HEADING_RAD) | (speed < STANDING_MPS)))
+        return s_m[keep], np.maximum(speed * np.cos(turn), 0.0)[keep], gap_m[keep]
+
+    def _first_leader_conflict_s(self, obs: Observation, plan: Plan, route: Route | None,
+                                 clearance_m: float) -> float:
+        """When the plan first comes closer than `clearance_m` (or than its gap now, if smaller) behind
+        an agent ahead on its route going on at constant speed; infinity when it never does."""
+        if route is None or not self.config.clear_of_leaders:
+            return np.inf
+        lead_s, lead_v, gap_m = self._leaders(obs, route)
+        if not len(lead_s):
+            return np.inf
+        times = plan.t_s[1:] - obs.t_s  # (T,)
+        advance_m = np.cumsum(np.linalg.norm(np.diff(plan.xy_m, axis=0), axis=1))  # (T,) along the route from here
+        room_m = gap_m[:, None] + lead_v[:, None] * times[None, :] - np.minimum(clearance_m, gap_m)[:, None]  # (L, T)
+        hit = (advance_m[None, :] > room_m).any(axis=0)
+        return float(times[int(np.argmax(hit))]) if hit.any() else np.inf
+
+    def _first_conflict_s(self, obs: Observation, plan: Plan, route: Route | None = None,
+                          clearance_m: float = CLEARANCE_M) -> float:
         """When the plan's footprint (its length grown by `clearance_m` at both ends, its width by
-        `clearance_m` in all) first overlaps the influencer's plan at the same time; infinity when it
-        stays clear (or there is no influencer plan to check)."""
+        `clearance_m` in all) first overlaps the influencer's plan at the same time, or (with
+        `clear_of_leaders`) the plan first closes on an agent ahead on `route`; infinity when it stays
+        clear (or there is nothing to check)."""
         c = self._scene()
+        leaders_s = self._first_leader_conflict_s(obs, plan, route, clearance_m)
         influencer = obs.influencer
         if influencer is None or influencer not in obs.plans or influencer == self.agent:
-            return np.inf
+            return leaders_s
         times = plan.t_s[1:]
         hit = obs.plans[influencer].hits_box(times, c.length_m[influencer], c.width_m[influencer], plan.xy_m[1:],
                                              plan.heading_rad[1:], c.length_m[self.agent] + 2 * clearance_m,
                                              c.width_m[self.agent] + clearance_m)
-        return float(times[int(np.argmax(hit))] - obs.t_s) if hit.any() else np.inf
+        return min(float(times[int(np.argmax(hit))] - obs.t_s) if hit.any() else np.inf, leaders_s)
 
     def _clear_of_plans(self, obs: Observation, prediction: AgentPrediction,
                         order: list[int]) -> tuple[int, str | None, Plan, Route | None]:
@@ -273,14 +330,14 @@ class LearnedPolicy:
         plans: list[tuple[int, str | None, Plan, Route | None]] = []
         for k in order:
             plans.append((k, None, *self._plan(obs, prediction.trajectories[k])))
-            if np.isinf(self._first_conflict_s(obs, plans[-1][2])):
+            if np.isinf(self._first_conflict_s(obs, plans[-1][2], plans[-1][3])):
                 return plans[-1]
         first_route = plans[0][3]
         for name, candidate in self._fallback_plans(obs, plans[0][2], first_route):
             plans.append((order[0], name, candidate, first_route))
-            if np.isinf(self._first_conflict_s(obs, candidate)):
+            if np.isinf(self._first_conflict_s(obs, candidate, first_route)):
                 return plans[-1]
-        contact_s = [self._first_conflict_s(obs, candidate, clearance_m=0.0) for _, _, candidate, _ in plans]
+        contact_s = [self._first_conflict_s(obs, candidate, route, clearance_m=0.0) for _, _, candidate, route in plans]
         return plans[int(np.argmax(contact_s))]  # the first of the latest (all clear: the first clear one)
 
     def finish(self, obs: Observation, prediction: AgentPrediction, debug: dict) -> PolicyOutput:
