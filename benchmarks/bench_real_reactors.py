@@ -12,7 +12,7 @@ for each collision who the reactor first touched (`first_contact`: a car ahead, 
     python benchmarks/bench_real_reactors.py [FILES...] [--policies oracle,idm,cv,m2i] [--horizon-s 8]
                                              [--traffic log|idm|oracle] [--reactor paper|plan_aware]
                                              [--mode clear_of_plans|most_likely] [--replan-hz 2]
-                                             [--route-choice by_modes|given] [--json OUT]
+                                             [--route-choice by_modes|given] [--no-leader-guard] [--json OUT]
 """
 
 from __future__ import annotations
@@ -86,6 +86,7 @@ def main() -> None:
     parser.add_argument("--mode", default=ModeChoice.CLEAR_OF_PLANS.value,
                         choices=[ModeChoice.CLEAR_OF_PLANS.value, ModeChoice.MOST_LIKELY.value])
     parser.add_argument("--replan-hz", type=float, default=LearnedPolicyConfig.replan_hz)
+    parser.add_argument("--no-leader-guard", action="store_true")
     parser.add_argument("--route-choice", default=LearnedPolicyConfig.route_choice.value,
                         choices=[c.value for c in RouteChoice])
     parser.add_argument("--json", type=Path)
@@ -99,7 +100,8 @@ def main() -> None:
         predictor = M2IPredictor.from_checkpoints()
     config = RolloutConfig()
     learned = LearnedPolicyConfig(replan_hz=args.replan_hz, mode=ModeChoice(args.mode), reactor=Reactor(args.reactor),
-                                  route_choice=RouteChoice(args.route_choice))
+                                  route_choice=RouteChoice(args.route_choice),
+                                  clear_of_leaders=not args.no_leader_guard)
     rows = []
     for path in files:
         for scenario in iter_womd(path):
@@ -143,7 +145,8 @@ def main() -> None:
     if args.json:
         args.json.write_text(json.dumps({"traffic": args.traffic, "horizon_s": args.horizon_s, "reactor": args.reactor,
                                          "mode": args.mode, "replan_hz": args.replan_hz,
-                                         "route_choice": args.route_choice, "summary": summary,
+                                         "route_choice": args.route_choice,
+                                         "leader_guard": not args.no_leader_guard, "summary": summary,
                                          "rows": rows}, indent=1))
 
 

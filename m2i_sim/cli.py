@@ -74,7 +74,8 @@ def _learned_config(args: argparse.Namespace):
 
     return LearnedPolicyConfig(replan_hz=getattr(args, "replan_hz", 2.0), seed=getattr(args, "seed_modes", 0),
                                mode=ModeChoice(args.mode), gate_by_relation=not args.no_relation_gate,
-                               reactor=Reactor(args.reactor), route_choice=RouteChoice(args.route_choice))
+                               reactor=Reactor(args.reactor), route_choice=RouteChoice(args.route_choice),
+                               clear_of_leaders=not args.no_leader_guard)
 
 
 def _add_learned_arguments(parser: argparse.ArgumentParser) -> None:
@@ -86,6 +87,9 @@ def _add_learned_arguments(parser: argparse.ArgumentParser) -> None:
                              "reactor model (reactor.pt), one forward per replan")
     parser.add_argument("--no-relation-gate", action="store_true",
                         help="m2i --reactor paper: always condition on the influencer (skip the relation gate)")
+    parser.add_argument("--no-leader-guard", action="store_true",
+                        help="--mode clear_of_plans: do not keep the plan behind the agents ahead on the route "
+                             "(only clear of the influencer's plan)")
     parser.add_argument("--route-choice", default="given", choices=("given", "by_modes"),
                         help="a learned reactor drives its given route (default; on a real scene the one its log "
                              "follows), or, where the scene offers candidate routes (a real scene: the lane graph's "

@@ -106,3 +106,15 @@ def test_given_keeps_the_given_route(predictor, routes):
 def test_a_wrong_route_choice_is_a_spec_error():
     with pytest.raises(SpecError, match="route_choice: expected a RouteChoice"):
         LearnedPolicyConfig(route_choice="by_modes")  # type: ignore[arg-type]
+
+
+def test_the_cli_flags_reach_the_learned_config():
+    from m2i_sim.cli import _learned_config, build_parser
+
+    for command in (["rollout", "spec.toml"], ["suite", "--json", "out.json"], ["sweep", "spec.toml", "--grid",
+                                                                              "delay=0,1", "--out", "o"]):
+        default = _learned_config(build_parser().parse_args(command))
+        assert default.route_choice is RouteChoice.GIVEN and default.clear_of_leaders
+        changed = _learned_config(build_parser().parse_args(command + ["--route-choice", "by_modes",
+                                                                       "--no-leader-guard"]))
+        assert changed.route_choice is RouteChoice.BY_MODES and not changed.clear_of_leaders

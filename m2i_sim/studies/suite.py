@@ -207,7 +207,8 @@ def run_suite(directory: Path, config: SuiteConfig,
             "specs": names, "num_rollouts": len(rows),
             "redrawn_unavoidable_collisions": unavoidable,
             "learned": {"reactor": config.learned.reactor.value, "mode": config.learned.mode.value,
-                        "gate_by_relation": config.learned.gate_by_relation, "replan_hz": config.learned.replan_hz},
+                        "gate_by_relation": config.learned.gate_by_relation, "replan_hz": config.learned.replan_hz,
+                        "clear_of_leaders": config.learned.clear_of_leaders},
             "policies": summarise(rows, config.policies), "rollouts": rows}
 
 
