@@ -175,6 +175,29 @@ def test_idm_is_highway_envs_idm(left_turn):
     assert isinstance(vehicle, IDMVehicle)
 
 
+def test_idm_creeping_off_the_lane_centre_steers_back_smoothly(left_turn):
+    """At walking pace (1 m/s, 0.4 m off its lane) highway-env's steering alone zig-zags across the lane
+    every step; the route IDM's (a speed floor in its divisions) steers back, smoothly after the first second."""
+    from highway_env.road.road import Road
+
+    policy = make_policies(left_turn, PolicyKind.IDM)[left_turn.reactor]
+    policy.reset(left_turn.context, left_turn.reactor)
+    route = left_turn.context.routes[left_turn.reactor]
+    x, y, heading = (float(v[0]) for v in route.pose_at(np.array([20.0])))
+    left = np.array([-np.sin(heading), np.cos(heading)])
+    vehicle = policy.make_vehicle(Road(network=left_turn.network), np.array([x, y]) + 0.4 * left, heading, 1.0)
+    vehicle.target_speed = 1.0
+    positions = []
+    for _ in range(60):
+        vehicle.act()
+        vehicle.step(0.1)
+        positions.append(vehicle.position.copy())
+    xy = np.array(positions)
+    accel = np.linalg.norm(np.diff(xy, n=2, axis=0), axis=1) / 0.1**2
+    assert accel.max() < 8.0 and accel[20:].max() < 0.5  # m/s^2 (the stock controller: 12.9, all along)
+    assert route.project(xy[-1])[1] < 0.2  # back near the lane centre (the stock one: 0.27 m off)
+
+
 def _chain_spec() -> dict:
     return {
         "name": "chain", "family": "cut_in", "horizon_s": 3.0, "seed": 1,

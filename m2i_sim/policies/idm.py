@@ -23,6 +23,7 @@ from m2i_sim.policies.types import Observation, PolicyOutput, SceneContext
 from m2i_sim.scenario.synthetic.routes import Route
 
 LANE_SWITCH_AHEAD_M = 1.0  # target the route's next lane this far before the current one ends
+STEERING_SPEED_FLOOR_MPS = 2.0  # RouteIDMVehicle.steering_control divides by at least this speed
 INTENT_HORIZON_S = 3.0
 
 
@@ -71,6 +72,20 @@ class RouteIDMVehicle(IDMVehicle):
         self.progress.update(float(self.position[0]), float(self.position[1]))
         self.lane_index = self.route_lanes.lane_at(self.progress.s_m)
         self.lane = self.road.network.get_lane(self.lane_index)
+
+    def steering_control(self, target_lane_index: tuple[str, str, int]) -> float:
+        """highway-env's lane keeping (lateral offset -> heading reference -> heading rate -> steering
+        angle), with the speed it divides by held at `STEERING_SPEED_FLOOR_MPS` or more. At walking pace
+        the stock controller asks for slip angles that move the car sideways by more than its lateral
+        error, which then flips sign every step (0.1 m zig-zags, 12 m/s^2 sideways, at 1 m/s)."""
+        lane = self.road.network.get_lane(target_lane_index)
+        s_m, lateral_m = lane.local_coordinates(self.position)
+        speed = max(float(self.speed), STEERING_SPEED_FLOOR_MPS)
+        to_lane = np.arcsin(np.clip(-self.KP_LATERAL * lateral_m / speed, -1.0, 1.0))
+        heading_ref = lane.heading_at(s_m + self.speed * self.TAU_PURSUIT) + np.clip(to_lane, -np.pi / 4, np.pi / 4)
+        rate = self.KP_HEADING * float(np.angle(np.exp(1j * (heading_ref - self.heading))))
+        slip = np.arcsin(np.clip(self.LENGTH / 2 / speed * rate, -1.0, 1.0))
+        return float(np.clip(np.arctan(2 * np.tan(slip)), -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE))
 
     def act(self, action: dict | str | None = None) -> None:
         """`IDMVehicle.act`, braking no harder than to a stop within the step: highway-env's IDM would
