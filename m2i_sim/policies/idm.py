@@ -13,6 +13,7 @@ import math
 
 import numpy as np
 from highway_env.road.road import Road
+from highway_env.utils import wrap_to_pi
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
@@ -83,7 +84,7 @@ class RouteIDMVehicle(IDMVehicle):
         speed = max(float(self.speed), STEERING_SPEED_FLOOR_MPS)
         to_lane = np.arcsin(np.clip(-self.KP_LATERAL * lateral_m / speed, -1.0, 1.0))
         heading_ref = lane.heading_at(s_m + self.speed * self.TAU_PURSUIT) + np.clip(to_lane, -np.pi / 4, np.pi / 4)
-        rate = self.KP_HEADING * float(np.angle(np.exp(1j * (heading_ref - self.heading))))
+        rate = self.KP_HEADING * wrap_to_pi(heading_ref - self.heading)  # (highway-env's arithmetic above the floor)
         slip = np.arcsin(np.clip(self.LENGTH / 2 / speed * rate, -1.0, 1.0))
         return float(np.clip(np.arctan(2 * np.tan(slip)), -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE))
 
