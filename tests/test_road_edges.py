@@ -71,6 +71,19 @@ def test_the_road_side_region_is_where_the_signed_distance_is_not_positive(polyl
     assert not inside[np.isnan(d)].any()  # nothing beyond the reach
 
 
+def test_the_roundabout_read_as_a_real_map_has_a_drivable_area():
+    """The roundabout family's map (its island a ring of edge samples about (0, 0)): the Voronoi cells of the
+    ring meet at its centre and clip to self-touching polygons, which GEOS refused to intersect (a
+    TopologyException); repaired, the island is off the road and the ring and arms are on it."""
+    from m2i_sim.scenario.synthetic.layouts import Family, layout_for
+
+    area = womd_drivable_area(layout_for(Family.ROUNDABOUT).road_map)
+    on = np.array([[15.6, 15.6], [60.0, 2.0], [60.0, -2.0]])  # the ring at 45 degrees; both lanes of an arm
+    off = np.array([[0.0, 0.0], [5.0, 5.0], [60.0, 12.0]])  # the island; beside the arm
+    assert shapely.contains_xy(area, on[:, 0], on[:, 1]).all()
+    assert not shapely.contains_xy(area, off[:, 0], off[:, 1]).any()
+
+
 def test_off_road_wosac_flags_any_corner_past_the_edge():
     edges = RoadEdges.from_polylines([STRAIGHT])
     # boxes 4 m x 2 m heading +x at y = 3 (clear), y = 0.9 (a 0.1 m sliver out), and an invalid step

@@ -159,8 +159,20 @@ class RoadEdges:
         cells = shapely.get_parts(shapely.voronoi_polygons(shapely.multipoints(points), ordered=True,
                                                            extend_to=shapely.box(*lo, *hi)))
         disks = shapely.buffer(shapely.points(points), float(reach_m), quad_segs=4)
-        pieces = shapely.intersection(shapely.intersection(cells, disks), halfplanes)
+        # Many cells meeting at one point (samples on a ring about its centre) can come out, or clip to,
+        # self-touching polygons, which GEOS refuses to intersect: those few are repaired (a zero buffer).
+        cells = _repaired(cells)
+        pieces = shapely.intersection(_repaired(shapely.intersection(cells, disks)), halfplanes)
         return shapely.union_all(pieces[~shapely.is_empty(pieces)])
+
+
+def _repaired(polygons: np.ndarray) -> np.ndarray:
+    """The polygons, the invalid ones among them made valid by a zero buffer (the others untouched)."""
+    broken = ~shapely.is_valid(polygons)
+    if broken.any():
+        polygons = polygons.copy()
+        polygons[broken] = shapely.buffer(polygons[broken], 0.0)
+    return polygons
 
 
 def _half_planes(start_m: np.ndarray, end_m: np.ndarray, reach_m: float) -> np.ndarray:
