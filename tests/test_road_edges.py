@@ -71,10 +71,27 @@ def test_the_road_side_region_is_where_the_signed_distance_is_not_positive(polyl
     assert not inside[np.isnan(d)].any()  # nothing beyond the reach
 
 
+@pytest.mark.parametrize("clockwise", [True, False])
+def test_a_ring_about_a_point_has_its_road_side_region(clockwise):
+    """The vertices of a circle are co-circular, which makes GEOS's Voronoi diagram of the samples
+    degenerate (cells overlapping and out of order: the road side of the anticlockwise ring, whose road is
+    inside, took in 26% of its outside before the samples were nudged)."""
+    phase = np.linspace(0.0, 2 * np.pi, 120)
+    ring = 19.0 * np.stack([np.cos(phase), np.sin(phase)], axis=1)
+    edges = RoadEdges.from_polylines([ring[::-1] if clockwise else ring])
+    region = edges.road_side(reach_m=25.0)
+    points = np.random.default_rng(1).uniform(-40.0, 40.0, size=(4000, 2))
+    d = edges.signed_distance_m(points, max_distance_m=25.0)
+    inside = shapely.contains_xy(region, points[:, 0], points[:, 1])
+    clear = np.isfinite(d) & (np.abs(d) > 0.05)
+    assert (inside[clear] == (d[clear] < 0)).mean() >= 0.99
+    assert bool(shapely.contains_xy(region, 0.0, 0.0)) is not clockwise  # road inside it, or an island
+
+
 def test_the_roundabout_read_as_a_real_map_has_a_drivable_area():
-    """The roundabout family's map (its island a ring of edge samples about (0, 0)): the Voronoi cells of the
-    ring meet at its centre and clip to self-touching polygons, which GEOS refused to intersect (a
-    TopologyException); repaired, the island is off the road and the ring and arms are on it."""
+    """The roundabout family's map (its island a ring of edge samples about (0, 0)): its degenerate Voronoi
+    cells clipped to self-touching polygons, which GEOS refused to intersect (a TopologyException); now
+    the island is off the road and the ring and arms are on it."""
     from m2i_sim.scenario.synthetic.layouts import Family, layout_for
 
     area = womd_drivable_area(layout_for(Family.ROUNDABOUT).road_map)

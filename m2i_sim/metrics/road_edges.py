@@ -26,6 +26,7 @@ from m2i_sim.errors import ScenarioError
 from m2i_sim.scenario.geometry import box_corners
 
 CLOSED_EDGE_M = 1.0  # an edge whose first and last points are this close is a ring (WOSAC: 1 m^2)
+VORONOI_NUDGE_M = 1e-4  # road_side: how far samples are nudged where their Voronoi diagram is degenerate
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -156,14 +157,37 @@ class RoadEdges:
         points, unique = np.unique(points, axis=0, return_index=True)  # a ring's closing point is its first
         halfplanes = np.asarray(halfplanes, dtype=object)[unique]
         lo, hi = points.min(axis=0) - 2 * reach, points.max(axis=0) + 2 * reach
-        cells = shapely.get_parts(shapely.voronoi_polygons(shapely.multipoints(points), ordered=True,
-                                                           extend_to=shapely.box(*lo, *hi)))
+        cells = _voronoi_cells(points, shapely.box(*lo, *hi))
         disks = shapely.buffer(shapely.points(points), float(reach_m), quad_segs=4)
-        # Many cells meeting at one point (samples on a ring about its centre) can come out, or clip to,
-        # self-touching polygons, which GEOS refuses to intersect: those few are repaired (a zero buffer).
-        cells = _repaired(cells)
         pieces = shapely.intersection(_repaired(shapely.intersection(cells, disks)), halfplanes)
         return shapely.union_all(pieces[~shapely.is_empty(pieces)])
+
+
+def _voronoi_cells(points: np.ndarray, extent: shapely.Geometry) -> np.ndarray:
+    """(N,) the Voronoi cell of each of the (N, 2) distinct points, in their order, within `extent`.
+
+    Points on one circle (the vertices of a ring edge sampled about its centre) make GEOS's diagram
+    degenerate: cells come back overlapping, out of order or self-touching (a 19 m ring's road side then
+    took in its outside; about (0, 0) GEOS raised a TopologyException). When some cell is invalid or does
+    not hold its own point, the diagram is redrawn from the points nudged by up to `VORONOI_NUDGE_M` (from a fixed
+    generator), which breaks the tie; each cell then stands for its original point."""
+    def diagram(sites: np.ndarray) -> np.ndarray:
+        return shapely.get_parts(shapely.voronoi_polygons(shapely.multipoints(sites), ordered=True,
+                                                          extend_to=extent))
+
+    def sound(cells: np.ndarray, sites: np.ndarray) -> bool:
+        return (len(cells) == len(sites) and bool(shapely.is_valid(cells).all())
+                and bool(shapely.contains_xy(cells, sites[:, 0], sites[:, 1]).all()))
+
+    cells = diagram(points)
+    if sound(cells, points):
+        return cells
+    nudged = points + VORONOI_NUDGE_M * np.random.default_rng(0).uniform(-1.0, 1.0, points.shape)
+    cells = diagram(nudged)
+    if not sound(cells, nudged):
+        raise ScenarioError(f"road edges: no Voronoi diagram of their {len(points)} samples holds each sample "
+                            f"in its own cell")
+    return cells
 
 
 def _repaired(polygons: np.ndarray) -> np.ndarray:
