@@ -159,7 +159,7 @@ class RoadEdges:
         lo, hi = points.min(axis=0) - 2 * reach, points.max(axis=0) + 2 * reach
         cells = _voronoi_cells(points, shapely.box(*lo, *hi))
         disks = shapely.buffer(shapely.points(points), float(reach_m), quad_segs=4)
-        pieces = shapely.intersection(_repaired(shapely.intersection(cells, disks)), halfplanes)
+        pieces = shapely.intersection(shapely.intersection(cells, disks), halfplanes)
         return shapely.union_all(pieces[~shapely.is_empty(pieces)])
 
 
@@ -169,8 +169,8 @@ def _voronoi_cells(points: np.ndarray, extent: shapely.Geometry) -> np.ndarray:
     Points on one circle (the vertices of a ring edge sampled about its centre) make GEOS's diagram
     degenerate: cells come back overlapping, out of order or self-touching (a 19 m ring's road side then
     took in its outside; about (0, 0) GEOS raised a TopologyException). When some cell is invalid or does
-    not hold its own point, the diagram is redrawn from the points nudged by up to `VORONOI_NUDGE_M` (from a fixed
-    generator), which breaks the tie; each cell then stands for its original point."""
+    not hold its own point, the diagram is redrawn from the points nudged by up to `VORONOI_NUDGE_M` (from
+    a fixed generator), which breaks the tie; each cell then stands for its original point."""
     def diagram(sites: np.ndarray) -> np.ndarray:
         return shapely.get_parts(shapely.voronoi_polygons(shapely.multipoints(sites), ordered=True,
                                                           extend_to=extent))
@@ -188,15 +188,6 @@ def _voronoi_cells(points: np.ndarray, extent: shapely.Geometry) -> np.ndarray:
         raise ScenarioError(f"road edges: no Voronoi diagram of their {len(points)} samples holds each sample "
                             f"in its own cell")
     return cells
-
-
-def _repaired(polygons: np.ndarray) -> np.ndarray:
-    """The polygons, the invalid ones among them made valid by a zero buffer (the others untouched)."""
-    broken = ~shapely.is_valid(polygons)
-    if broken.any():
-        polygons = polygons.copy()
-        polygons[broken] = shapely.buffer(polygons[broken], 0.0)
-    return polygons
 
 
 def _half_planes(start_m: np.ndarray, end_m: np.ndarray, reach_m: float) -> np.ndarray:
