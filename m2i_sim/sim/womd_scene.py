@@ -52,7 +52,7 @@ from highway_env.road.road import RoadNetwork
 from m2i_sim.errors import SpecError
 from m2i_sim.policies.plan import Plan
 from m2i_sim.policies.types import SceneContext
-from m2i_sim.scenario.lane_graph import LaneGraph, distances_to_polyline
+from m2i_sim.scenario.lane_graph import LaneGraph, distances_to_polyline, nearest_on_polyline
 from m2i_sim.scenario.lane_graph import clean_lane as clean_polyline
 from m2i_sim.scenario.relation_labels import label_pair
 from m2i_sim.scenario.synthetic.layouts import Maneuver, RouteSpec
@@ -139,22 +139,22 @@ class RouteLane(PolyLaneFixedWidth):
 
     def __init__(self, points_m: np.ndarray, width_m: float) -> None:
         super().__init__([(float(x), float(y)) for x, y in points_m], width=width_m)
-        self._starts_m = np.asarray(points_m, np.float64)[:-1]  # (n - 1, 2) segment starts
-        steps = np.diff(np.asarray(points_m, np.float64), axis=0)
+        self._points_m = np.asarray(points_m, np.float64)  # (n, 2)
+        steps = np.diff(self._points_m, axis=0)
         self._seg_m = np.linalg.norm(steps, axis=1)  # (n - 1,)
         self._unit = steps / self._seg_m[:, None]
         self._s_start_m = np.concatenate([[0.0], np.cumsum(self._seg_m)[:-1]])
 
     def local_coordinates(self, position: np.ndarray) -> tuple[float, float]:
-        rel = np.asarray(position, np.float64)[:2] - self._starts_m  # (n - 1, 2)
-        along = rel[:, 0] * self._unit[:, 0] + rel[:, 1] * self._unit[:, 1]
-        on = np.clip(along, 0.0, self._seg_m)
-        gap = rel - on[:, None] * self._unit
-        k = int(np.argmin(gap[:, 0] ** 2 + gap[:, 1] ** 2))
-        last = len(self._seg_m) - 1
-        past_end = (k == 0 and along[k] < 0.0) or (k == last and along[k] > self._seg_m[k])
-        lon = self._s_start_m[k] + (along[k] if past_end else on[k])  # run on straight past either end
-        lat = self._unit[k, 0] * rel[k, 1] - self._unit[k, 1] * rel[k, 0]  # left of the lane > 0
+        p = np.asarray(position, np.float64)[:2]
+        segment, fraction, _ = nearest_on_polyline(p, self._points_m)
+        k = int(segment[0])
+        rel = p - self._points_m[k]
+        along = float(rel @ self._unit[k])
+        past_end = (k == 0 and along < 0.0) or (k == len(self._seg_m) - 1 and along > self._seg_m[k])
+        on_m = along if past_end else float(fraction[0]) * self._seg_m[k]  # straight on past either end
+        lon = self._s_start_m[k] + on_m
+        lat = self._unit[k, 0] * rel[1] - self._unit[k, 1] * rel[0]  # left of the lane > 0
         return float(lon), float(lat)
 
 
@@ -370,12 +370,18 @@ def logged_routes(tracks: Tracks, road: WomdRoad, graph: LaneGraph,
             points, origin = logged_path(tracks, agent, ci), "log"
         else:
             origin, map_lanes[agent] = "lanes", tuple(lanes)
-        points = _extended(points, here, ROUTE_AHEAD_M)
-        name = f"{agent_name(tracks.agent_type[agent], tracks.track_id[agent])}-{origin}"
-        lane = road.network.add_route_lane(name, points, LANE_WIDTH_M)
-        routes.append(route_through(RouteSpec(name=name, lanes=(lane,), maneuver=_maneuver(points), origin=origin),
-                                    points))
+        routes.append(_route_lane(road, tracks, agent, points, here, origin))
     return tuple(routes), map_lanes
+
+
+def _route_lane(road: WomdRoad, tracks: Tracks, agent: int, points: np.ndarray, here: np.ndarray, origin: str,
+                label: str | None = None) -> Route:
+    """The route along (n, 2) `points`, run on straight to `ROUTE_AHEAD_M` past `here`, named
+    "<agent name>-<label, else origin>", and the highway-env lane of its own it drives on."""
+    points = _extended(points, here, ROUTE_AHEAD_M)
+    name = f"{agent_name(tracks.agent_type[agent], tracks.track_id[agent])}-{label or origin}"
+    lane = road.network.add_route_lane(name, points, LANE_WIDTH_M)
+    return route_through(RouteSpec(name=name, lanes=(lane,), maneuver=_maneuver(points), origin=origin), points)
 
 
 def branch_routes(tracks: Tracks, road: WomdRoad, graph: LaneGraph, current_index: int, agent: int,
@@ -387,14 +393,9 @@ def branch_routes(tracks: Tracks, road: WomdRoad, graph: LaneGraph, current_inde
         return (route,)
     ci = current_index
     here = np.array([tracks.x_m[agent, ci], tracks.y_m[agent, ci]], np.float64)
-    out = [route]
-    for k, branch in enumerate(graph.branches(lanes, here)[1:], start=1):
-        points = _extended(graph.polyline(branch), here, ROUTE_AHEAD_M)
-        name = f"{agent_name(tracks.agent_type[agent], tracks.track_id[agent])}-branch{k}"
-        lane = road.network.add_route_lane(name, points, LANE_WIDTH_M)
-        out.append(route_through(RouteSpec(name=name, lanes=(lane,), maneuver=_maneuver(points), origin="branch"),
-                                 points))
-    return tuple(out)
+    others = graph.branches(lanes, here)[1:]
+    return (route, *(_route_lane(road, tracks, agent, graph.polyline(branch), here, "branch", f"branch{k}")
+                     for k, branch in enumerate(others, start=1)))
 
 
 def scene_from_womd(scenario: Scenario, *, influencer: int | None = None, reactor: int | None = None,
