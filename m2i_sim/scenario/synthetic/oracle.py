@@ -29,6 +29,7 @@ MIN_SPEED_FOR_ETA_MPS = 0.5  # others' arrival times use at least this speed
 ZONE_ENTRY_MARGIN_M = 1.0  # a yielding driver stops this far before the zone
 ZONE_EXIT_MARGIN_M = 0.5  # a zone counts as cleared this far past its end
 LATERAL_CLEARANCE_M = 0.2
+STOP_DECEL_FACTOR = 1.5  # a driver can still stop when that takes at most this many times its comfortable braking
 MERGE_HORIZON_S = 10.0  # a vehicle further than this (in time) from a merge point does not order it yet
 
 
@@ -173,6 +174,9 @@ class OracleDriver:
         self._flat_speed_cap = tables.speed_cap_mps.reshape(-1)
         self._cap_base = route_index * n_max  # (A,) row offsets into the flat speed caps
         self._neg_comfort_decel = -p.comfort_decel_mps2
+        # 2 x the deceleration a driver still stops with (STOP_DECEL_FACTOR x comfortable): v^2 over it is
+        # its stopping distance, before a conflict zone or a red light
+        self._stop_decel = 2 * STOP_DECEL_FACTOR * p.comfort_decel_mps2
         self._max_reaction_steps = int(p.reaction_steps.max(initial=0))
         self._reaction_s = (p.reaction_steps * self.dt_s)[:, None]  # (A, 1) each driver's delay
         # Ordered pairs (i, j): car following.
@@ -192,7 +196,7 @@ class OracleDriver:
         self._zone_flat = zi * num + zj
         self._zone_not_merge = ~self.is_merge
         self._zone_length_m = self.i_exit_m - self.i_enter_m
-        self._zone_stop_decel = 2 * 1.5 * p.comfort_decel_mps2[zi]
+        self._zone_stop_decel = self._stop_decel[zi]
         self._zone_brake_decel = 2 * p.comfort_decel_mps2[zi]
         pr_i, pr_j = self.zone_priority, self.zone_priority[rev]
         self._zone_priority_higher, self._zone_priority_equal = pr_i > pr_j, pr_i == pr_j
@@ -271,7 +275,7 @@ class OracleDriver:
         obst_speed = np.concatenate([obst_speed, np.zeros(len(yield_agent)), merge_speed])
         if stop_line_m is not None:
             front_gap = stop_line_m - s - 0.5 * self.length_m  # (A,) from the vehicle's front to the line
-            can_stop = v**2 / (2 * 1.5 * p.comfort_decel_mps2) <= front_gap + 0.5
+            can_stop = v**2 / self._stop_decel <= front_gap + 0.5
             stops = np.flatnonzero(np.isfinite(front_gap) & (front_gap > 0) & can_stop)
             obst_agent = np.concatenate([stops, obst_agent])
             obst_gap = np.concatenate([front_gap[stops], obst_gap])
