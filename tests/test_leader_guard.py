@@ -34,8 +34,7 @@ def _policy(predictor, clear_of_leaders: bool = True) -> M2IReactorPolicy:
     points = np.stack([np.linspace(-50.0, 250.0, 301), np.zeros(301)], axis=1)
     route = route_through(RouteSpec(name="straight", lanes=(("a", "b", 0),), maneuver=Maneuver.STRAIGHT,
                                     origin="test"), points)
-    road = RoadMap(points_m=np.zeros((0, 2)), polyline_start=np.zeros(1, np.int64),
-                   polyline_type=np.zeros(0, np.int64), polyline_id=np.zeros(0, np.int64))
+    road = RoadMap.from_polylines([], [])  # an empty map
     context = SceneContext(road=road, length_m=np.full(3, LENGTH_M, np.float32), width_m=np.full(3, 2.0, np.float32),
                            agent_type=np.full(3, int(AgentType.VEHICLE), np.int8), routes=(route, None, None),
                            dt_s=DT_S, current_index=10)

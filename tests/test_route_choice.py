@@ -45,8 +45,7 @@ def predictor() -> M2IPredictor:
 
 
 def _policy(predictor, routes, choice: RouteChoice) -> M2IReactorPolicy:
-    road = RoadMap(points_m=np.zeros((0, 2)), polyline_start=np.zeros(1, np.int64),
-                   polyline_type=np.zeros(0, np.int64), polyline_id=np.zeros(0, np.int64))
+    road = RoadMap.from_polylines([], [])  # an empty map
     sizes = np.array([4.5, 4.5], np.float32), np.array([2.0, 2.0], np.float32)
     context = SceneContext(road=road, length_m=sizes[0], width_m=sizes[1],
                            agent_type=np.full(2, int(AgentType.VEHICLE), np.int8), routes=(routes[0], None),

@@ -317,7 +317,8 @@ def _womd_scene(data: Mapping[str, Any], where: str) -> SimScene:
     try:
         scenario = womd_scenario(file, scenario_id)
         return scene_from_womd(scenario, influencer=pair["influencer"], reactor=pair["reactor"],
-                               horizon_s=horizon_s, traffic=choices[traffic_name], name=name, source=f"{where} ({scenario.source}#{scenario_id})")
+                               horizon_s=horizon_s, traffic=choices[traffic_name], name=name,
+                               source=f"{where} ({scenario.source}#{scenario_id})")
     except SpecError as err:  # "<field>: why" from the loader -> "<file>: womd.<field>: why"
         message = str(err)
         raise SpecError((at if message.startswith("horizon_s") else table).field(message)) from None

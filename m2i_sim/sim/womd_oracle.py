@@ -46,7 +46,9 @@ MIN_WALKING_SPEED_MPS = 0.5
 LOG_SMOOTHING_STEPS = 5  # a logged path is smoothed over this many steps before it becomes a route
 RED_STATES = (1, 2, 4, 5)  # WOMD TrafficSignalLaneState: ARROW_STOP, ARROW_CAUTION, STOP, CAUTION
 
-# The synthetic drivers' parameters at aggressiveness 0.5 (`DriverParams.sample`, its mean).
+# The synthetic drivers' parameters near aggressiveness 0.5 (`DriverParams.sample`), copied by hand: its
+# middle headway is 1.4 s, this one 1.3 s (deriving these from the sampler changes every real-scene oracle
+# figure, which then have to be measured again).
 MIDDLE_DRIVER = {"max_accel_mps2": 1.85, "comfort_decel_mps2": 2.4, "headway_s": 1.3, "min_gap_m": 2.5,
                  "critical_gap_s": 1.5, "reaction_steps": 2}
 
