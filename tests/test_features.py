@@ -302,3 +302,21 @@ def test_crowded_scene_keeps_pair_influencer_and_road(scenes):
     np.testing.assert_array_equal(live.vectors, s.vectors)
     np.testing.assert_array_equal(live.raster, s.raster)
     np.testing.assert_array_equal(live.influencer_future_m, s.influencer_future_m)
+
+
+def test_an_other_agent_without_history_keeps_its_slot(related):
+    """The relation heads read polyline 1 as the other agent and 2 as its plan: an other agent with no valid
+    history step up to now (a WOMD agent that is about to appear) gets a fully masked polyline 1, not a
+    shifted order."""
+    reactor, influencer = related.relation.reactor, related.relation.influencer
+    t = related.tracks
+    valid = t.valid.copy()
+    valid[influencer, : related.current_index + 1] = False
+    appeared = dataclasses.replace(related, tracks=dataclasses.replace(t, valid=valid))
+    future = np.zeros((NUM_FUTURE_STEPS, 2)) + [t.x_m[influencer, -1], t.y_m[influencer, -1]]
+    s = build_sample(appeared, reactor, CPU_COND, other=influencer, influencer_future_xy_m=future)
+    assert s.polyline_agent[:3].tolist() == [reactor, influencer, POLYLINE_INFLUENCER_FUTURE]
+    assert not s.vector_mask[1].any() and not s.vectors[1].any() and s.vector_mask[2].any()
+    full = build_sample(related, reactor, CPU_COND, other=influencer, influencer_future_xy_m=future)
+    assert full.vector_mask[1].any()
+    np.testing.assert_array_equal(s.vectors[2], full.vectors[2])  # the same plan polyline in the same slot

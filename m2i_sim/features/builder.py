@@ -254,7 +254,10 @@ def prepare_sample(scene: Scenario, agent: int, config: FeatureConfig, *, other:
     agent_vectors, agent_mask, agent_dist, has_line = agent_polylines(
         tracks, candidates, history, frame, roles, config, dt_s)  # (A, V, C), (A, V), (A,), (A,); target has one
     keep = has_line & ((roles != ROLE_CONTEXT) | (agent_dist <= config.radius_m))  # (A,)
-    rows = [i for i in range(len(first)) if keep[i]]
+    # the pair keeps its slots (polyline 0 the target, 1 the other agent, then the other's plan), which the
+    # relation heads read by position: an other agent without a history line (a WOMD agent that has only just
+    # appeared) gets a fully masked polyline there, which the encoder embeds as zeros
+    rows = list(range(len(first)))
     context = np.flatnonzero(keep & (roles == ROLE_CONTEXT))
     context = context[np.lexsort((candidates[context], agent_dist[context]))]  # nearest first, then by index
 
