@@ -231,7 +231,7 @@ def _train_config(args: argparse.Namespace):
 
     overrides = {name: getattr(args, name) for name in ("epochs", "num_workers", "max_samples", "seed", "lr")
                  if getattr(args, name, None) is not None}
-    for flag in ("relation_both_orders", "relation_pair_features"):
+    for flag in ("relation_both_orders", "relation_pair_features", "goal_plan_features"):
         if getattr(args, flag, False):
             overrides[flag] = True
     return TrainConfig.preset(args.preset, **overrides)
@@ -320,6 +320,9 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--relation-pair-features", action="store_true",
                        help="relation: the model also reads the pair's hand-made geometry (lane paths, where they "
                             "meet, time to get there; features/pair_geometry.py), issue 14's experiment")
+    train.add_argument("--goal-plan-features", action="store_true",
+                       help="reactor: every goal candidate also reads where it lies relative to the other agent's "
+                            "plan (its offset from the plan's end, its distance to the plan and when)")
     train.add_argument("--feature-cache", type=Path, metavar="DIR",
                        help="read the samples from memory-mapped caches in DIR (built there on first use, reused "
                             "after; a cache of another dataset or feature config is an error)")

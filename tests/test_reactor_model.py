@@ -18,6 +18,7 @@ from m2i_sim.features.builder import POLYLINE_INFLUENCER_FUTURE
 from m2i_sim.features.training import reactor_samples
 from m2i_sim.models import ModelKind, ReactorPredictor, build_model, load_checkpoint, save_checkpoint
 from m2i_sim.models.checkpoint import initialise_from
+from m2i_sim.models.predictors import trim_padding
 from m2i_sim.training.samples import feature_config_for
 from m2i_sim.training.train import model_config_for
 from m2i_sim.policies.learned import LearnedPolicyConfig, M2IReactorPolicy, Reactor
@@ -395,3 +396,21 @@ def test_cli_train_reactor_init_from_a_conditional_checkpoint(reactor_data, tmp_
     for name, tensor in conditional.named_parameters():
         assert torch.allclose(trained[name], tensor, atol=1e-6), name
     assert meta["extra"]["train_config"]["lr"] == 1e-12
+
+
+def test_an_other_agent_without_history_is_read_as_zeros(scenes):
+    """The relation head reads polyline 1 as the other agent: one without a history line keeps that slot,
+    masked, and the encoder embeds it as zeros (the batch-1 inference path trims nothing before it)."""
+    scene = scenes[0]
+    a, b = scene.interacting.tolist()
+    valid = scene.tracks.valid.copy()
+    valid[b, : scene.current_index + 1] = False
+    appeared = dataclasses.replace(scene, tracks=dataclasses.replace(scene.tracks, valid=valid))
+    sample = build_sample(appeared, a, FEATURES, other=b, influencer_future_xy_m=_future(scene, b))
+    model = tiny_reactor().eval()
+    t = trim_padding(model._tensors(collate([sample], FEATURES)))
+    with torch.inference_mode():
+        _, polylines, _ = model.encoder(t)
+        assert not polylines[0, 1].any() and polylines[0, 2].any()
+        trajectories, _, relation = model.respond(collate([sample], FEATURES))
+    assert torch.isfinite(trajectories).all() and torch.isfinite(relation).all()

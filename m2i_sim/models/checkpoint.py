@@ -162,21 +162,30 @@ def load_checkpoint(path: str | Path, expected_kind: ModelKind | str | None = No
     return model, meta
 
 
+# ModelConfig flags that add an input through new, zero-initialised parameters: a model with one set starts as
+# the same model without it, so it may be initialised from a checkpoint that lacks it
+ADDED_INPUTS = ("goal_plan_features",)
+
+
 def initialise_from(model: nn.Module, path: str | Path) -> dict[str, Any]:
     """Copy the weights of the checkpoint at `path` into a freshly built `model` (in place) -> a summary
     for the run's metadata: {"path", "kind", "fresh_parameters"}.
 
     Fine-tuning one kind from another: the plan-aware reactor from the conditional model (the same
     encoder and trajectory head, plus a relation head the conditional model lacks). The checkpoint's
-    config must equal the model's, and every parameter it holds must exist in the model with the same
-    shape; the model's parameters it lacks keep their fresh initialisation and are listed. Raises
+    config must equal the model's but for `ADDED_INPUTS` the model sets, and every parameter it holds must
+    exist in the model with the same shape; the model's parameters it lacks keep their fresh initialisation
+    (zero for an added input) and are listed. Raises
     `CheckpointError` naming what does not fit.
     """
     source, meta = load_checkpoint(path)
     config = getattr(model, "config", None)
-    if config is not None and meta["config"] != config:
-        raise CheckpointError(f"{path}: cannot initialise from it: its config differs in "
-                              f"{meta['config'].differences(config)}")
+    if config is not None:
+        differences = meta["config"].differences(config)
+        added = [name for name in differences if name in ADDED_INPUTS and getattr(config, name)]
+        if len(added) < len(differences):
+            raise CheckpointError(f"{path}: cannot initialise from it: its config differs in "
+                                  f"{[name for name in differences if name not in added]}")
     own, state = model.state_dict(), source.state_dict()
     foreign = sorted(set(state) - set(own))
     if foreign:

@@ -49,6 +49,9 @@ class ModelConfig(NamedPresets):
     # the relation head also reads an embedding of `FeatureBatch.pair_features` (the features must come
     # from a FeatureConfig with relation_pair_features); off in every checkpoint saved before it existed
     relation_pair_features: bool = False
+    # every goal candidate also reads where it lies relative to the other agent's plan
+    # (`dense_tnt.plan_goal_features`; the plan-aware reactor's option); off in every checkpoint saved before it
+    goal_plan_features: bool = False
     num_modes: int = 6  # N trajectory samples per agent (paper: 6)
     # NMS radius at the reference speed. 8 s futures are uncertain mostly along the lane, so the six
     # goals must spread far along it: on the synthetic validation split, minFDE@8s of the trained
@@ -70,8 +73,9 @@ class ModelConfig(NamedPresets):
         if self.hidden % self.attention_heads:
             raise SpecError(f"ModelConfig.attention_heads: hidden {self.hidden} does not divide by "
                             f"{self.attention_heads} heads")
-        if not isinstance(self.relation_pair_features, bool):
-            raise SpecError(f"ModelConfig.relation_pair_features: expected a bool, got {self.relation_pair_features!r}")
+        for flag in ("relation_pair_features", "goal_plan_features"):
+            if not isinstance(getattr(self, flag), bool):
+                raise SpecError(f"ModelConfig.{flag}: expected a bool, got {getattr(self, flag)!r}")
         if self.raster_backbone not in RASTER_BACKBONES:
             raise SpecError(f"ModelConfig.raster_backbone: expected one of {RASTER_BACKBONES}, "
                             f"got {self.raster_backbone!r}")

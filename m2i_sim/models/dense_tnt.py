@@ -10,19 +10,73 @@
    refinement around each goal is not implemented.)
 3. Trajectory completion: an MLP from (context, goal embedding) to a residual on the straight
    line from the origin to the goal, (T_f, 2); trained with the ground-truth goal (teacher forcing).
+With `ModelConfig.goal_plan_features` (the plan-aware reactor) every goal candidate also reads where it
+lies relative to the other agent's plan (`plan_goal_features`: its offset from the plan's last known
+point, its distance to the plan's nearest point and that point's time), added to the goal encoder's first
+layer through `plan_goal`, a linear map that starts at zero. A goal past where a braking lead will be in
+8 s, or on the plan's path when the plan is there, is then one linear feature away from the scorer
+instead of something to infer from a max-pooled polyline embedding.
 Loss: NLL of `goal_target` (ignored where -1) + smooth-L1 of the completed trajectory, masked by
 `future_valid`.
 """
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from m2i_sim.errors import SpecError
 from m2i_sim.models.config import ModelConfig
 from m2i_sim.models.vectornet import MaskedAttention
+
+NUM_PLAN_GOAL_FEATURES = 5  # (dx, dy) to the plan's end, distance to its nearest point, that point's time, known
+PLAN_SAMPLE_EVERY = 5  # the plan's steps each goal is compared with: every 5th (0.5 s at 10 Hz)
+
+
+@dataclasses.dataclass(frozen=True)
+class GoalPlan:
+    """The other agent's plan in the target's frame, as the goal scorer reads it."""
+
+    positions_m: torch.Tensor  # (B, T_f, 2), zeros where unknown
+    known: torch.Tensor  # (B, T_f) bool
+
+    @classmethod
+    def of(cls, t: dict[str, torch.Tensor]) -> GoalPlan:
+        """From a batch's `influencer_future_m` and `has_influencer` (a zero step is an unknown one, as the
+        builder writes them)."""
+        plan = t["influencer_future_m"]  # (B, T_f, 2)
+        return cls(plan, t["has_influencer"][:, None] & (plan.abs().sum(-1) > 0))
+
+
+def plan_goal_features(goals_m: torch.Tensor, plan: GoalPlan, scale_m: float) -> torch.Tensor:
+    """goals (B, G, 2) and a plan -> (B, G, NUM_PLAN_GOAL_FEATURES), O(1) numbers:
+    (goal - the plan's last known point) / scale (2), the distance to the plan's nearest point among every
+    PLAN_SAMPLE_EVERY-th step / scale, that point's time as a share of the horizon, and 1 where the plan is
+    known at all. All zero for a sample without a plan."""
+    B, T, _ = plan.positions_m.shape
+    known = plan.known  # (B, T)
+    steps = torch.arange(1, T + 1, device=goals_m.device)  # (T,)
+    last = (known * steps).argmax(dim=1)  # (B,): the last known step (0 when none is)
+    rows = torch.arange(B, device=goals_m.device)
+    end = plan.positions_m[rows, last]  # (B, 2)
+    has_plan = known.any(dim=1)  # (B,)
+    offset = (goals_m - end[:, None]) / scale_m  # (B, G, 2)
+    sampled = slice(PLAN_SAMPLE_EVERY - 1, None, PLAN_SAMPLE_EVERY)
+    points, sampled_known = plan.positions_m[:, sampled], known[:, sampled]  # (B, S, 2), (B, S)
+    distance = torch.cdist(goals_m, points, compute_mode="donot_use_mm_for_euclid_dist")  # (B, G, S)
+    distance = distance.masked_fill(~sampled_known[:, None, :], float("inf"))
+    nearest, index = distance.min(dim=-1)  # (B, G) each
+    any_sampled = sampled_known.any(dim=1)[:, None]  # (B, 1)
+    nearest = torch.where(any_sampled, nearest / scale_m, torch.zeros_like(nearest))  # (B, G)
+    time_share = torch.where(any_sampled, (index + 1).float() * PLAN_SAMPLE_EVERY / T,
+                             torch.zeros_like(nearest))  # (B, G)
+    features = torch.cat([offset, nearest[..., None], time_share[..., None],
+                          torch.ones_like(nearest)[..., None]], dim=-1)  # (B, G, F)
+    return features * has_plan[:, None, None]
 
 
 def nms_radius_m(speed_mps: torch.Tensor, config: ModelConfig) -> torch.Tensor:
@@ -151,15 +205,38 @@ class DenseTNTHead(nn.Module):
         self.goal_scorer = nn.Sequential(nn.LayerNorm(hidden), nn.ReLU(), nn.Linear(hidden, 1))
         self.completion = nn.Sequential(mlp(2 * hidden, hidden, hidden), nn.ReLU(),
                                         nn.Linear(hidden, config.future_steps * 2))
+        # the plan's features into the goal encoder's first layer; zero at the start, so a model initialised
+        # from one without them starts as it (only built when configured: older checkpoints load unchanged)
+        if config.goal_plan_features:
+            self.plan_goal = nn.Linear(NUM_PLAN_GOAL_FEATURES, hidden, bias=False)
+            nn.init.zeros_(self.plan_goal.weight)
         # fraction of the way to the goal at each future step: the straight-line prior
         self.register_buffer("progress", torch.arange(1, config.future_steps + 1) / config.future_steps,
                              persistent=False)
 
+    def plan_input(self, t: dict[str, torch.Tensor]) -> GoalPlan | None:
+        """The batch's plan when this head reads one (`ModelConfig.goal_plan_features`), else None."""
+        return GoalPlan.of(t) if self.config.goal_plan_features else None
+
+    def _goal_hidden(self, goals_m: torch.Tensor, plan: GoalPlan | None) -> torch.Tensor:
+        """goals (B, G, 2) -> (B, G, H): the goal encoder's hidden layer, ReLU(W_1 goal + b_1 [+ W_p plan features])."""
+        scale = self.config.goal_scale_m
+        pre = self.goal_encoder[0](goals_m / scale)  # (B, G, H)
+        if self.config.goal_plan_features:
+            if plan is None:
+                raise SpecError("plan: this head reads the other agent's plan (goal_plan_features), none given")
+            pre = pre + self.plan_goal(plan_goal_features(goals_m, plan, scale))
+        return torch.relu(pre)
+
+    def embed_goals(self, goals_m: torch.Tensor, plan: GoalPlan | None = None) -> torch.Tensor:
+        """goals (B, G, 2) -> goal embeddings (B, G, H)."""
+        return self.goal_encoder[2](self._goal_hidden(goals_m, plan))
+
     def goal_log_probs(self, context: torch.Tensor, polylines: torch.Tensor, polyline_mask: torch.Tensor,
-                       goals_m: torch.Tensor, goal_mask: torch.Tensor) -> torch.Tensor:
+                       goals_m: torch.Tensor, goal_mask: torch.Tensor, plan: GoalPlan | None = None) -> torch.Tensor:
         """context (B, H), polylines (B, P, H), goals (B, G, 2) -> log-probs (B, G), -inf on invalid goals."""
         goals_m = torch.where(goal_mask.unsqueeze(-1), goals_m, 0.0)  # (B, G, 2), padded candidates are inert
-        g = self.goal_encoder(goals_m / self.config.goal_scale_m)  # (B, G, H)
+        g = self.embed_goals(goals_m, plan)  # (B, G, H)
         attended = self.goal_attention(g, polylines, polyline_mask)  # (B, G, H)
         fused = self.score_goal(g) + self.score_map(attended) + self.score_context(context).unsqueeze(1)  # (B, G, H)
         logits = self.goal_scorer(fused).squeeze(-1)  # (B, G)
@@ -170,7 +247,7 @@ class DenseTNTHead(nn.Module):
 
     def goal_log_probs_inference(self, context: torch.Tensor, polylines: torch.Tensor,
                                  polyline_mask: torch.Tensor, goals_m: torch.Tensor,
-                                 goal_mask: torch.Tensor) -> torch.Tensor:
+                                 goal_mask: torch.Tensor, plan: GoalPlan | None = None) -> torch.Tensor:
         """`goal_log_probs` (same arguments, same function up to float rounding) with less work per candidate.
 
         Per candidate, `goal_log_probs` runs the goal encoder's second linear, the attention's query and
@@ -191,11 +268,11 @@ class DenseTNTHead(nn.Module):
         heads = attention.heads
         d = H // heads
         scale = d ** -0.5
-        first, second = self.goal_encoder[0], self.goal_encoder[2]  # Linear(2, H), Linear(H, H) around a ReLU
+        second = self.goal_encoder[2]  # Linear(H, H) after the hidden layer's ReLU
         all_goals = bool(goal_mask.all())  # (no padding: the usual batch-1 case after trimming)
         if not all_goals:
             goals_m = torch.where(goal_mask.unsqueeze(-1), goals_m, 0.0)  # (B, G, 2), padded candidates are inert
-        r = torch.relu_(first(goals_m / self.config.goal_scale_m))  # (B, G, H): the goal encoder's hidden layer
+        r = self._goal_hidden(goals_m, plan)  # (B, G, H): the goal encoder's hidden layer
         # --- per-sample maps (cost independent of G)
         k, v = attention.key_value(polylines).split(H, dim=-1)  # (B, P, H) each
         k = k.view(B, P, heads, d).transpose(1, 2)  # (B, h, P, d)
@@ -227,10 +304,10 @@ class DenseTNTHead(nn.Module):
         log_probs = logits.masked_fill(~keep, float("-inf")).log_softmax(dim=1)  # (B, G)
         return log_probs.masked_fill(~goal_mask, float("-inf"))
 
-    def complete(self, context: torch.Tensor, goals_m: torch.Tensor) -> torch.Tensor:
+    def complete(self, context: torch.Tensor, goals_m: torch.Tensor, plan: GoalPlan | None = None) -> torch.Tensor:
         """context (B, H), goals (B, K, 2) -> trajectories (B, K, T_f, 2) ending near their goals."""
         B, K, _ = goals_m.shape
-        g = self.goal_encoder(goals_m / self.config.goal_scale_m)  # (B, K, H)
+        g = self.embed_goals(goals_m, plan)  # (B, K, H)
         x = torch.cat([context.unsqueeze(1).expand_as(g), g], dim=-1)  # (B, K, 2H)
         residual = self.completion(x).view(B, K, self.config.future_steps, 2)  # (B, K, T_f, 2)
         line = self.progress[None, None, :, None] * goals_m.unsqueeze(2)  # (B, K, T_f, 2)
@@ -244,7 +321,9 @@ class DenseTNTHead(nn.Module):
     def loss_and_goal_log_probs(self, context: torch.Tensor, polylines: torch.Tensor, polyline_mask: torch.Tensor,
                                 t: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float], torch.Tensor]:
         """`loss`, and the goal log-probs (B, G) it scored (for a caller that adds terms on predicted goals)."""
-        log_probs = self.goal_log_probs(context, polylines, polyline_mask, t["goals_m"], t["goal_mask"])  # (B, G)
+        plan = self.plan_input(t)
+        log_probs = self.goal_log_probs(context, polylines, polyline_mask, t["goals_m"], t["goal_mask"],
+                                        plan)  # (B, G)
         target = t["goal_target"]  # (B,)
         has_goal = target >= 0  # (B,)
         index = target.clamp(min=0)  # (B,)
@@ -252,7 +331,7 @@ class DenseTNTHead(nn.Module):
         nll = torch.where(has_goal, nll, torch.zeros_like(nll))
         goal_nll = nll.sum() / has_goal.sum().clamp(min=1)
         goal = t["goals_m"][torch.arange(index.shape[0], device=index.device), index]  # (B, 2)
-        trajectory = self.complete(context, goal.unsqueeze(1)).squeeze(1)  # (B, T_f, 2)
+        trajectory = self.complete(context, goal.unsqueeze(1), plan).squeeze(1)  # (B, T_f, 2)
         step_loss = F.smooth_l1_loss(trajectory, t["future_m"], reduction="none").sum(-1)  # (B, T_f)
         valid = t["future_valid"] & has_goal[:, None]  # (B, T_f)
         trajectory_loss = (step_loss * valid).sum() / valid.sum().clamp(min=1)
@@ -272,7 +351,8 @@ class DenseTNTHead(nn.Module):
         goal_mask = t["goal_mask"]
         # the folded scorer has no attention dropout: in train mode (dropout > 0) score the unfolded way
         score = self.goal_log_probs if self.training else self.goal_log_probs_inference
-        log_probs = score(context, polylines, polyline_mask, t["goals_m"], goal_mask)  # (B, G)
+        plan = self.plan_input(t)
+        log_probs = score(context, polylines, polyline_mask, t["goals_m"], goal_mask, plan)  # (B, G)
         radius = nms_radius_m(t["speed_mps"], config)  # (B,)
         index, scores = select_goals_nms(t["goals_m"], log_probs, goal_mask, radius, config.num_modes)  # (B, N)
         rows = torch.arange(index.shape[0], device=index.device)[:, None]
@@ -286,5 +366,5 @@ class DenseTNTHead(nn.Module):
             first = torch.full_like(scores, float("-inf"))
             first[:, 0] = 0.0
             scores = torch.where(empty[:, None], first, scores)
-        trajectories = self.complete(context, goals)  # (B, N, T_f, 2)
+        trajectories = self.complete(context, goals, plan)  # (B, N, T_f, 2)
         return trajectories, scores.log_softmax(dim=1)

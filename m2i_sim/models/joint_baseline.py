@@ -95,7 +95,7 @@ class JointBaselinePredictor(nn.Module):
         -> (B, k, k) log-probs over goal pairs (a's candidate i, b's candidate j), -inf on invalid pairs."""
         B = pose.shape[0]
         scale = self.config.goal_scale_m
-        embedded = self.head.goal_encoder(goals / scale)  # (2B, k, H)
+        embedded = self.head.embed_goals(goals)  # (2B, k, H)
         u_a = self.pair_goal_a(embedded[:B]) + self.pair_context_a(context[:B]).unsqueeze(1)  # (B, k, H)
         u_b = self.pair_goal_b(embedded[B:]) + self.pair_context_b(context[B:]).unsqueeze(1)  # (B, k, H)
         c, s = pose[:, 2].cos(), pose[:, 2].sin()  # (B,)

@@ -39,9 +39,8 @@ from m2i_sim.models.predictors import Batch, TrajectoryPredictor, trim_padding
 RELATION_LOSS_WEIGHT = 1.0
 PLAN_CLEARANCE_M = 3.0  # centre distance below which a mode and the plan at the same step count as too close
 PLAN_CLEARANCE_WEIGHT = 1.0
-# The builder's polyline order: target history, other's history, the other's plan, context. (Where the other
-# agent has no history polyline in the window, which synthetic scenes never have but a WOMD agent can, the
-# plan moves to 1: the paper's relation model shares that assumption; left for the real-roads issue.)
+# The builder's polyline order: target history, other's history (a masked polyline, embedded as zeros, when the
+# other agent has no history line in the window), the other's plan, context.
 PLAN_POLYLINE = 2
 UNKNOWN_RELATION = 3  # the relation embedding's index for a sample without a relation label
 
@@ -97,7 +96,8 @@ class ReactorPredictor(TrajectoryPredictor):
         k = min(self.config.num_modes, goal_log_probs.shape[1])
         best = goal_log_probs.detach().topk(k, dim=1)  # (B, K) indices and log-probs
         rows = torch.arange(goal_log_probs.shape[0], device=goal_log_probs.device)[:, None]
-        trajectories = self.head.complete(context, t["goals_m"][rows, best.indices])  # (B, K, T_f, 2)
+        trajectories = self.head.complete(context, t["goals_m"][rows, best.indices],
+                                          self.head.plan_input(t))  # (B, K, T_f, 2)
         plan = t["influencer_future_m"]  # (B, T_f, 2), zeros where the plan is unknown
         known = t["has_influencer"][:, None] & (plan.abs().sum(-1) > 0)  # (B, T_f)
         known = known[:, None, :] & torch.isfinite(best.values)[..., None]  # (B, K, T_f): real goals only

@@ -44,6 +44,8 @@ class TrainConfig(NamedPresets):
         the label swapped, for training and validation (twice the samples from the same scenes).
       relation_pair_features: relation kind only: the samples carry the pair's hand-made geometry
         (`FeatureConfig.relation_pair_features`) and the model reads it (`ModelConfig.relation_pair_features`).
+      goal_plan_features: reactor kind only: every goal candidate reads where it lies relative to the other
+        agent's plan (`ModelConfig.goal_plan_features`, `models.dense_tnt.plan_goal_features`).
     """
 
     epochs: int = 8
@@ -56,6 +58,7 @@ class TrainConfig(NamedPresets):
     max_samples: int | None = None
     relation_both_orders: bool = False
     relation_pair_features: bool = False
+    goal_plan_features: bool = False
 
     def __post_init__(self) -> None:
         for name in ("epochs", "batch_size", "lr_decay_every_epochs", "num_workers"):
@@ -94,7 +97,7 @@ class TrainConfig(NamedPresets):
                 if f.name not in ignore and getattr(self, f.name) != getattr(other, f.name)]
 
 
-_OPTIONAL_FLAGS = ("relation_both_orders", "relation_pair_features")  # TrainConfig fields added later
+_OPTIONAL_FLAGS = ("relation_both_orders", "relation_pair_features", "goal_plan_features")  # TrainConfig fields added later
 _OPTIONAL_FEATURE_FIELDS = ("relation_pair_features",)  # FeatureConfig fields added later (default False)
 
 
