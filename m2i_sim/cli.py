@@ -231,7 +231,7 @@ def _train_config(args: argparse.Namespace):
 
     overrides = {name: getattr(args, name) for name in ("epochs", "num_workers", "max_samples", "seed", "lr")
                  if getattr(args, name, None) is not None}
-    for flag in ("relation_both_orders", "relation_pair_features", "goal_plan_features"):
+    for flag in ("relation_both_orders", "relation_pair_features", "goal_plan_features", "speed_anchored_completion"):
         if getattr(args, flag, False):
             overrides[flag] = True
     return TrainConfig.preset(args.preset, **overrides)
@@ -323,6 +323,9 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--goal-plan-features", action="store_true",
                        help="reactor: every goal candidate also reads where it lies relative to the other agent's "
                             "plan (its offset from the plan's end, its distance to the plan and when)")
+    train.add_argument("--speed-anchored-completion", action="store_true",
+                       help="reactor: complete each mode's trajectory from the agent's current speed (constant "
+                            "acceleration to the goal) instead of from uniform progress")
     train.add_argument("--feature-cache", type=Path, metavar="DIR",
                        help="read the samples from memory-mapped caches in DIR (built there on first use, reused "
                             "after; a cache of another dataset or feature config is an error)")

@@ -1,6 +1,7 @@
 """Goals that read the other agent's plan (`ModelConfig.goal_plan_features`): the features on hand-made
 plans, the zero start (a model with them, initialised from one without, predicts as it), the folded scorer
-equal to the unfolded one with them, and `train reactor --goal-plan-features`."""
+equal to the unfolded one with them, and `train reactor --goal-plan-features`; and trajectories completed from
+the current speed (`ModelConfig.speed_anchored_completion`)."""
 
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ from m2i_sim.features import FeatureConfig, collate
 from m2i_sim.features.training import reactor_samples
 from m2i_sim.models import ModelKind, build_model, load_checkpoint, save_checkpoint
 from m2i_sim.models.checkpoint import initialise_from
-from m2i_sim.models.dense_tnt import NUM_PLAN_GOAL_FEATURES, GoalPlan, plan_goal_features
+from m2i_sim.models.dense_tnt import NUM_PLAN_GOAL_FEATURES, GoalPlan, plan_goal_features, speed_anchored_progress
 from m2i_sim.models.predictors import to_tensors, trim_padding
 from m2i_sim.scenario.dataset import generate_dataset
 from m2i_sim.scenario.synthetic.generator import GENERATOR_VERSION, SyntheticEpisodes, generate_episode
@@ -122,3 +123,44 @@ def test_cli_train_reactor_with_them(tmp_path, capsys):
     assert main(["train", "conditional"] + args[2:] + ["--out", str(tmp_path / "c")]) != 0
     assert "goal_plan_features: only for the reactor kind, not conditional" in capsys.readouterr().err
     assert not (tmp_path / "c" / "conditional.pt").exists()
+
+
+# ------------------------------------------------------------------------------------ speed-anchored completion
+
+def test_speed_anchored_progress_profiles():
+    """10 m/s now: a goal 80 m ahead is constant speed, 120 m ahead constant acceleration, 20 m ahead a stop at
+    4 s (it would reverse otherwise); a standing car accelerates; a goal at the origin is uniform."""
+    goals = torch.tensor([[[80.0, 0.0], [0.0, 120.0], [20.0, 0.0]], [[50.0, 0.0], [0.0, 0.0], [1.0, 1.0]]])
+    speed = torch.tensor([10.0, 0.0])
+    share = speed_anchored_progress(goals, speed, T_F, 0.1).numpy()  # (2, 3, 80)
+    t = np.arange(1, T_F + 1) * 0.1
+    np.testing.assert_allclose(share[0, 0], t / 8.0, atol=1e-6)
+    np.testing.assert_allclose(share[0, 1] * 120.0, 10.0 * t + 0.5 * 1.25 * t**2, atol=1e-4)
+    stop = np.where(t < 4.0, 10.0 * t - 0.5 * 2.5 * t**2, 20.0)
+    np.testing.assert_allclose(share[0, 2] * 20.0, stop, atol=1e-4)
+    assert (np.diff(share[0, 2]) >= -1e-7).all()  # never backwards
+    np.testing.assert_allclose(share[1, 0] * 50.0, 0.5 * (100.0 / 64.0) * t**2, atol=1e-4)
+    np.testing.assert_allclose(share[1, 1], t / 8.0, atol=1e-6)
+    np.testing.assert_allclose(share[:, :, -1], 1.0, atol=1e-5)  # every profile ends at its goal
+
+
+def test_the_speed_anchored_head_starts_each_mode_at_the_current_speed(batch):
+    """With the residual zeroed the completed trajectories are the prior: the first step moves about
+    speed x dt, where uniform progress jumps to goal / T_f."""
+    model = _reactor(True)
+    model = build_model("reactor", dataclasses.replace(model.config, speed_anchored_completion=True)).eval()
+    with torch.no_grad():
+        model.head.completion[-1].weight.zero_()
+        model.head.completion[-1].bias.zero_()
+    trajectories, _, _ = model.respond(batch)
+    first_step = torch.linalg.vector_norm(trajectories[:, :, 0], dim=-1)  # (B, N)
+    speed = torch.tensor(batch.speed_mps)[:, None]
+    goal = torch.linalg.vector_norm(trajectories[:, :, -1], dim=-1)  # (B, N)
+    # s(0.1 s) = v0 dt + a dt^2 / 2, with |a| <= 2 max(L, v0 T) / T^2: within a few cm of v0 dt
+    bound = 0.5 * 0.01 * 2.0 * torch.maximum(goal, speed * 8.0) / 64.0 + 1e-3
+    braking = goal < 0.5 * speed * 8.0  # stops within the horizon: decelerates from v0 harder
+    assert (((first_step - speed * 0.1).abs() <= bound) | braking).all()
+    t = model._tensors(batch)
+    context, _, _ = model.encoder(t)
+    with pytest.raises(SpecError, match="speed_mps"):
+        model.head.complete(context, trajectories[:, :, -1], model.head.plan_input(t))

@@ -165,6 +165,9 @@ def load_checkpoint(path: str | Path, expected_kind: ModelKind | str | None = No
 # ModelConfig flags that add an input through new, zero-initialised parameters: a model with one set starts as
 # the same model without it, so it may be initialised from a checkpoint that lacks it
 ADDED_INPUTS = ("goal_plan_features",)
+# ModelConfig flags that change what existing weights feed (the completion's prior): a model with one set may start
+# from a checkpoint without it, not as it; the fine-tuning refits those weights
+REFITTED_CHOICES = ("speed_anchored_completion",)
 
 
 def initialise_from(model: nn.Module, path: str | Path) -> dict[str, Any]:
@@ -173,16 +176,16 @@ def initialise_from(model: nn.Module, path: str | Path) -> dict[str, Any]:
 
     Fine-tuning one kind from another: the plan-aware reactor from the conditional model (the same
     encoder and trajectory head, plus a relation head the conditional model lacks). The checkpoint's
-    config must equal the model's but for `ADDED_INPUTS` the model sets, and every parameter it holds must
-    exist in the model with the same shape; the model's parameters it lacks keep their fresh initialisation
-    (zero for an added input) and are listed. Raises
-    `CheckpointError` naming what does not fit.
+    config must equal the model's but for the `ADDED_INPUTS` and `REFITTED_CHOICES` the model sets, and every
+    parameter it holds must exist in the model with the same shape; the model's parameters it lacks keep
+    their fresh initialisation (zero for an added input) and are listed. Raises `CheckpointError` naming
+    what does not fit.
     """
     source, meta = load_checkpoint(path)
     config = getattr(model, "config", None)
     if config is not None:
         differences = meta["config"].differences(config)
-        added = [name for name in differences if name in ADDED_INPUTS and getattr(config, name)]
+        added = [name for name in differences if name in ADDED_INPUTS + REFITTED_CHOICES and getattr(config, name)]
         if len(added) < len(differences):
             raise CheckpointError(f"{path}: cannot initialise from it: its config differs in "
                                   f"{[name for name in differences if name not in added]}")

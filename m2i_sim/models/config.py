@@ -52,6 +52,10 @@ class ModelConfig(NamedPresets):
     # every goal candidate also reads where it lies relative to the other agent's plan
     # (`dense_tnt.plan_goal_features`; the plan-aware reactor's option); off in every checkpoint saved before it
     goal_plan_features: bool = False
+    # the completion's prior from the origin to a goal: False, uniform progress along the straight line (constant
+    # speed from t = 0, DenseTNT's); True, constant acceleration from the agent's current speed
+    # (`dense_tnt.speed_anchored_progress`), so the residual need not undo a jump in speed at t = 0
+    speed_anchored_completion: bool = False
     num_modes: int = 6  # N trajectory samples per agent (paper: 6)
     # NMS radius at the reference speed. 8 s futures are uncertain mostly along the lane, so the six
     # goals must spread far along it: on the synthetic validation split, minFDE@8s of the trained
@@ -73,7 +77,7 @@ class ModelConfig(NamedPresets):
         if self.hidden % self.attention_heads:
             raise SpecError(f"ModelConfig.attention_heads: hidden {self.hidden} does not divide by "
                             f"{self.attention_heads} heads")
-        for flag in ("relation_pair_features", "goal_plan_features"):
+        for flag in ("relation_pair_features", "goal_plan_features", "speed_anchored_completion"):
             if not isinstance(getattr(self, flag), bool):
                 raise SpecError(f"ModelConfig.{flag}: expected a bool, got {getattr(self, flag)!r}")
         if self.raster_backbone not in RASTER_BACKBONES:

@@ -79,6 +79,27 @@ def plan_goal_features(goals_m: torch.Tensor, plan: GoalPlan, scale_m: float) ->
     return features * has_plan[:, None, None]
 
 
+def speed_anchored_progress(goals_m: torch.Tensor, speed_mps: torch.Tensor, steps: int, dt_s: float) -> torch.Tensor:
+    """goals (B, K, 2), current speeds (B,) -> (B, K, T_f) share of the way to each goal at each future step.
+
+    Constant acceleration from the current speed v0 that covers the straight-line distance L in the horizon
+    T: s(t) = v0 t + a t^2 / 2 with a = 2 (L - v0 T) / T^2. Where that would stop and reverse before T
+    (L < v0 T / 2), it brakes to a stop at L instead, at t_s = 2 L / v0, and stays there. A goal at the
+    origin gets uniform shares (its line is zero anyway)."""
+    length = torch.linalg.vector_norm(goals_m, dim=-1)  # (B, K)
+    v0 = speed_mps.clamp(min=0.0)[:, None, None]  # (B, 1, 1)
+    horizon = steps * dt_s
+    t = torch.arange(1, steps + 1, device=goals_m.device, dtype=goals_m.dtype) * dt_s  # (T_f,)
+    L = length[..., None]  # (B, K, 1)
+    accel = 2.0 * (L - v0 * horizon) / horizon**2  # (B, K, 1)
+    s = v0 * t + 0.5 * accel * t**2  # (B, K, T_f)
+    stop_s = 2.0 * L / v0.clamp(min=1e-6)  # (B, K, 1): when the braking profile reaches L
+    braking = torch.where(t < stop_s, v0 * t - 0.5 * (v0 / stop_s.clamp(min=1e-6)) * t**2, L)  # (B, K, T_f)
+    s = torch.where(L < 0.5 * v0 * horizon, braking, s)
+    uniform = (t / horizon).expand_as(s)
+    return torch.where(L > 1e-6, s / L.clamp(min=1e-6), uniform)
+
+
 def nms_radius_m(speed_mps: torch.Tensor, config: ModelConfig) -> torch.Tensor:
     """(B,) speed -> (B,) NMS radius in metres: faster agents get goals spread further apart."""
     scale = (speed_mps.abs() / config.nms_reference_speed_mps).clamp(config.nms_min_scale, config.nms_max_scale)
@@ -304,13 +325,22 @@ class DenseTNTHead(nn.Module):
         log_probs = logits.masked_fill(~keep, float("-inf")).log_softmax(dim=1)  # (B, G)
         return log_probs.masked_fill(~goal_mask, float("-inf"))
 
-    def complete(self, context: torch.Tensor, goals_m: torch.Tensor, plan: GoalPlan | None = None) -> torch.Tensor:
-        """context (B, H), goals (B, K, 2) -> trajectories (B, K, T_f, 2) ending near their goals."""
+    def complete(self, context: torch.Tensor, goals_m: torch.Tensor, plan: GoalPlan | None = None,
+                 speed_mps: torch.Tensor | None = None) -> torch.Tensor:
+        """context (B, H), goals (B, K, 2) [, speeds (B,)] -> trajectories (B, K, T_f, 2) ending near their goals."""
+        config = self.config
         B, K, _ = goals_m.shape
         g = self.embed_goals(goals_m, plan)  # (B, K, H)
         x = torch.cat([context.unsqueeze(1).expand_as(g), g], dim=-1)  # (B, K, 2H)
-        residual = self.completion(x).view(B, K, self.config.future_steps, 2)  # (B, K, T_f, 2)
-        line = self.progress[None, None, :, None] * goals_m.unsqueeze(2)  # (B, K, T_f, 2)
+        residual = self.completion(x).view(B, K, config.future_steps, 2)  # (B, K, T_f, 2)
+        if config.speed_anchored_completion:
+            if speed_mps is None:
+                raise SpecError("speed_mps: this head's completion starts from the current speed "
+                                "(speed_anchored_completion), none given")
+            progress = speed_anchored_progress(goals_m, speed_mps, config.future_steps, config.dt_s)  # (B, K, T_f)
+        else:
+            progress = self.progress[None, None, :]  # (1, 1, T_f)
+        line = progress.unsqueeze(-1) * goals_m.unsqueeze(2)  # (B, K, T_f, 2)
         return line + residual
 
     def loss(self, context: torch.Tensor, polylines: torch.Tensor, polyline_mask: torch.Tensor,
@@ -331,7 +361,7 @@ class DenseTNTHead(nn.Module):
         nll = torch.where(has_goal, nll, torch.zeros_like(nll))
         goal_nll = nll.sum() / has_goal.sum().clamp(min=1)
         goal = t["goals_m"][torch.arange(index.shape[0], device=index.device), index]  # (B, 2)
-        trajectory = self.complete(context, goal.unsqueeze(1), plan).squeeze(1)  # (B, T_f, 2)
+        trajectory = self.complete(context, goal.unsqueeze(1), plan, t["speed_mps"]).squeeze(1)  # (B, T_f, 2)
         step_loss = F.smooth_l1_loss(trajectory, t["future_m"], reduction="none").sum(-1)  # (B, T_f)
         valid = t["future_valid"] & has_goal[:, None]  # (B, T_f)
         trajectory_loss = (step_loss * valid).sum() / valid.sum().clamp(min=1)
@@ -366,5 +396,5 @@ class DenseTNTHead(nn.Module):
             first = torch.full_like(scores, float("-inf"))
             first[:, 0] = 0.0
             scores = torch.where(empty[:, None], first, scores)
-        trajectories = self.complete(context, goals, plan)  # (B, N, T_f, 2)
+        trajectories = self.complete(context, goals, plan, t["speed_mps"])  # (B, N, T_f, 2)
         return trajectories, scores.log_softmax(dim=1)

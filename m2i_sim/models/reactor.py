@@ -96,8 +96,8 @@ class ReactorPredictor(TrajectoryPredictor):
         k = min(self.config.num_modes, goal_log_probs.shape[1])
         best = goal_log_probs.detach().topk(k, dim=1)  # (B, K) indices and log-probs
         rows = torch.arange(goal_log_probs.shape[0], device=goal_log_probs.device)[:, None]
-        trajectories = self.head.complete(context, t["goals_m"][rows, best.indices],
-                                          self.head.plan_input(t))  # (B, K, T_f, 2)
+        trajectories = self.head.complete(context, t["goals_m"][rows, best.indices], self.head.plan_input(t),
+                                          t["speed_mps"])  # (B, K, T_f, 2)
         plan = t["influencer_future_m"]  # (B, T_f, 2), zeros where the plan is unknown
         known = t["has_influencer"][:, None] & (plan.abs().sum(-1) > 0)  # (B, T_f)
         known = known[:, None, :] & torch.isfinite(best.values)[..., None]  # (B, K, T_f): real goals only

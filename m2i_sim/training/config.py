@@ -46,6 +46,8 @@ class TrainConfig(NamedPresets):
         (`FeatureConfig.relation_pair_features`) and the model reads it (`ModelConfig.relation_pair_features`).
       goal_plan_features: reactor kind only: every goal candidate reads where it lies relative to the other
         agent's plan (`ModelConfig.goal_plan_features`, `models.dense_tnt.plan_goal_features`).
+      speed_anchored_completion: reactor kind only: trajectories are completed from the agent's current speed
+        (`ModelConfig.speed_anchored_completion`, `models.dense_tnt.speed_anchored_progress`).
     """
 
     epochs: int = 8
@@ -59,6 +61,7 @@ class TrainConfig(NamedPresets):
     relation_both_orders: bool = False
     relation_pair_features: bool = False
     goal_plan_features: bool = False
+    speed_anchored_completion: bool = False
 
     def __post_init__(self) -> None:
         for name in ("epochs", "batch_size", "lr_decay_every_epochs", "num_workers"):
@@ -97,7 +100,8 @@ class TrainConfig(NamedPresets):
                 if f.name not in ignore and getattr(self, f.name) != getattr(other, f.name)]
 
 
-_OPTIONAL_FLAGS = ("relation_both_orders", "relation_pair_features", "goal_plan_features")  # TrainConfig fields added later
+_OPTIONAL_FLAGS = ("relation_both_orders", "relation_pair_features", "goal_plan_features",
+                   "speed_anchored_completion")  # TrainConfig fields added later
 _OPTIONAL_FEATURE_FIELDS = ("relation_pair_features",)  # FeatureConfig fields added later (default False)
 
 

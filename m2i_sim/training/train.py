@@ -25,14 +25,15 @@ if TYPE_CHECKING:
     from m2i_sim.scenario.dataset import Manifest, SplitRange
 
 
-def model_config_for(feature_config: FeatureConfig, preset: str = "cpu", *,
-                     goal_plan_features: bool = False) -> ModelConfig:
+def model_config_for(feature_config: FeatureConfig, preset: str = "cpu", *, goal_plan_features: bool = False,
+                     speed_anchored_completion: bool = False) -> ModelConfig:
     """The `ModelConfig` preset whose inputs (C, R, raster size) match `feature_config`."""
     return ModelConfig.preset(preset, vector_channels=vectors.NUM_CHANNELS,
                               raster_channels=feature_config.raster_channels,
                               raster_size_px=feature_config.raster_size_px,
                               relation_pair_features=feature_config.relation_pair_features,
-                              goal_plan_features=goal_plan_features)
+                              goal_plan_features=goal_plan_features,
+                              speed_anchored_completion=speed_anchored_completion)
 
 
 def new_model(kind: str, config: ModelConfig, seed: int) -> torch.nn.Module:
@@ -130,8 +131,9 @@ def train_kind(kind: str, data_dir: str | Path, out_dir: str | Path, *, preset: 
             if kind != "relation":
                 raise SpecError(f"relation_pair_features: only for the relation kind, not {kind}")
             features = dataclasses.replace(features, relation_pair_features=True)
-        if config.goal_plan_features and kind != "reactor":
-            raise SpecError(f"goal_plan_features: only for the reactor kind, not {kind}")
+        for flag in ("goal_plan_features", "speed_anchored_completion"):
+            if getattr(config, flag) and kind != "reactor":
+                raise SpecError(f"{flag}: only for the reactor kind, not {kind}")
         show = progress and context.is_main
         limit = config.max_samples
         cache = None if feature_cache is None else Path(feature_cache)
@@ -145,7 +147,8 @@ def train_kind(kind: str, data_dir: str | Path, out_dir: str | Path, *, preset: 
             raise SpecError(f"data: {data_dir} has no {kind} training samples in its train split")
         val = _split_samples(data_dir, "val", kind, features, config, None if limit is None else max(1, limit // 4),
                              show, cache)
-        model_config = model_config_for(features, preset, goal_plan_features=config.goal_plan_features)
+        model_config = model_config_for(features, preset, goal_plan_features=config.goal_plan_features,
+                                        speed_anchored_completion=config.speed_anchored_completion)
         model = new_model(kind, model_config, config.seed)
         initialised = None if init_from is None else initialise_from(model, init_from)
         meta: dict[str, Any] = {"feature_config": feature_config_to_dict(features), "preset": preset, "kind": kind,
