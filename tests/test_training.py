@@ -210,6 +210,9 @@ def test_train_all_end_to_end_and_ship(tmp_path, dataset, capsys):
     reactor_meta = load_checkpoint(out / "checkpoints" / "reactor.pt", expected_kind="reactor")[1]
     assert reactor_meta["extra"]["counterfactual_data"][0]["episodes"] == EPISODES
     assert reactor_meta["extra"]["init_from"]["path"] == str((out / "checkpoints" / "conditional.pt").resolve())
+    # the shipped reactor's head options, from the conditional model that lacks them
+    assert reactor_meta["config"].goal_plan_features and reactor_meta["config"].speed_anchored_completion
+    assert "head.plan_goal.weight" in reactor_meta["extra"]["init_from"]["fresh_parameters"]
     assert json.loads((out / "train_all.json").read_text())["samples"]["joint"]["train"] == 2
     for kind in kinds:
         load_checkpoint(out / "checkpoints" / f"{kind}.pt", expected_kind=kind)

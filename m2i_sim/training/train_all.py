@@ -5,7 +5,8 @@ Layout under `out_dir`:
   data-counterfactual-<k>/   k = 1 .. `counterfactual_variants`: the k-th counterfactual variant of each
                              scene of data/ (the plan-aware reactor's extra training data)
   train/<kind>/              each kind's run (last.pt, <kind>.pt, history.json; a rerun resumes); the
-                             reactor's starts from the conditional model's weights (`train --init-from`)
+                             reactor's starts from the conditional model's weights (`train --init-from`), with
+                             the head options of the shipped reactor.pt (`reactor_options`)
   checkpoints/<kind>.pt      the final checkpoints
   train_all.json             seconds of every stage, sample counts and final validation metrics
                              (a rerun keeps the earlier runs' reports under "earlier_runs")
@@ -15,6 +16,7 @@ when they total more than `SHIP_LIMIT_BYTES`.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 import time
@@ -29,6 +31,12 @@ from m2i_sim.training.train import train_kind
 DEFAULT_EPISODES = 4000
 DEFAULT_COUNTERFACTUAL_VARIANTS = 1  # per scene, for the reactor kind
 SHIP_LIMIT_BYTES = 25 * 1024 * 1024
+
+
+def reactor_options(config: TrainConfig) -> TrainConfig:
+    """The reactor's head options of the shipped reactor.pt: goals that read the plan, modes completed from
+    the current speed."""
+    return dataclasses.replace(config, goal_plan_features=True, speed_anchored_completion=True)
 PACKAGE_CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
 
 
@@ -98,7 +106,8 @@ def train_all(out_dir: str | Path, *, episodes: int = DEFAULT_EPISODES, seed: in
         t = time.perf_counter()
         # the plan-aware reactor starts from the conditional model just trained (same encoder and head)
         init_from = checkpoints["conditional"] if kind == "reactor" else None
-        result = train_kind(kind, out_dir / "data", out_dir / "train" / kind, preset=preset, train_config=config,
+        result = train_kind(kind, out_dir / "data", out_dir / "train" / kind, preset=preset,
+                            train_config=reactor_options(config) if kind == "reactor" else config,
                             resume=True, progress=progress, counterfactual_data=extra, init_from=init_from)
         destination = out_dir / "checkpoints" / f"{kind}.pt"
         destination.parent.mkdir(parents=True, exist_ok=True)
