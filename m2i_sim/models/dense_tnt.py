@@ -10,6 +10,9 @@
    refinement around each goal is not implemented.)
 3. Trajectory completion: an MLP from (context, goal embedding) to a residual on the straight
    line from the origin to the goal, (T_f, 2); trained with the ground-truth goal (teacher forcing).
+   The line's progress is uniform (constant speed from t = 0, DenseTNT's), or with
+   `ModelConfig.speed_anchored_completion` constant acceleration from the agent's current speed
+   (`speed_anchored_progress`), so the residual need not undo a jump in speed at the first step.
 With `ModelConfig.goal_plan_features` (the plan-aware reactor) every goal candidate also reads where it
 lies relative to the other agent's plan (`plan_goal_features`: its offset from the plan's last known
 point, its distance to the plan's nearest point and that point's time), added to the goal encoder's first
