@@ -229,7 +229,8 @@ def _demo(args: argparse.Namespace) -> int:
 def _train_config(args: argparse.Namespace):
     from m2i_sim.training.config import TrainConfig
 
-    overrides = {name: getattr(args, name) for name in ("epochs", "num_workers", "max_samples", "seed", "lr")
+    overrides = {name: getattr(args, name) for name in ("epochs", "num_workers", "max_samples", "seed", "lr",
+                                                         "goal_conflict_weight")
                  if getattr(args, name, None) is not None}
     for flag in ("relation_both_orders", "relation_pair_features", "goal_plan_features", "speed_anchored_completion"):
         if getattr(args, flag, False):
@@ -326,6 +327,9 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--speed-anchored-completion", action="store_true",
                        help="reactor: complete each mode's trajectory from the agent's current speed (constant "
                             "acceleration to the goal) instead of from uniform progress")
+    train.add_argument("--goal-conflict-weight", type=float, metavar="W",
+                       help="reactor: weight of the loss term that keeps the goal scorer's probability off goals "
+                            "whose trajectories run into the other agent's plan (default 0: none)")
     train.add_argument("--feature-cache", type=Path, metavar="DIR",
                        help="read the samples from memory-mapped caches in DIR (built there on first use, reused "
                             "after; a cache of another dataset or feature config is an error)")

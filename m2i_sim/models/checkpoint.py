@@ -38,13 +38,16 @@ class ModelKind(str, enum.Enum):
     REACTOR = "reactor"  # the plan-aware reactor (models/reactor.py)
 
 
-def build_model(kind: ModelKind | str, config: ModelConfig) -> nn.Module:
-    """A fresh model of `kind` for `config`."""
+def build_model(kind: ModelKind | str, config: ModelConfig, goal_conflict_weight: float = 0.0) -> nn.Module:
+    """A fresh model of `kind` for `config` (`goal_conflict_weight`: the reactor's training loss term,
+    `ReactorPredictor`; 0 for every other kind)."""
     kind = ModelKind(kind)
+    if goal_conflict_weight and kind is not ModelKind.REACTOR:
+        raise SpecError(f"goal_conflict_weight: only for the reactor kind, not {kind.value}")
     if kind is ModelKind.JOINT:
         return JointBaselinePredictor(config)
     if kind is ModelKind.REACTOR:
-        return ReactorPredictor(config)
+        return ReactorPredictor(config, goal_conflict_weight)
     return RelationPredictor(config) if kind is ModelKind.RELATION else TrajectoryPredictor(config)
 
 

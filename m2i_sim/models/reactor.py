@@ -25,6 +25,12 @@ plan at the same step. The
 ground truth never overlaps the plan, but a mode completed towards any other goal may (a follower's
 most likely mode running into the braking lead it is given): the term teaches the completion to reach
 its goal in time behind or ahead of the plan.
+With `goal_conflict_weight` > 0 (`TrainConfig.goal_conflict_weight`, a training choice: the checkpoint's weights
+are used the same way) the goal *scorer* is taught the same: the loss adds that weight x the expected clearance
+violation under the goal distribution, sum_k p_k v_k over the `GOAL_CONFLICT_CANDIDATES` best-scored goals,
+where v_k is the (detached) violation of the trajectory completed towards goal k. The clearance term alone
+moves the completions, not which goal is likely, so a follower could still put most of its probability on a
+goal past the car ahead and brake only once it is close (the issue-15 trace of `cut-in-ahead`).
 """
 
 from __future__ import annotations
@@ -33,12 +39,14 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from m2i_sim.errors import SpecError
 from m2i_sim.models.config import ModelConfig
 from m2i_sim.models.predictors import Batch, TrajectoryPredictor, trim_padding
 
 RELATION_LOSS_WEIGHT = 1.0
 PLAN_CLEARANCE_M = 3.0  # centre distance below which a mode and the plan at the same step count as too close
 PLAN_CLEARANCE_WEIGHT = 1.0
+GOAL_CONFLICT_CANDIDATES = 16  # best-scored goals whose completions the goal-conflict term scores
 # The builder's polyline order: target history, other's history (a masked polyline, embedded as zeros, when the
 # other agent has no history line in the window), the other's plan, context.
 PLAN_POLYLINE = 2
@@ -48,8 +56,12 @@ UNKNOWN_RELATION = 3  # the relation embedding's index for a sample without a re
 class ReactorPredictor(TrajectoryPredictor):
     """Trajectory modes and the pair's relation of a target agent given the other agent's plan."""
 
-    def __init__(self, config: ModelConfig) -> None:
+    def __init__(self, config: ModelConfig, goal_conflict_weight: float = 0.0) -> None:
         super().__init__(config)
+        if isinstance(goal_conflict_weight, bool) or not (isinstance(goal_conflict_weight, (int, float))
+                                                         and goal_conflict_weight >= 0):
+            raise SpecError(f"goal_conflict_weight: expected a number >= 0, got {goal_conflict_weight!r}")
+        self.goal_conflict_weight = float(goal_conflict_weight)
         self.relation_head = nn.Sequential(nn.Linear(3 * config.hidden, config.relation_hidden),
                                            nn.LayerNorm(config.relation_hidden), nn.ReLU(),
                                            nn.Linear(config.relation_hidden, 3))
@@ -80,20 +92,32 @@ class ReactorPredictor(TrajectoryPredictor):
         label = t["relation_label"]  # (B,)
         given = self._given(context, label)  # teacher forcing: the modes of the true relation
         trajectory_loss, metrics, goal_log_probs = self.head.loss_and_goal_log_probs(given, polylines, mask, t)
-        clearance = self._plan_clearance(given, goal_log_probs, t)
+        modes = self.config.num_modes
+        conflicting = self.goal_conflict_weight > 0
+        # the best-scored goals' completions: the first num_modes for the clearance term, more for the conflict one
+        violation, real, index = self._violations(given, goal_log_probs, t,
+                                                  max(modes, GOAL_CONFLICT_CANDIDATES) if conflicting else modes)
+        clearance = ((violation[:, :modes] * real[:, :modes]).sum()
+                     / real[:, :modes].sum().clamp(min=1))  # m^2 s per mode
         known = label >= 0
         relation_loss = (F.cross_entropy(logits, label, ignore_index=-1) if bool(known.any())
                          else logits.sum() * 0.0)
         loss = trajectory_loss + RELATION_LOSS_WEIGHT * relation_loss + PLAN_CLEARANCE_WEIGHT * clearance
+        extra = {}
+        if conflicting:
+            conflict = self._goal_conflict(goal_log_probs, violation, real, index)
+            loss = loss + self.goal_conflict_weight * conflict
+            extra["goal_conflict"] = float(conflict.detach())
         accuracy = ((logits.argmax(dim=1) == label) & known).sum() / known.sum().clamp(min=1)
         return loss, {"loss": float(loss.detach()), **metrics, "relation_ce": float(relation_loss.detach()),
-                      "relation_accuracy": float(accuracy), "plan_clearance": float(clearance.detach())}
+                      "relation_accuracy": float(accuracy), "plan_clearance": float(clearance.detach()), **extra}
 
-    def _plan_clearance(self, context: torch.Tensor, goal_log_probs: torch.Tensor,
-                        t: dict[str, torch.Tensor]) -> torch.Tensor:
-        """relu(PLAN_CLEARANCE_M - d)^2 integrated over the plan's steps (m^2 s), averaged over the completions
-        of the best-scored goals."""
-        k = min(self.config.num_modes, goal_log_probs.shape[1])
+    def _violations(self, context: torch.Tensor, goal_log_probs: torch.Tensor, t: dict[str, torch.Tensor],
+                    k: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The completions towards the `k` best-scored goals against the plan -> their violations (B, K), m^2 s
+        closer than PLAN_CLEARANCE_M to the plan at the same step; which of them are real goals with a known
+        plan (B, K); and the goals' indices (B, K)."""
+        k = min(k, goal_log_probs.shape[1])
         best = goal_log_probs.detach().topk(k, dim=1)  # (B, K) indices and log-probs
         rows = torch.arange(goal_log_probs.shape[0], device=goal_log_probs.device)[:, None]
         trajectories = self.head.complete(context, t["goals_m"][rows, best.indices], self.head.plan_input(t),
@@ -103,9 +127,18 @@ class ReactorPredictor(TrajectoryPredictor):
         known = known[:, None, :] & torch.isfinite(best.values)[..., None]  # (B, K, T_f): real goals only
         distance = (trajectories - plan[:, None]).norm(dim=-1)  # (B, K, T_f)
         penalty = F.relu(PLAN_CLEARANCE_M - distance).square()
-        real = known.any(dim=-1)  # (B, K)
         per_mode = (penalty * known).sum(dim=-1) * self.config.dt_s  # (B, K): m^2 s too close
-        return (per_mode * real).sum() / real.sum().clamp(min=1)
+        return per_mode, known.any(dim=-1), best.indices
+
+    @staticmethod
+    def _goal_conflict(goal_log_probs: torch.Tensor, violation: torch.Tensor, real: torch.Tensor,
+                       index: torch.Tensor) -> torch.Tensor:
+        """sum_k p_k v_k over the scored goals `index` (B, K) with their violations (B, K) (detached: only the
+        scorer learns from it), averaged over the samples with a known plan."""
+        probs = goal_log_probs.gather(1, index).exp()  # (B, K), probabilities over all candidates
+        expected = (probs * violation.detach() * real).sum(dim=1)  # (B,)
+        has_plan = real.any(dim=1)  # (B,)
+        return (expected * has_plan).sum() / has_plan.sum().clamp(min=1)
 
     @torch.inference_mode()
     def respond(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -48,6 +48,9 @@ class TrainConfig(NamedPresets):
         agent's plan (`ModelConfig.goal_plan_features`, `models.dense_tnt.plan_goal_features`).
       speed_anchored_completion: reactor kind only: trajectories are completed from the agent's current speed
         (`ModelConfig.speed_anchored_completion`, `models.dense_tnt.speed_anchored_progress`).
+      goal_conflict_weight: reactor kind only: the weight of the loss term that teaches the goal scorer to keep
+        its probability off goals whose trajectories run into the plan (`models.reactor.ReactorPredictor`);
+        0: no such term.
     """
 
     epochs: int = 8
@@ -62,6 +65,7 @@ class TrainConfig(NamedPresets):
     relation_pair_features: bool = False
     goal_plan_features: bool = False
     speed_anchored_completion: bool = False
+    goal_conflict_weight: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("epochs", "batch_size", "lr_decay_every_epochs", "num_workers"):
@@ -77,6 +81,10 @@ class TrainConfig(NamedPresets):
             raise SpecError(f"TrainConfig.lr: expected > 0, got {self.lr!r}")
         if not (isinstance(self.lr_decay_factor, (int, float)) and 0 < self.lr_decay_factor <= 1):
             raise SpecError(f"TrainConfig.lr_decay_factor: expected in (0, 1], got {self.lr_decay_factor!r}")
+        if isinstance(self.goal_conflict_weight, bool) or not (isinstance(self.goal_conflict_weight, (int, float))
+                                                               and self.goal_conflict_weight >= 0):
+            raise SpecError(f"TrainConfig.goal_conflict_weight: expected a number >= 0, got "
+                            f"{self.goal_conflict_weight!r}")
         if self.max_samples is not None and (isinstance(self.max_samples, bool)
                                              or not isinstance(self.max_samples, int) or self.max_samples < 1):
             raise SpecError(f"TrainConfig.max_samples: expected None or a positive int, got {self.max_samples!r}")
@@ -90,9 +98,9 @@ class TrainConfig(NamedPresets):
 
     @classmethod
     def from_dict(cls, data: Any) -> TrainConfig:
-        """Inverse of `to_dict`: every field must be present (but the `_OPTIONAL_FLAGS`, False in runs
+        """Inverse of `to_dict`: every field must be present (but the `_OPTIONAL_FIELDS`, their defaults in runs
         saved before they existed), none unknown."""
-        required = [f.name for f in dataclasses.fields(cls) if f.name not in _OPTIONAL_FLAGS]
+        required = [f.name for f in dataclasses.fields(cls) if f.name not in _OPTIONAL_FIELDS]
         return cls(**dataclass_kwargs(cls, data, required=required))
 
     def differences(self, other: TrainConfig, ignore: tuple[str, ...] = ()) -> list[str]:
@@ -101,7 +109,8 @@ class TrainConfig(NamedPresets):
 
 
 _OPTIONAL_FLAGS = ("relation_both_orders", "relation_pair_features", "goal_plan_features",
-                   "speed_anchored_completion")  # TrainConfig fields added later
+                   "speed_anchored_completion")  # TrainConfig flags added later
+_OPTIONAL_FIELDS = (*_OPTIONAL_FLAGS, "goal_conflict_weight")  # every TrainConfig field added later
 _OPTIONAL_FEATURE_FIELDS = ("relation_pair_features",)  # FeatureConfig fields added later (default False)
 
 

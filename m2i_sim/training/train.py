@@ -36,11 +36,11 @@ def model_config_for(feature_config: FeatureConfig, preset: str = "cpu", *, goal
                               speed_anchored_completion=speed_anchored_completion)
 
 
-def new_model(kind: str, config: ModelConfig, seed: int) -> torch.nn.Module:
+def new_model(kind: str, config: ModelConfig, seed: int, goal_conflict_weight: float = 0.0) -> torch.nn.Module:
     """A freshly initialised model; the weights depend only on `seed` (global RNG state untouched)."""
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        return build_model(kind, config)
+        return build_model(kind, config, goal_conflict_weight)
 
 
 def _dataset_identity(data_dir: Path) -> dict[str, Any]:
@@ -134,6 +134,8 @@ def train_kind(kind: str, data_dir: str | Path, out_dir: str | Path, *, preset: 
         for flag in ("goal_plan_features", "speed_anchored_completion"):
             if getattr(config, flag) and kind != "reactor":
                 raise SpecError(f"{flag}: only for the reactor kind, not {kind}")
+        if config.goal_conflict_weight and kind != "reactor":
+            raise SpecError(f"goal_conflict_weight: only for the reactor kind, not {kind}")
         show = progress and context.is_main
         limit = config.max_samples
         cache = None if feature_cache is None else Path(feature_cache)
@@ -149,7 +151,7 @@ def train_kind(kind: str, data_dir: str | Path, out_dir: str | Path, *, preset: 
                              show, cache)
         model_config = model_config_for(features, preset, goal_plan_features=config.goal_plan_features,
                                         speed_anchored_completion=config.speed_anchored_completion)
-        model = new_model(kind, model_config, config.seed)
+        model = new_model(kind, model_config, config.seed, config.goal_conflict_weight)
         initialised = None if init_from is None else initialise_from(model, init_from)
         meta: dict[str, Any] = {"feature_config": feature_config_to_dict(features), "preset": preset, "kind": kind,
                                 "dataset": identity, "data_dir": str(data_dir.resolve()),
