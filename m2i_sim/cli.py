@@ -9,7 +9,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from m2i_sim import __version__
-from m2i_sim.errors import M2ISimError
+from m2i_sim.errors import M2ISimError, SpecError
 
 
 def _generate(args: argparse.Namespace) -> int:
@@ -25,7 +25,9 @@ def _generate(args: argparse.Namespace) -> int:
     if args.counterfactual is not None:
         from m2i_sim.scenario.synthetic.counterfactual import CounterfactualEpisodes
 
-        maker = CounterfactualEpisodes(families, variant=args.counterfactual)
+        maker = CounterfactualEpisodes(families, variant=args.counterfactual, recovery=args.recovery)
+    elif args.recovery:
+        raise SpecError("--recovery: only with --counterfactual K")
     manifest = generate_dataset(
         args.out, args.episodes, args.seed, maker, shard_size=args.shard_size, workers=args.workers,
         resume=args.resume, config=maker.config(), generator_version=GENERATOR_VERSION,
@@ -279,6 +281,10 @@ def build_parser() -> argparse.ArgumentParser:
                      help="write the K-th (>= 1) counterfactual variant of each scene instead: the same history, one "
                           "of the pair's plans changed from now on, the oracle's response (training data of the "
                           "plan-aware reactor; use the base dataset's --episodes and --seed)")
+    gen.add_argument("--recovery", action="store_true",
+                     help="with --counterfactual: change the responder's own last 0.5-2 s instead (slower or faster "
+                          "than the oracle drove it; half of them also change the other's plan), the oracle's "
+                          "answer from there (what a learned reactor's closed-loop histories look like)")
     gen.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
     gen.add_argument("--shard-size", type=int, default=256, help="scenes per shard (default 256)")
     gen.add_argument("--resume", action="store_true", help="finish an interrupted run in --out")

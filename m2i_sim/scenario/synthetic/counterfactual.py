@@ -21,6 +21,14 @@ own future is used (perturbation "none").
 A variant `Scenario` has `interacting` = (responder, condition agent) and `tracks_to_predict` =
 (responder,): only the responder reacted, so only it is a training target of the reactor model
 (`features.training.reactor_samples`).
+
+**Recovery variants** (`CounterfactualEpisodes(recovery=True)`, `generate --counterfactual K --recovery`) change
+the responder's own recent past instead: from a drawn step up to 2 s before now it drives at a drawn offset
+acceleration from its oracle speeds (`draw_recovery`: slower, as a hesitating learned reactor does, or faster),
+everybody else answering it, and from now on the oracle drives it again; in half of them the condition agent's
+future is also perturbed as above. A learned reactor in closed loop sees histories of its own making, off the
+oracle's; these teach it the oracle's answer from such a state (it may still go first after slowing), so that a
+hesitation does not read as the decision to yield.
 """
 
 from __future__ import annotations
@@ -45,6 +53,9 @@ MAX_ACCEL_MPS2 = 3.0  # ... and accelerate at most this hard
 RESUME_ACCEL_MPS2 = 2.5  # back to the original speeds after a stop or a brake
 MAX_DRAWS = 12  # perturbations tried per variant before the base future is used
 COUNTERFACTUAL_STREAM = 0xCF  # keeps a variant's random stream apart from its base scene's
+RECOVERY_STREAM = 0xDA  # a recovery variant's stream, apart from both
+RECOVERY_START_STEPS = (NOW_STEP - 20, NOW_STEP - 5)  # the responder's deviation starts 2 s to 0.5 s before now
+RECOVERY_ACCEL_MPS2 = (-4.0, 2.0)  # its offset from the oracle's acceleration over that time
 
 
 class PerturbationKind(enum.Enum):
@@ -171,8 +182,42 @@ def perturbed_simulation(setup: SceneSetup, tables: RouteTables, base: Simulatio
                     history=history, forced_v_mps={condition: forced_v})
 
 
+@dataclasses.dataclass(frozen=True)
+class RecoveryPerturbation:
+    """The responder's speeds from `start_step` to now: the oracle's plus `offset_mps2` x the time since then."""
+
+    start_step: int
+    offset_mps2: float
+
+    @property
+    def name(self) -> str:
+        return f"recovery({self.offset_mps2:.2f},{self.start_step - NOW_STEP})"
+
+
+def draw_recovery(rng: np.random.Generator) -> RecoveryPerturbation:
+    return RecoveryPerturbation(int(rng.integers(RECOVERY_START_STEPS[0], RECOVERY_START_STEPS[1] + 1)),
+                                float(rng.uniform(*RECOVERY_ACCEL_MPS2)))
+
+
+def recovered_simulation(setup: SceneSetup, tables: RouteTables, base: Simulation, responder: int,
+                         change: RecoveryPerturbation) -> Simulation:
+    """Re-simulate from `change.start_step` with the responder's speeds offset up to now (everybody else
+    answering), then let the oracle drive everyone, the responder included, from now on."""
+    start = change.start_step
+    t_s = DT_S * np.arange(1, NOW_STEP - start + 1)  # (W,) after the deviation's start
+    v = np.maximum(base.v_mps[start + 1:NOW_STEP + 1, responder] + change.offset_mps2 * t_s, 0.0)  # (W,)
+    v_prev = np.concatenate([[base.v_mps[start, responder]], v[:-1]])
+    s = base.s_m[start, responder] + np.cumsum(0.5 * (v_prev + v) * DT_S)  # (W,) trapezoidal, as the oracle
+    forced_s = np.concatenate([base.s_m[:start + 1, responder], s])  # (NOW_STEP + 1,)
+    forced_v = np.concatenate([base.v_mps[:start + 1, responder], v])
+    history = Simulation(base.s_m[:start + 1].copy(), base.v_mps[:start + 1].copy())
+    past = simulate(setup, tables, num_steps=NOW_STEP + 1, forced_s_m={responder: forced_s}, history=history,
+                    forced_v_mps={responder: forced_v})  # (NOW_STEP + 1, A): the changed past
+    return simulate(setup, tables, num_steps=base.s_m.shape[0], history=past)
+
+
 def counterfactual_scene(family: Family, rng: np.random.Generator, scene_seed: int, variant: int,
-                         variant_rng: np.random.Generator) -> Scenario:
+                         variant_rng: np.random.Generator, recovery: bool = False) -> Scenario:
     """Variant `variant` (>= 1) of the scene `generate_scene(family, rng, scene_seed)` would make."""
     base_scene, setup = generate_scene(family, rng, scene_seed)
     tables = route_tables(family)
@@ -183,7 +228,15 @@ def counterfactual_scene(family: Family, rng: np.random.Generator, scene_seed: i
         responder = setup.pair[0] if condition == setup.pair[1] else setup.pair[1]
         perturbation = (draw_perturbation(variant_rng) if draw < MAX_DRAWS
                         else CounterfactualPerturbation(PerturbationKind.NONE))
-        sim = perturbed_simulation(setup, tables, base, condition, perturbation)
+        if recovery and draw < MAX_DRAWS:  # the responder's past changed; in half of them the condition's future too
+            change = draw_recovery(variant_rng)
+            if variant_rng.uniform() < 0.5:
+                perturbation = CounterfactualPerturbation(PerturbationKind.NONE)
+            start = recovered_simulation(setup, tables, base, responder, change)
+            name = change.name if perturbation.kind is PerturbationKind.NONE else f"{change.name}+{perturbation.name}"
+        else:
+            start, name = base, perturbation.name
+        sim = perturbed_simulation(setup, tables, start, condition, perturbation)
         if (sim.s_m.max(axis=0) > route_end_m).any():
             continue
         tracks = tracks_from_simulation(setup, tables, sim)
@@ -194,12 +247,13 @@ def counterfactual_scene(family: Family, rng: np.random.Generator, scene_seed: i
             base_scene, tracks=tracks, interacting=order, tracks_to_predict=order[:1],
             relation=label_pair(tracks, responder, condition, CURRENT_INDEX),
             scenario_id=f"{base_scene.scenario_id}-cf{variant}",
-            source=f"{base_scene.source}/counterfactual-{variant}/{perturbation.name}")
+            source=f"{base_scene.source}/{'recovery' if recovery else 'counterfactual'}-{variant}/{name}")
     raise ScenarioError(f"counterfactual variant {variant} of seed {scene_seed}: even the base future is not clean")
 
 
-def variant_rng(episode_seed: int, variant: int) -> np.random.Generator:
-    return np.random.default_rng(np.random.SeedSequence([0x6D3269, episode_seed, COUNTERFACTUAL_STREAM, variant]))
+def variant_rng(episode_seed: int, variant: int, recovery: bool = False) -> np.random.Generator:
+    stream = RECOVERY_STREAM if recovery else COUNTERFACTUAL_STREAM
+    return np.random.default_rng(np.random.SeedSequence([0x6D3269, episode_seed, stream, variant]))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -211,18 +265,25 @@ class CounterfactualEpisodes:
 
     families: tuple[Family, ...] = DEFAULT_FAMILIES
     variant: int = 1
+    recovery: bool = False  # the responder's own recent past changed (see the module docstring)
 
     def __post_init__(self) -> None:
         if isinstance(self.variant, bool) or not isinstance(self.variant, int) or self.variant < 1:
             raise ScenarioError(f"counterfactual variant: expected an int >= 1, got {self.variant!r}")
         if not self.families:
             raise ScenarioError("families: at least one family is needed")
+        if not isinstance(self.recovery, bool):
+            raise ScenarioError(f"recovery: expected a bool, got {self.recovery!r}")
 
     def __call__(self, episode_seed: int) -> Scenario:
         rng = episode_rng(episode_seed)
         family = self.families[int(rng.integers(len(self.families)))]
-        return counterfactual_scene(family, rng, episode_seed, self.variant, variant_rng(episode_seed, self.variant))
+        return counterfactual_scene(family, rng, episode_seed, self.variant,
+                                    variant_rng(episode_seed, self.variant, self.recovery), self.recovery)
 
     def config(self) -> dict[str, object]:
-        return {"families": [f.value for f in self.families], "warmup_steps": WARMUP_STEPS,
-                "counterfactual_variant": self.variant, "num_steps": NUM_STEPS}
+        config: dict[str, object] = {"families": [f.value for f in self.families], "warmup_steps": WARMUP_STEPS,
+                                     "counterfactual_variant": self.variant, "num_steps": NUM_STEPS}
+        if self.recovery:  # only when set: a plain variant dataset's config is as before
+            config["counterfactual_recovery"] = True
+        return config
