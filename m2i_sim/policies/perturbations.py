@@ -18,9 +18,7 @@ import numpy as np
 from m2i_sim.errors import SpecError
 from m2i_sim.policies.plan import Plan
 from m2i_sim.scenario.synthetic.routes import ROUTE_STEP_M, Route
-from m2i_sim.scenario.types import ACCEL_LIMIT_MPS2
-
-STEP_S = 0.1
+from m2i_sim.scenario.types import ACCEL_LIMIT_MPS2, DT_S
 
 
 class InfeasiblePlanError(SpecError):
@@ -74,7 +72,7 @@ def along_path(plan: Plan, t_s: np.ndarray, s_m: np.ndarray, speed_mps: np.ndarr
 
 
 def _grid(plan: Plan) -> np.ndarray:
-    return np.arange(plan.start_s, plan.end_s + 1e-9, STEP_S)
+    return np.arange(plan.start_s, plan.end_s + 1e-9, DT_S)
 
 
 def _s_of_t(plan: Plan, t: np.ndarray) -> np.ndarray:
@@ -144,8 +142,8 @@ class SpeedScale(Perturbation):
         if self.factor <= 0:
             raise SpecError(f"{self.name}: the factor must be positive")
         t = _grid(plan)
-        rate = 1.0 + (self.factor - 1.0) * _smoothstep((t - plan.start_s) / max(self.ramp_s, STEP_S))
-        warped = plan.start_s + np.concatenate([[0.0], np.cumsum(0.5 * (rate[1:] + rate[:-1]) * STEP_S)])
+        rate = 1.0 + (self.factor - 1.0) * _smoothstep((t - plan.start_s) / max(self.ramp_s, DT_S))
+        warped = plan.start_s + np.concatenate([[0.0], np.cumsum(0.5 * (rate[1:] + rate[:-1]) * DT_S)])
         return _warp(plan, t, warped, self.name)
 
 
@@ -162,9 +160,9 @@ def _speed_follow(plan: Plan, cap_fn, decel_mps2: float, accel_mps2: float) -> t
         # The speed the original plan has at this arc length (time of first reaching it).
         k_orig = min(int(np.searchsorted(orig_s, s[k], side="right")), len(t) - 1)
         want = min(plan_v[k_orig], cap_fn(t[k], s[k], v[k]))
-        a = np.clip((want - v[k]) / STEP_S, -decel_mps2, accel_mps2)
-        v[k + 1] = max(v[k] + a * STEP_S, 0.0)
-        s[k + 1] = min(s[k] + 0.5 * (v[k] + v[k + 1]) * STEP_S, path_s[-1])
+        a = np.clip((want - v[k]) / DT_S, -decel_mps2, accel_mps2)
+        v[k + 1] = max(v[k] + a * DT_S, 0.0)
+        s[k + 1] = min(s[k] + 0.5 * (v[k] + v[k + 1]) * DT_S, path_s[-1])
     return t, s
 
 
@@ -188,7 +186,7 @@ class StopAndWait(Perturbation):
                     state["stopped_at"] = t
                 else:
                     # Brake on a profile one step ahead, at 90% of the limit, so the stop is not overshot.
-                    return float(np.sqrt(2.0 * 0.9 * self.decel_mps2 * max(self.at_m - s - v * STEP_S, 0.0)))
+                    return float(np.sqrt(2.0 * 0.9 * self.decel_mps2 * max(self.at_m - s - v * DT_S, 0.0)))
             return 0.0 if t < state["stopped_at"] + self.wait_s else np.inf
 
         stopping_m = plan.speed_mps[0] ** 2 / (2 * self.decel_mps2)
@@ -239,7 +237,7 @@ class LateralOffset(Perturbation):
     ramp_s: float = 2.0
 
     def apply(self, plan: Plan, context: PerturbationContext | None = None) -> Plan:
-        blend = self.offset_m * _smoothstep((plan.t_s - plan.start_s) / max(self.ramp_s, STEP_S))  # (T,)
+        blend = self.offset_m * _smoothstep((plan.t_s - plan.start_s) / max(self.ramp_s, DT_S))  # (T,)
         left = np.stack([-np.sin(plan.heading_rad), np.cos(plan.heading_rad)], axis=-1)
         xy = plan.xy_m + blend[:, None] * left
         moved = Plan.from_positions(plan.t_s, xy, heading0_rad=float(plan.heading_rad[0]))
