@@ -147,11 +147,11 @@ def run_spec(task: _SpecTask, predictor: Any = None) -> tuple[list[dict[str, Any
     if predictor is None and any(p in LEARNED for p in config.policies):
         predictor = load_predictor(config.checkpoints)
     drawn, unavoidable = variants(scene, config.variants_per_spec, config.seed, task.index, config.rollout)
-    area = scene_drivable_area(scene)
     references = [reference for _, _, reference in drawn]
-    # found once per variant and reused for every policy: its paths, its oracle reference's PET
-    scorings = [SceneScoring.of(variant, area) for _, variant, _ in drawn]
-    reference_pets = [scoring.pet(reference) for scoring, reference in zip(scorings, references)]
+    # found once for the spec (a variant changes only the influencer's plan, not the history or the
+    # routes the paths are read from) and reused for every policy; each reference's PET once
+    scoring = SceneScoring.of(scene, scene_drivable_area(scene))
+    reference_pets = [scoring.pet(reference) for reference in references]
     rows: list[dict[str, Any]] = []
     for kind in config.policies:
         if kind is PolicyKind.ORACLE:
@@ -163,7 +163,7 @@ def run_spec(task: _SpecTask, predictor: Any = None) -> tuple[list[dict[str, Any
         else:
             results = [rollout(v, make_policies(v, kind), config.rollout) for _, v, _ in drawn]
         for k, ((perturbation, _, reference), result) in enumerate(zip(drawn, results)):
-            score = scorings[k].score(result, reference, reference_pet=reference_pets[k])
+            score = scoring.score(result, reference, reference_pet=reference_pets[k])
             rows.append({"spec": scene.name, "variant": k, "perturbation": perturbation.name, "policy": kind.value,
                          **score.as_dict()})
         report(len(drawn))

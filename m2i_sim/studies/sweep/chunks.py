@@ -25,6 +25,7 @@ from m2i_sim.sim.spec import load_spec, perturbation_context
 from m2i_sim.sim.types import Rollout
 from m2i_sim.sim.workers import load_predictor, single_torch_thread
 from m2i_sim.studies.drivable_area import scene_drivable_area
+from m2i_sim.studies.scoring import SceneScoring
 from m2i_sim.studies.suite import LEARNED
 from m2i_sim.studies.sweep.config import SweepConfig
 from m2i_sim.studies.sweep.grid import Variant
@@ -118,7 +119,8 @@ def _variant_scenes(scene: SimScene, variants: Sequence[Variant], rows: Mapping[
 def _run_chunk(task: ChunkTask) -> list[VariantOutcome]:
     config = task.config
     scene = load_spec(task.spec_path)
-    area = scene_drivable_area(scene)
+    # the scene's paths and drivable area, found once: a variant changes only the influencer's plan
+    scoring = SceneScoring.of(scene, scene_drivable_area(scene))
     rows = {v.index: base_row(v, config) for v in task.variants}
     scenes = _variant_scenes(scene, task.variants, rows, config)
     results = _simulate(scenes, config.policy, config, _load_predictor(config), config.batched)
@@ -137,8 +139,8 @@ def _run_chunk(task: ChunkTask) -> list[VariantOutcome]:
         elif row["status"] == "ok":
             assert isinstance(result, Rollout)
             try:
-                scores, rollouts = scored(variant, by_index[variant.index], result,
-                                          reference if isinstance(reference, Rollout) else None, area)
+                scores, rollouts = scored(variant, scoring, result,
+                                          reference if isinstance(reference, Rollout) else None)
                 row.update(scores)
                 row.update(escape_columns(by_index[variant.index], row))
             except Exception as err:  # noqa: BLE001 - a failing variant is recorded, the sweep goes on

@@ -59,12 +59,13 @@ def outcome_of(row: Mapping[str, Any]) -> str:
                                                                             "no conflict")
 
 
-def scored(variant: Variant, scene: SimScene, result: Rollout, reference: Rollout | None,
-           area: Any) -> tuple[dict[str, Any], dict[str, Rollout]]:
+def scored(variant: Variant, scoring: SceneScoring, result: Rollout,
+           reference: Rollout | None) -> tuple[dict[str, Any], dict[str, Rollout]]:
     """A variant's scores (the reactor's, against the oracle's with `reference`, and the oracle
-    reactor's own prefixed `oracle_`) and its rollouts by recording label. Each rollout's compliance
-    (its PET with it) is computed once: the reference's serves its own columns and the fidelity."""
-    scoring = SceneScoring.of(scene, area)
+    reactor's own prefixed `oracle_`) and its rollouts by recording label. `scoring` is the swept
+    scene's, found once for all its variants (a variant changes only the influencer's plan, not the
+    history or routes its paths are read from). Each rollout's compliance (its PET with it) is computed
+    once: the reference's serves its own columns and the fidelity."""
     compliance = scoring.compliance(result)
     reference_compliance = (None if reference is None else
                             compliance if reference is result else scoring.compliance(reference))
