@@ -9,6 +9,8 @@ The synthetic generator gives one agent of the interacting pair a random scripte
 relation label taken from it) depends on a draw that the 1.1 s history does not show. This script
 measures how much of the label is decided by such draws, on scenes drawn exactly like a dataset
 made by `m2i-sim generate --seed SEED` (the held-out split: seeds 1,000,000 onward).
+The chain lives here; its route move in `relation_ceiling_routes.py`, the results and their
+summaries in `relation_ceiling_summary.py`.
 
 Method, per episode seed:
   1. Reproduce the scene as `generate_episode` does (same `episode_rng`, family draw and
@@ -141,9 +143,6 @@ from m2i_sim.scenario.synthetic.generator import (
     FAMILY_CONFIGS,
     WARMUP_STEPS,
     SceneSetup,
-    _clear_of,
-    _pick_pair,
-    _place,
     _sample_behaviour,
     episode_rng,
     generate_episode,
@@ -154,30 +153,37 @@ from m2i_sim.scenario.synthetic.generator import (
 )
 from m2i_sim.scenario.synthetic.layouts import Family
 from m2i_sim.scenario.synthetic.oracle import Behaviour, BehaviourSpec, DriverParams
-from m2i_sim.scenario.synthetic.routes import MAX_ROUTE_SPEED_MPS, RouteTables, route_tables
-from m2i_sim.scenario.types import CURRENT_INDEX, DT_S, NUM_STEPS, RelationLabel, Scenario, Tracks
+from m2i_sim.scenario.synthetic.routes import RouteTables, route_tables
+from m2i_sim.scenario.types import CURRENT_INDEX, NUM_STEPS, RelationLabel, Scenario, Tracks
 
-NOW_S = (WARMUP_STEPS + CURRENT_INDEX) * DT_S  # scene time of "now" in the simulation (warm-up included)
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from relation_ceiling_routes import (  # noqa: E402  (benchmarks/relation_ceiling_routes.py)
+    NOW_S,
+    approach_of,
+    pair_routes,
+    propose_routes,
+    route_prior_problem,
+    s0_clipped,
+)
+from relation_ceiling_summary import (  # noqa: E402  (benchmarks/relation_ceiling_summary.py)
+    SWEEP_TOLERANCES_M,
+    SceneResult,
+    counts_of,
+    format_table,
+    max_share,
+    report,
+    scene_record,
+)
+
 HISTORY_STEPS = CURRENT_INDEX + 1
-CLASSES = tuple(RelationLabel)  # FIRST_INFLUENCES, SECOND_INFLUENCES, NONE: the order of every count vector
 BEHAVIOUR_FIELDS = ("start_s", "duration_s", "factor", "decel_mps2")  # the drawn numbers of a BehaviourSpec
 # `DriverParams` fields re-drawn together (one aggressiveness draw sets the first three); the desired
 # speed is never re-drawn: `sample_setup` derived the initial speeds and positions from it.
 DRIVER_BLOCKS = (("max_accel_mps2", "headway_s", "critical_gap_s"), ("comfort_decel_mps2",), ("min_gap_m",),
                  ("reaction_steps",))
-SWEEP_TOLERANCES_M = (0.0, 0.01, 0.05, 0.2)  # fresh-draw-only ceilings are also reported at these
 SEED_TAG = 0x43454C  # keeps this script's streams apart from the generator's
 SAME_KIND_TRIES = 200  # prior draws to find one of a given kind (the rarest kind has prior 0.15)
-SAME_APPROACH_TRIES = 20_000  # `_pick_pair` draws to find one on the current approach lanes (rarest ~1 %)
-# Re-stated from `sample_setup` (inline there, so they cannot be called): a conflicting pair arrives at
-# its first zone arrive_a ~ U(0, 5.5) s and arrive_b = arrive_a + U(-2.5, 2.5) s after now, which sets
-# s0 = zone entry - v0 * (now + arrive), clipped to [0, zone entry - 5 m]; a pair agent is placed only
-# if min(1.3 * desired speed, MAX_ROUTE_SPEED_MPS) over the horizon keeps it on its route.
-ARRIVE_FIRST_S = (0.0, 5.5)
-ARRIVE_OFFSET_S = (-2.5, 2.5)
-ZONE_MARGIN_M = 5.0
-REACH_SPEED_FACTOR = 1.3
-HORIZON_S = (WARMUP_STEPS + NUM_STEPS) * DT_S
+
 
 
 @dataclasses.dataclass(frozen=True)
@@ -201,29 +207,6 @@ class Variant:
         """Accepted by the generator, with a history within `tolerance_m` (m and m/s) of the scene's."""
         return (self.problem is None and self.position_gap_m <= tolerance_m
                 and self.speed_gap_mps <= tolerance_m)
-
-
-@dataclasses.dataclass(frozen=True)
-class SceneResult:
-    """The posterior estimate of one scene; count vectors are (3,) in `CLASSES` order."""
-
-    seed: int
-    family: str
-    behaviour: str  # the scene's own behaviour kind, "<now" / ">now" appended for the timed kinds
-    actual: RelationLabel
-    chain_counts: np.ndarray  # labels of the K + 1 chain states (the first is the scene itself)
-    chain_without_first: np.ndarray  # the same without the scene's own state
-    fresh_counts: dict[float, np.ndarray]  # tolerance_m -> labels of the accepted fresh-behaviour proposals
-    proposed: dict[str, int]  # move -> proposals simulated
-    accepted: dict[str, int]  # move -> proposals accepted by the chain
-    rejections: dict[str, int]  # rejected proposals by reason ("history", "route end", "overlap", ...)
-    # With --redraw-routes: labels of the chain states whose pair routes are the scene's own (the
-    # routes-granted posterior, read off the same chain), whether the scene's routes are frozen (an s0
-    # at a clip bound of `sample_setup`), and route-move counts: "proposed", "accepted", "approach
-    # changed" / "approach changed accepted" (proposals moving an approach lane), "rejected: REASON".
-    own_route_counts: np.ndarray | None = None
-    routes_frozen: bool = False
-    route_moves: dict[str, int] = dataclasses.field(default_factory=dict)
 
 
 # --- reproducing the scene ------------------------------------------------------------------------
@@ -324,98 +307,6 @@ def refresh_driver_block(rng: np.random.Generator, setup: SceneSetup) -> DriverP
     return DriverParams(**fields)
 
 
-def pair_routes(setup: SceneSetup) -> tuple[int, int]:
-    """The routes of the designated pair (agents 0 and 1, as `sample_setup` places them)."""
-    return int(setup.route_index[0]), int(setup.route_index[1])
-
-
-def approach_of(tables: RouteTables, routes: tuple[int, int]) -> tuple[str, str]:
-    """Where each route starts (`RouteSpec.origin`: the arm, ramp or lane, i.e. the first lane)."""
-    return tables.routes[routes[0]].spec.origin, tables.routes[routes[1]].spec.origin
-
-
-def first_zone_entries(tables: RouteTables, routes: tuple[int, int]) -> tuple[float, float] | None:
-    """Where the pair's first conflict zone starts on each route, as `sample_setup` takes it (numpy
-    floats, so that its clip bounds compare exactly); None for a following pair (no zone)."""
-    a, b = routes
-    zone = np.nonzero(tables.zone_kind[a, b])[0]
-    if not zone.size:
-        return None
-    return tables.zone_a_m[a, b, zone[0], 0], tables.zone_b_m[a, b, zone[0], 0]
-
-
-def s0_clipped(setup: SceneSetup, tables: RouteTables) -> bool:
-    """Whether a conflicting pair's s0 sits at one of `sample_setup`'s clip bounds (0, or the zone
-    entry - 5 m): a point mass whose weight depends on the routes, so such scenes keep their routes."""
-    entries = first_zone_entries(tables, pair_routes(setup))
-    return entries is not None and any(setup.s0_m[k] == 0.0 or setup.s0_m[k] == entries[k] - ZONE_MARGIN_M
-                                       for k in range(2))
-
-
-def route_prior_problem(setup: SceneSetup, current: SceneSetup, tables: RouteTables) -> str | None:
-    """Why `sample_setup` could not have drawn `setup` (the pair on new routes, everything else as in
-    `current`), or would have drawn it with another prior weight than `current`; None if neither.
-
-    "structure": one pair conflicts and the other follows (s0, v0 and behaviour have other priors
-    there; never on shared approach lanes anyway). "speed cap": v0 above the new routes' cap at 0, or
-    v0 at the old cap (a point mass) where the new cap differs. "arrival window": an s0 the new first
-    zone cannot give -- implied arrivals outside the windows, or s0 at a clip bound. "placement": an
-    s0 below 0 or a reach past the route end (a pair agent), or a pair agent and anyone else closer
-    than `_clear_of` allows.
-    """
-    routes, old = pair_routes(setup), pair_routes(current)
-    entries = first_zone_entries(tables, routes)
-    if (entries is None) != (first_zone_entries(tables, old) is None):
-        return "structure"
-    s0, v0, desired = setup.s0_m, setup.v0_mps, setup.driver.desired_speed_mps
-    if entries is not None:
-        for k, r in enumerate(routes):
-            cap, old_cap = tables.routes[r].speed_cap_at(0.0), tables.routes[old[k]].speed_cap_at(0.0)
-            if not (v0[k] < cap or v0[k] == cap == old_cap):
-                return "speed cap"
-        if not all(0.0 < s0[k] < entries[k] - ZONE_MARGIN_M for k in range(2)):
-            return "arrival window"
-        arrive = [(entries[k] - s0[k]) / v0[k] - NOW_S for k in range(2)]
-        if not (ARRIVE_FIRST_S[0] <= arrive[0] <= ARRIVE_FIRST_S[1]
-                and ARRIVE_OFFSET_S[0] <= arrive[1] - arrive[0] <= ARRIVE_OFFSET_S[1]):
-            return "arrival window"
-    placed = []
-    for k, r in enumerate(routes):
-        new = _place(tables, r, s0[k], v0[k])
-        reach_m = s0[k] + min(REACH_SPEED_FACTOR * desired[k], MAX_ROUTE_SPEED_MPS) * HORIZON_S
-        if s0[k] < 0 or reach_m > tables.routes[r].length_m or not _clear_of(tables, new, placed):
-            return "placement"
-        placed.append(new)
-    for k in range(2, setup.num_agents):  # the others were placed clear of the pair (and of each other)
-        if not _clear_of(tables, _place(tables, int(setup.route_index[k]), s0[k], v0[k]), placed):
-            return "placement"
-    return None
-
-
-def propose_routes(rng: np.random.Generator, current: SceneSetup, tables: RouteTables,
-                   same_approach: bool = True) -> SceneSetup | None:
-    """`current` with the pair's routes re-drawn by the generator's `_pick_pair` (all else kept);
-    None when the draw is the current pair.
-
-    With `same_approach` the draw is from the prior conditioned on both approach lanes (route
-    origins) staying as they are, by rejection: a pair on another approach lane starts elsewhere and
-    cannot match the history, so it has no posterior weight.
-    """
-    old = pair_routes(current)
-    for _ in range(SAME_APPROACH_TRIES):
-        a, b = _pick_pair(current.family, tables, rng)
-        routes = (int(a), int(b))
-        if not same_approach or approach_of(tables, routes) == approach_of(tables, old):
-            break
-    else:
-        raise RuntimeError(f"no {approach_of(tables, old)} pair in {SAME_APPROACH_TRIES} prior draws")
-    if routes == old:
-        return None
-    index = current.route_index.copy()
-    index[:2] = routes
-    return dataclasses.replace(current, route_index=index)
-
-
 def with_behaviour(setup: SceneSetup, behaviour: BehaviourSpec) -> SceneSetup:
     return dataclasses.replace(setup, behaviour=behaviour, pair=(behaviour.agent, behaviour.partner))
 
@@ -477,11 +368,6 @@ def behaviour_group(behaviour: BehaviourSpec) -> str:
     if behaviour.kind in (Behaviour.HESITATE, Behaviour.SPEED_UP):
         return f"{behaviour.kind.name}{'<now' if behaviour.start_s < NOW_S else '>now'}"
     return behaviour.kind.name
-
-
-def counts_of(labels: Sequence[RelationLabel]) -> np.ndarray:
-    """(3,) number of each class, in `CLASSES` order."""
-    return np.array([sum(1 for label in labels if label is c) for c in CLASSES], np.int64)
 
 
 def scene_posterior(seed: int, resamples: int, tolerance_m: float = 0.0, redraw_agent: bool = False,
@@ -552,148 +438,6 @@ def scene_posterior(seed: int, resamples: int, tolerance_m: float = 0.0, redraw_
         own_route_counts=counts_of(on_own_routes) if redraw_routes else None, routes_frozen=frozen,
         route_moves=dict(sorted(route_moves.items())),
     )
-
-
-# --- summaries ------------------------------------------------------------------------------------
-
-
-def max_share(counts: np.ndarray) -> float:
-    """The largest class share of a (3,) count vector (the Bayes predictor's chance of being right)."""
-    return float(counts.max() / counts.sum())
-
-
-def interaction_share(counts: np.ndarray) -> float:
-    """The largest share once FIRST_ and SECOND_INFLUENCES are merged into one "interacting" class."""
-    none = counts[CLASSES.index(RelationLabel.NONE)]
-    return float(max(none, counts.sum() - none) / counts.sum())
-
-
-def with_own(counts: np.ndarray, actual: RelationLabel) -> np.ndarray:
-    """(3,) counts with the scene's own label added (it is a posterior draw too)."""
-    return counts + (np.array(CLASSES) == actual).astype(np.int64)
-
-
-def plug_in_prediction(result: SceneResult, tolerance_m: float) -> tuple[RelationLabel, bool]:
-    """The argmax (ties: `CLASSES` order) of the accepted fresh draws, and whether there was any;
-    without any, the argmax of the chain without its first state."""
-    counts = result.fresh_counts[tolerance_m]
-    if counts.sum() > 0:
-        return CLASSES[int(np.argmax(counts))], True
-    return CLASSES[int(np.argmax(result.chain_without_first))], False
-
-
-def _mean_or_none(values: Sequence[float]) -> float | None:
-    return float(np.mean(values)) if len(values) else None
-
-
-def summarise(results: Sequence[SceneResult], tolerance_m: float) -> dict[str, object]:
-    """Ceilings and side numbers of a group of scenes (see the module docstring)."""
-    if not results:
-        return {"scenes": 0}
-    predictions = [plug_in_prediction(r, tolerance_m) for r in results]
-    right = [p is r.actual for (p, _), r in zip(predictions, results)]
-    had_fresh = [had for _, had in predictions]
-    actual = counts_of([r.actual for r in results])
-    moves = list(results[0].accepted)
-    proposals = {m: sum(r.proposed[m] for r in results) for m in moves}
-    summary = {
-        "scenes": len(results),
-        "ceiling": float(np.mean([max_share(r.chain_counts) for r in results])),
-        "ceiling_none_vs_interaction": float(np.mean([interaction_share(r.chain_counts) for r in results])),
-        "determined_share": float(np.mean([max_share(r.chain_counts) == 1.0 for r in results])),
-        "plug_in_accuracy": float(np.mean(right)),
-        "plug_in_accuracy_with_fresh": _mean_or_none([ok for ok, had in zip(right, had_fresh) if had]),
-        "scenes_with_fresh": int(sum(had_fresh)),
-        "plug_in_accuracy_without_fresh": _mean_or_none([ok for ok, had in zip(right, had_fresh) if not had]),
-        "proposed_per_scene": {m: float(np.mean([r.proposed[m] for r in results])) for m in moves},
-        "accepted_per_scene": {m: float(np.mean([r.accepted[m] for r in results])) for m in moves},
-        "accepted_states_per_scene": float(np.mean([sum(r.accepted.values()) for r in results])),
-        "acceptance_rate": {m: sum(r.accepted[m] for r in results) / n if n else None for m, n in proposals.items()},
-        "fresh_ceiling_by_tolerance_m": {
-            str(tol): float(np.mean([max_share(with_own(r.fresh_counts[tol], r.actual)) for r in results]))
-            for tol in sorted(results[0].fresh_counts)},
-        "majority_class_accuracy": max_share(actual),
-        "actual_labels": {c.name: int(n) for c, n in zip(CLASSES, actual)},
-    }
-    if results[0].own_route_counts is not None:  # --redraw-routes
-        route_moves: collections.Counter[str] = collections.Counter()
-        for r in results:
-            route_moves.update(r.route_moves)
-        summary.update({
-            "ceiling_routes_granted": float(np.mean([max_share(r.own_route_counts) for r in results])),
-            "other_route_state_share": float(np.mean([1 - r.own_route_counts.sum() / r.chain_counts.sum()
-                                                      for r in results])),
-            "scenes_visiting_other_routes": float(np.mean([r.own_route_counts.sum() < r.chain_counts.sum()
-                                                           for r in results])),
-            "routes_frozen_share": float(np.mean([r.routes_frozen for r in results])),
-            "route_moves": dict(sorted(route_moves.items())),
-        })
-    return summary
-
-
-def grouped(results: Sequence[SceneResult], key: str) -> dict[str, list[SceneResult]]:
-    groups: dict[str, list[SceneResult]] = collections.defaultdict(list)
-    for r in results:
-        groups[getattr(r, key)].append(r)
-    return dict(sorted(groups.items()))
-
-
-def report(results: Sequence[SceneResult], tolerance_m: float) -> dict[str, object]:
-    return {
-        "all": summarise(results, tolerance_m),
-        "by_family": {k: summarise(v, tolerance_m) for k, v in grouped(results, "family").items()},
-        "by_behaviour": {k: summarise(v, tolerance_m) for k, v in grouped(results, "behaviour").items()},
-    }
-
-
-def format_table(summary: dict[str, object]) -> str:
-    """The summary as a text table (one row per group)."""
-    moves = list(summary["all"]["accepted_per_scene"])
-    lines = [f"{'group':14s} {'scenes':>6s} {'ceiling':>7s} {'none/int':>8s} {'determ.':>7s} {'plug-in':>7s} "
-             f"{'(fresh)':>7s} {'major.':>6s} " + " ".join(f"{'acc ' + m:>10s}" for m in moves)]
-
-    def row(name: str, s: dict) -> str:
-        fresh = s["plug_in_accuracy_with_fresh"]
-        accepted = " ".join(f"{s['accepted_per_scene'][m]:10.2f}" for m in moves)
-        return (f"{name:14s} {s['scenes']:6d} {s['ceiling']:7.3f} {s['ceiling_none_vs_interaction']:8.3f} "
-                f"{s['determined_share']:7.3f} {s['plug_in_accuracy']:7.3f} "
-                f"{'-' if fresh is None else f'{fresh:.3f}':>7s} {s['majority_class_accuracy']:6.3f} {accepted}")
-
-    lines.append(row("all", summary["all"]))
-    lines.append("-- by family")
-    lines += [row(name, s) for name, s in summary["by_family"].items()]
-    lines.append("-- by the scene's (hidden) behaviour: only plug-in columns are accuracies, ceiling = posterior sharpness")
-    lines += [row(name, s) for name, s in summary["by_behaviour"].items()]
-    overall = summary["all"]
-    if "ceiling_routes_granted" in overall:
-        lines.append("-- routes hidden (--redraw-routes) vs granted (the same chain's states on the scene's own pair "
-                     "routes); route proposals: per scene, acceptance rate, rejections")
-        lines.append(f"{'group':14s} {'scenes':>6s} {'hidden':>7s} {'granted':>7s} {'other-rt':>8s} {'visited':>7s} "
-                     f"{'frozen':>6s} {'prop/sc':>7s} {'acc/sc':>6s} {'rate':>6s}  rejections")
-        for name, s in [("all", overall), *summary["by_family"].items()]:
-            moves_ = s["route_moves"]
-            rate = s["acceptance_rate"]["route"]
-            rejected = ", ".join(f"{k.split(': ')[1]} {v}" for k, v in moves_.items() if k.startswith("rejected"))
-            lines.append(f"{name:14s} {s['scenes']:6d} {s['ceiling']:7.3f} {s['ceiling_routes_granted']:7.3f} "
-                         f"{s['other_route_state_share']:8.3f} {s['scenes_visiting_other_routes']:7.3f} "
-                         f"{s['routes_frozen_share']:6.3f} {s['proposed_per_scene']['route']:7.2f} "
-                         f"{s['accepted_per_scene']['route']:6.2f} {'-' if rate is None else f'{rate:.3f}':>6s}  "
-                         f"{rejected}; approach changed {moves_.get('approach changed', 0)} "
-                         f"(accepted {moves_.get('approach changed accepted', 0)})")
-    lines.append(f"plug-in: {overall['scenes_with_fresh']} scenes had an accepted fresh draw; the others "
-                 f"(chain fallback) scored {overall['plug_in_accuracy_without_fresh']}")
-    lines.append("fresh-draw-only ceiling (own state + accepted fresh draws) by history tolerance: "
-                 + ", ".join(f"{tol} m: {value:.3f}" for tol, value in overall["fresh_ceiling_by_tolerance_m"].items()))
-    return "\n".join(lines)
-
-
-def scene_record(r: SceneResult) -> dict[str, object]:
-    return {"seed": r.seed, "family": r.family, "behaviour": r.behaviour, "actual": r.actual.name,
-            "chain_counts": r.chain_counts.tolist(),
-            "fresh_counts": {str(t): c.tolist() for t, c in r.fresh_counts.items()},
-            "proposed": r.proposed, "accepted": r.accepted, "rejections": r.rejections,
-            **({} if r.own_route_counts is None else {"own_route_counts": r.own_route_counts.tolist(),
-                                                      "routes_frozen": r.routes_frozen, "route_moves": r.route_moves})}
 
 
 def main() -> None:

@@ -36,7 +36,9 @@ def _load():
     return module
 
 
-rc = _load()
+rc = _load()  # puts benchmarks/ on sys.path for its two sibling modules, imported below
+import relation_ceiling_routes as rc_routes  # noqa: E402  (benchmarks/relation_ceiling_routes.py)
+import relation_ceiling_summary as rc_summary  # noqa: E402  (benchmarks/relation_ceiling_summary.py)
 
 
 @pytest.fixture(scope="module")
@@ -115,9 +117,9 @@ def test_a_hesitation_is_invisible_until_it_starts():
         behaviour = BehaviourSpec(Behaviour.HESITATE, agent, partner, start_s=start_s, duration_s=3.0, factor=0.0)
         return rc.simulate_variant(scene, rc.with_behaviour(setup, behaviour), tables, max_gap_m=0.05)
 
-    later = hesitation(rc.NOW_S + 0.05)
+    later = hesitation(rc_routes.NOW_S + 0.05)
     assert (later.position_gap_m, later.speed_gap_mps) == (0.0, 0.0) and later.matches(0.0)
-    earlier = hesitation(rc.NOW_S - 1.0)
+    earlier = hesitation(rc_routes.NOW_S - 1.0)
     assert earlier.position_gap_m > 0.05
     assert earlier.problem == "history" and earlier.label is None and not earlier.matches(0.05)
 
@@ -161,14 +163,14 @@ def test_scene_posterior_counts_its_chain_and_is_deterministic():
     assert (result.proposed, result.accepted, result.rejections) == (again.proposed, again.accepted, again.rejections)
     assert result.chain_counts.sum() == 7 and result.chain_without_first.sum() == 6
     # The first state is the scene's own: the two count vectors differ by one count of its label.
-    own = (np.array(rc.CLASSES) == result.actual).astype(np.int64)
+    own = (np.array(rc_summary.CLASSES) == result.actual).astype(np.int64)
     np.testing.assert_array_equal(result.chain_counts - result.chain_without_first, own)
     # Moves alternate fresh, field: three of each; every proposal is accepted or rejected, once.
     assert result.proposed == {"fresh": 3, "field": 3}
     assert sum(result.accepted.values()) + sum(result.rejections.values()) == 6
     # A fresh proposal enters the chain exactly when it matches at the chain's tolerance (0 m), and a
     # proposal within a tolerance is within every larger one.
-    assert sorted(result.fresh_counts) == sorted(set(rc.SWEEP_TOLERANCES_M) | {0.0})
+    assert sorted(result.fresh_counts) == sorted(set(rc_summary.SWEEP_TOLERANCES_M) | {0.0})
     assert result.fresh_counts[0.0].sum() == result.accepted["fresh"]
     sizes = [int(result.fresh_counts[t].sum()) for t in sorted(result.fresh_counts)]
     assert sizes == sorted(sizes) and sizes[-1] <= result.proposed["fresh"]
@@ -184,13 +186,13 @@ def test_scene_posterior_counts_its_chain_and_is_deterministic():
     ([1, 0, 3], 3 / 4, 3 / 4),
 ])
 def test_shares_of_hand_counted_chains(counts, most, interacting):
-    assert rc.max_share(np.array(counts)) == pytest.approx(most)
-    assert rc.interaction_share(np.array(counts)) == pytest.approx(interacting)
+    assert rc_summary.max_share(np.array(counts)) == pytest.approx(most)
+    assert rc_summary.interaction_share(np.array(counts)) == pytest.approx(interacting)
 
 
 def test_summary_numbers():
     def result(chain, fresh, actual):
-        return rc.SceneResult(seed=0, family="merge", behaviour="FREE", actual=actual,
+        return rc_summary.SceneResult(seed=0, family="merge", behaviour="FREE", actual=actual,
                               chain_counts=np.array(chain), chain_without_first=np.array(chain),
                               fresh_counts={0.0: np.array(fresh)}, proposed={"fresh": 1, "field": 1},
                               accepted={"fresh": 1, "field": 0}, rejections={})
@@ -199,14 +201,14 @@ def test_summary_numbers():
     results = [result([3, 1, 0], [2, 0, 0], first),  # max share 0.75, interaction 1.0, plug-in right
                result([1, 1, 2], [0, 1, 0], second),  # max share 0.5, interaction 0.5, plug-in right
                result([0, 0, 4], [0, 0, 0], first)]  # determined NONE, actual FIRST, fallback wrong
-    s = rc.summarise(results, 0.0)
+    s = rc_summary.summarise(results, 0.0)
     assert s["ceiling"] == pytest.approx((0.75 + 0.5 + 1.0) / 3)
     assert s["ceiling_none_vs_interaction"] == pytest.approx((1.0 + 0.5 + 1.0) / 3)
     assert s["determined_share"] == pytest.approx(1 / 3)
     assert s["plug_in_accuracy"] == pytest.approx(2 / 3)
     assert s["plug_in_accuracy_with_fresh"] == 1.0 and s["scenes_with_fresh"] == 2
     assert s["fresh_ceiling_by_tolerance_m"]["0.0"] == pytest.approx((1.0 + 1.0 + 1.0) / 3)
-    assert "ceiling" in rc.format_table(rc.report(results, 0.0))
+    assert "ceiling" in rc_summary.format_table(rc_summary.report(results, 0.0))
 
 
 # --- --redraw-routes ------------------------------------------------------------------------------
@@ -215,39 +217,39 @@ def test_summary_numbers():
 def test_redraw_routes_runs_and_reports(conflict_scene):
     _, setup, tables = conflict_scene
     assert rc.moves_of(False, True) == ("fresh", "field", "route")
-    assert rc.route_prior_problem(setup, setup, tables) is None  # the scene's own routes pass the re-stated checks
+    assert rc_routes.route_prior_problem(setup, setup, tables) is None  # the scene's own routes pass the re-stated checks
     result = rc.scene_posterior(CONFLICT_SEED, resamples=6, verify=False, redraw_routes=True)
     assert set(result.proposed) == {"fresh", "field", "route"} and result.chain_counts.sum() == 7
     assert result.own_route_counts is not None and 1 <= result.own_route_counts.sum() <= 7
     assert not result.routes_frozen
-    table = rc.format_table(rc.report([result], 0.0))
+    table = rc_summary.format_table(rc_summary.report([result], 0.0))
     assert "routes hidden" in table and "acc route" in table
-    summary = rc.summarise([result], 0.0)
+    summary = rc_summary.summarise([result], 0.0)
     assert summary["ceiling_routes_granted"] >= 1 / 3 and 0.0 <= summary["other_route_state_share"] <= 1.0
 
 
 def test_same_approach_route_proposals_keep_both_approach_lanes(conflict_scene):
     _, setup, tables = conflict_scene
-    own = rc.approach_of(tables, rc.pair_routes(setup))
-    kept = [rc.propose_routes(np.random.default_rng(i), setup, tables) for i in range(40)]
+    own = rc_routes.approach_of(tables, rc_routes.pair_routes(setup))
+    kept = [rc_routes.propose_routes(np.random.default_rng(i), setup, tables) for i in range(40)]
     kept = [p for p in kept if p is not None]
-    assert kept and all(rc.approach_of(tables, rc.pair_routes(p)) == own for p in kept)
+    assert kept and all(rc_routes.approach_of(tables, rc_routes.pair_routes(p)) == own for p in kept)
     for p in kept:  # only the pair's routes change
         np.testing.assert_array_equal(p.route_index[2:], setup.route_index[2:])
         assert p.behaviour == setup.behaviour and p.s0_m is setup.s0_m
-    drawn = [rc.propose_routes(np.random.default_rng(i), setup, tables, same_approach=False) for i in range(40)]
-    assert any(p is not None and rc.approach_of(tables, rc.pair_routes(p)) != own for p in drawn)
+    drawn = [rc_routes.propose_routes(np.random.default_rng(i), setup, tables, same_approach=False) for i in range(40)]
+    assert any(p is not None and rc_routes.approach_of(tables, rc_routes.pair_routes(p)) != own for p in drawn)
 
 
 def test_route_proposals_that_change_the_approach_lane_fail_the_history(conflict_scene):
     """Prior draws of the pair's routes (`_pick_pair`) that start either agent on another arm put it
     metres away from the recorded history: the history match rejects every one of them."""
     scene, setup, tables = conflict_scene
-    own = rc.approach_of(tables, rc.pair_routes(setup))
+    own = rc_routes.approach_of(tables, rc_routes.pair_routes(setup))
     moved = []
     for i in range(30):
-        proposal = rc.propose_routes(rc.step_rng(CONFLICT_SEED, i), setup, tables, same_approach=False)
-        if proposal is not None and rc.approach_of(tables, rc.pair_routes(proposal)) != own:
+        proposal = rc_routes.propose_routes(rc.step_rng(CONFLICT_SEED, i), setup, tables, same_approach=False)
+        if proposal is not None and rc_routes.approach_of(tables, rc_routes.pair_routes(proposal)) != own:
             moved.append(rc.simulate_variant(scene, proposal, tables, max_gap_m=0.2))
     assert len(moved) >= 10
     assert all(v.problem == "history" and v.position_gap_m > 3.0 and not v.matches(0.2) for v in moved)
@@ -263,10 +265,10 @@ def test_route_structure_changes_are_left_out():
     index[0] = next(i for i, r in enumerate(tables.routes) if r.spec.name.startswith(f"{lane}-to-"))
     index[1] = tables.route_index(f"lane{tables.routes[index[0]].spec.name.split('-to-')[1].split('-')[0]}")
     changed = dataclasses.replace(setup, route_index=index)
-    assert rc.first_zone_entries(tables, rc.pair_routes(setup)) is None
-    assert rc.first_zone_entries(tables, rc.pair_routes(changed)) is not None
-    assert rc.route_prior_problem(setup, setup, tables) is None
-    assert rc.route_prior_problem(changed, setup, tables) == "structure"
+    assert rc_routes.first_zone_entries(tables, rc_routes.pair_routes(setup)) is None
+    assert rc_routes.first_zone_entries(tables, rc_routes.pair_routes(changed)) is not None
+    assert rc_routes.route_prior_problem(setup, setup, tables) is None
+    assert rc_routes.route_prior_problem(changed, setup, tables) == "structure"
 
 
 def test_route_proposals_are_accepted_on_some_intersection_scenes():
