@@ -26,7 +26,7 @@ from m2i_sim.metrics.compliance import (
     progress_m,
     time_to_collision_s,
 )
-from m2i_sim.scenario.geometry import boxes_overlap
+from m2i_sim.scenario.geometry import Boxes, boxes_overlap
 
 SQRT2 = math.sqrt(2.0)
 
@@ -197,8 +197,8 @@ def test_ttc_matches_sampled_separating_axis_test() -> None:
                 continue
             centre_i = xy[i][:, None] + velocity[i][:, None] * tau[:, None]  # (T, K, 2)
             centre_j = xy[j][:, None] + velocity[j][:, None] * tau[:, None]
-            hit = boxes_overlap(centre_i, heading[i][:, None], length[i], width[i], centre_j, heading[j][:, None],
-                                length[j], width[j])  # (T, K)
+            hit = boxes_overlap(Boxes(centre_i, heading[i][:, None], length[i], width[i]),
+                                Boxes(centre_j, heading[j][:, None], length[j], width[j]))  # (T, K)
             first = np.where(hit.any(1), tau[np.argmax(hit, axis=1)], np.inf)
             first = np.where(valid[i] & valid[j], first, np.inf)
             np.testing.assert_allclose(sampled[i, j], first, atol=1e-9)

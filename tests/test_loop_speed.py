@@ -32,7 +32,7 @@ from highway_env.vehicle.kinematics import Vehicle
 from m2i_sim.policies.idm import IdmPolicy, bicycle_step
 from m2i_sim.policies.plan import Plan
 from m2i_sim.policies.route_tracking import AHEAD_WINDOW_M, BACK_WINDOW_M, RouteLanes, RouteProgress
-from m2i_sim.scenario.geometry import box_corners, boxes_overlap, overlap_onsets
+from m2i_sim.scenario.geometry import Boxes, box_corners, boxes_overlap, overlap_onsets
 from m2i_sim.scenario.synthetic.layouts import Family
 from m2i_sim.scenario.synthetic.routes import ROUTE_STEP_M, route_tables
 from m2i_sim.scenario.types import Tracks
@@ -405,13 +405,12 @@ def test_plan_vehicles_on_a_route_start_on_the_routes_lane():
     assert vehicle.lane is scene.network.get_lane(vehicle.lane_index)
 
 
-def _reference_boxes_overlap(center_a, heading_a, length_a, width_a, center_b, heading_b, length_b, width_b,
-                             tolerance_m: float = 1e-9) -> np.ndarray:
+def _reference_boxes_overlap(a: Boxes, b: Boxes, tolerance_m: float = 1e-9) -> np.ndarray:
     """The separating-axis test on every pair, no centre-distance pre-test (the reference for it)."""
-    offset = np.asarray(center_b, float) - np.asarray(center_a, float)
-    heading_a, heading_b = np.asarray(heading_a, float), np.asarray(heading_b, float)
-    half_a = (np.asarray(length_a, float) / 2, np.asarray(width_a, float) / 2)
-    half_b = (np.asarray(length_b, float) / 2, np.asarray(width_b, float) / 2)
+    offset = np.asarray(b.center_m, float) - np.asarray(a.center_m, float)
+    heading_a, heading_b = np.asarray(a.heading_rad, float), np.asarray(b.heading_rad, float)
+    half_a = (np.asarray(a.length_m, float) / 2, np.asarray(a.width_m, float) / 2)
+    half_b = (np.asarray(b.length_m, float) / 2, np.asarray(b.width_m, float) / 2)
 
     def axes(h):
         return np.stack([np.cos(h), np.sin(h)], -1), np.stack([-np.sin(h), np.cos(h)], -1)
@@ -436,16 +435,16 @@ def test_boxes_overlap_pre_test_changes_no_answer():
         ha, hb = rng.uniform(-4, 4, (50, 1)), rng.uniform(-4, 4, (1, 40))
         la, wa = rng.uniform(0.5, 6.0, (50, 1)), rng.uniform(0.5, 3.0, (50, 1))
         lb, wb = rng.uniform(0.5, 6.0, 40), rng.uniform(0.5, 3.0, 40)
-        args = (a, ha, la, wa, b, hb, lb, wb)
+        args = (Boxes(a, ha, la, wa), Boxes(b, hb, lb, wb))
         got, want = boxes_overlap(*args), _reference_boxes_overlap(*args)
         assert got.shape == want.shape == (50, 40) and np.array_equal(got, want)
     # touching (not overlapping), exactly at the pre-test's edge, NaN, and scalars
-    assert not boxes_overlap(np.zeros(2), 0.0, 4.0, 2.0, np.array([4.0, 0.0]), 0.0, 4.0, 2.0)
-    assert boxes_overlap(np.zeros(2), 0.0, 4.0, 2.0, np.array([3.9, 0.0]), 0.0, 4.0, 2.0)
+    assert not boxes_overlap(Boxes(np.zeros(2), 0.0, 4.0, 2.0), Boxes(np.array([4.0, 0.0]), 0.0, 4.0, 2.0))
+    assert boxes_overlap(Boxes(np.zeros(2), 0.0, 4.0, 2.0), Boxes(np.array([3.9, 0.0]), 0.0, 4.0, 2.0))
     diagonal = np.hypot(4.0, 2.0)
     corner = np.array([diagonal, 0.0])  # corner to corner along the diagonals: within the pre-test's reach
     for heading in (np.arctan2(2.0, 4.0), np.arctan2(2.0, 4.0) - 1e-3):
-        args = (np.zeros(2), heading, 4.0, 2.0, corner, heading + np.pi, 4.0, 2.0)
+        args = (Boxes(np.zeros(2), heading, 4.0, 2.0), Boxes(corner, heading + np.pi, 4.0, 2.0))
         assert boxes_overlap(*args) == _reference_boxes_overlap(*args)
-    nan_args = (np.array([[np.nan, 0.0], [50.0, 0.0]]), 0.0, 4.0, 2.0, np.zeros(2), 0.0, 4.0, 2.0)
+    nan_args = (Boxes(np.array([[np.nan, 0.0], [50.0, 0.0]]), 0.0, 4.0, 2.0), Boxes(np.zeros(2), 0.0, 4.0, 2.0))
     assert np.array_equal(boxes_overlap(*nan_args), _reference_boxes_overlap(*nan_args))

@@ -14,8 +14,9 @@ import numpy as np
 import pytest
 
 from m2i_sim.errors import ScenarioError, SpecError
-from m2i_sim.metrics.motion import (MotionMetricsAccumulator, MotionMetricsConfig, MotionScene, average_precision,
-                                    best_sample_index, boxes_overlap, evaluate_scene, greedy_true_positives,
+from m2i_sim.metrics.motion import (Boxes, MotionMetricsAccumulator, MotionMetricsConfig, MotionScene,
+                                    average_precision, best_sample_index, boxes_overlap, evaluate_scene,
+                                    greedy_true_positives,
                                     ground_truth_rows, horizon_step_index, joint_ade_m, joint_fde_m, joint_hits,
                                     lateral_longitudinal_errors_m, marginal_scene, mean_average_precision, min_ade_m,
                                     min_fde_m, overlap_headings_rad, signed_boxes_overlap, speed_scale)
@@ -253,7 +254,7 @@ R2 = math.sqrt(2.0)
 def test_boxes_overlap(box_a: tuple[float, ...], box_b: tuple[float, ...], overlap: bool) -> None:
     xa, ya, ha, la, wa = box_a
     xb, yb, hb, lb, wb = box_b
-    assert bool(boxes_overlap(np.array([xa, ya]), ha, la, wa, np.array([xb, yb]), hb, lb, wb)) is overlap
+    assert bool(boxes_overlap(Boxes(np.array([xa, ya]), ha, la, wa), Boxes(np.array([xb, yb]), hb, lb, wb))) is overlap
     assert bool(signed_boxes_overlap(np.array([xb, yb]), hb, lb, wb, np.array([xa, ya]), ha, la, wa)) is overlap
 
 

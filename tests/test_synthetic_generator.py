@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from m2i_sim.errors import SpecError
-from m2i_sim.scenario.geometry import boxes_overlap
+from m2i_sim.scenario.geometry import Boxes, boxes_overlap
 from m2i_sim.scenario.synthetic.generator import (ACCEL_LIMIT_MPS2, WARMUP_STEPS, SyntheticEpisodes,
                                                   episode_rng, generate_episode, generate_scene,
                                                   physics_problem, simulate, tracks_from_simulation)
@@ -45,8 +45,8 @@ def test_no_overlaps_no_teleports_bounded_acceleration(scenes):
         t = scene.tracks
         # An independent brute-force overlap check over every pair and step.
         ii, jj = np.triu_indices(t.num_agents, 1)
-        overlap = boxes_overlap(t.xy_m[ii], t.heading_rad[ii], t.length_m[ii, None], t.width_m[ii, None],
-                                t.xy_m[jj], t.heading_rad[jj], t.length_m[jj, None], t.width_m[jj, None])
+        overlap = boxes_overlap(Boxes(t.xy_m[ii], t.heading_rad[ii], t.length_m[ii, None], t.width_m[ii, None]),
+                                Boxes(t.xy_m[jj], t.heading_rad[jj], t.length_m[jj, None], t.width_m[jj, None]))
         assert not overlap.any(), scene.scenario_id
         vel = np.stack([t.vx_mps, t.vy_mps], -1)
         accel = np.linalg.norm(np.diff(vel, axis=1), axis=-1) / scene.dt_s

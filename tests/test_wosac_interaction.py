@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from m2i_sim.metrics.wosac_interaction import MAX_TTC_S, rounded_box_collisions, ttc_to_object_in_front_s
-from m2i_sim.scenario.geometry import boxes_overlap
+from m2i_sim.scenario.geometry import Boxes, boxes_overlap
 
 LENGTH_M, WIDTH_M = 4.5, 2.0
 
@@ -24,7 +24,8 @@ def two_boxes(xy_b: tuple[float, float], heading_b: float = 0.0, heading_a: floa
 def test_rounded_corners_miss_a_corner_graze_that_sharp_boxes_count():
     # b's rear-left corner just inside a's front-left corner: sharp boxes overlap, rounded ones do not
     xy, heading, (length, width), valid = two_boxes((LENGTH_M - 0.05, WIDTH_M - 0.05))
-    assert bool(boxes_overlap(xy[0, 0], heading[0, 0], LENGTH_M, WIDTH_M, xy[1, 0], heading[1, 0], LENGTH_M, WIDTH_M))
+    assert bool(boxes_overlap(Boxes(xy[0, 0], heading[0, 0], LENGTH_M, WIDTH_M),
+                              Boxes(xy[1, 0], heading[1, 0], LENGTH_M, WIDTH_M)))
     assert not rounded_box_collisions(xy, heading, length, width, valid, [0, 1]).any()
 
 

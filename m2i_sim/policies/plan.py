@@ -14,7 +14,7 @@ import numpy as np
 
 from m2i_sim.arrays import check_array
 from m2i_sim.errors import SpecError
-from m2i_sim.scenario.geometry import boxes_overlap
+from m2i_sim.scenario.geometry import Boxes, boxes_overlap
 
 MIN_MOVING_SPEED_MPS = 0.3  # below this a plan's heading is held instead of derived from its positions
 
@@ -112,8 +112,8 @@ class Plan:
         cover the time."""
         xy, covered = self.positions_at(t_s)
         heading = np.interp(t_s, self.t_s, self.heading_rad)
-        return boxes_overlap(box_xy_m, box_heading_rad, box_length_m, box_width_m, xy, heading,
-                             length_m, width_m) & covered
+        return boxes_overlap(Boxes(box_xy_m, box_heading_rad, box_length_m, box_width_m),
+                             Boxes(xy, heading, length_m, width_m)) & covered
 
     def state_at(self, t_s: float) -> tuple[float, float, float, float]:
         """(x_m, y_m, heading_rad, speed_mps) at one time; speed 0 after the plan's end."""

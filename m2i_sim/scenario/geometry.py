@@ -34,55 +34,72 @@ def _box_axes(heading_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.stack([cos_h, sin_h], -1), np.stack([-sin_h, cos_h], -1)
 
 
+@dataclasses.dataclass(frozen=True, eq=False)
+class Boxes:
+    """Oriented rectangles over a shape S (waymax style: a dataclass of arrays, units in the names).
+
+    center_m (*S, 2): centres, metres; heading_rad (*S): the direction of the length, radians;
+    length_m (*S): the size along the heading, metres; width_m (*S): across it, metres. Each field
+    only has to broadcast to S, as numpy broadcasts (a float for a size or heading shared by all
+    boxes, (P, 1) sizes against (P, T) centres); a function may name another layout (`compliance_summary`
+    takes tracks' per-agent sizes (A,) with (A, T) headings). Nothing is copied or checked here: the
+    functions that take boxes convert and check their fields as they need (these are hot paths).
+    """
+
+    center_m: np.ndarray
+    heading_rad: np.ndarray | float
+    length_m: np.ndarray | float
+    width_m: np.ndarray | float
+
+
 BROAD_PHASE_MARGIN_M = 0.1  # slack of `boxes_overlap`'s centre-distance pre-test (far above rounding)
 
 
-def boxes_overlap(center_a_m: np.ndarray, heading_a_rad: np.ndarray, length_a_m: np.ndarray, width_a_m: np.ndarray,
-                  center_b_m: np.ndarray, heading_b_rad: np.ndarray, length_b_m: np.ndarray, width_b_m: np.ndarray,
-                  tolerance_m: float = 1e-9) -> np.ndarray:
+def boxes_overlap(a: Boxes, b: Boxes, tolerance_m: float = 1e-9) -> np.ndarray:
     """Whether oriented rectangles intersect, by the separating-axis test (broadcasting over any shape).
 
-    Args: centres (..., 2); headings, lengths (along the heading) and widths (...). Returns (...) bool.
-    Two rectangles are disjoint iff one of the four edge normals separates their projections; boxes
-    that only touch (gap within `tolerance_m` of 0) do not overlap.
+    Args: boxes a and b (`Boxes`: centres (..., 2); headings, lengths along the heading and widths
+    (...)), all fields broadcasting together. Returns (...) bool. Two rectangles are disjoint iff one
+    of the four edge normals separates their projections; boxes that only touch (gap within
+    `tolerance_m` of 0) do not overlap.
 
     Most pairs a caller asks about are far apart (a plan checked against another over 8 s, every pair
     of a scene): a box lies within half its diagonal of its centre, so pairs whose centres are further
     apart than the two half diagonals (plus a margin) are disjoint, and only the others go through the
     separating-axis test (`_separating_axis_overlap`; the same answers, a fraction of the work).
     """
-    center_a, center_b = np.asarray(center_a_m, float), np.asarray(center_b_m, float)
+    center_a, center_b = np.asarray(a.center_m, float), np.asarray(b.center_m, float)
     offset = center_b - center_a  # (..., 2)
-    heading_a, heading_b = np.asarray(heading_a_rad, float), np.asarray(heading_b_rad, float)
-    length_a, width_a = np.asarray(length_a_m, float), np.asarray(width_a_m, float)
-    length_b, width_b = np.asarray(length_b_m, float), np.asarray(width_b_m, float)
+    heading_a, heading_b = np.asarray(a.heading_rad, float), np.asarray(b.heading_rad, float)
+    length_a, width_a = np.asarray(a.length_m, float), np.asarray(a.width_m, float)
+    length_b, width_b = np.asarray(b.length_m, float), np.asarray(b.width_m, float)
     shape = np.broadcast_shapes(offset.shape[:-1], heading_a.shape, heading_b.shape, length_a.shape, width_a.shape,
                                 length_b.shape, width_b.shape)
     reach = 0.5 * (np.hypot(length_a, width_a) + np.hypot(length_b, width_b)) + BROAD_PHASE_MARGIN_M  # (...)
     near = ~(offset[..., 0] ** 2 + offset[..., 1] ** 2 > reach ** 2)  # (...) NaN counts as near
     near = np.broadcast_to(near, shape)
+    # The separating-axis test reads the boxes in a frame centred on a's box: a at the origin, b at the offset.
     if near.all():
-        return _separating_axis_overlap(offset, heading_a, length_a, width_a, heading_b, length_b, width_b,
-                                        tolerance_m, shape)
+        return _separating_axis_overlap(Boxes(np.zeros(2), heading_a, length_a, width_a),
+                                        Boxes(offset, heading_b, length_b, width_b), tolerance_m, shape)
     hit = np.zeros(shape, bool)
     if near.any():
         def pick(x: np.ndarray, trailing: tuple[int, ...] = ()) -> np.ndarray:
             return np.broadcast_to(x, shape + trailing)[near]
 
-        hit[near] = _separating_axis_overlap(pick(offset, (2,)), pick(heading_a), pick(length_a), pick(width_a),
-                                             pick(heading_b), pick(length_b), pick(width_b), tolerance_m,
-                                             (int(near.sum()),))
+        near_a = Boxes(np.zeros(2), pick(heading_a), pick(length_a), pick(width_a))  # (N,) headings and sizes
+        near_b = Boxes(pick(offset, (2,)), pick(heading_b), pick(length_b), pick(width_b))  # (N, 2) centres
+        hit[near] = _separating_axis_overlap(near_a, near_b, tolerance_m, (int(near.sum()),))
     return hit
 
 
-def _separating_axis_overlap(offset: np.ndarray, heading_a: np.ndarray, length_a: np.ndarray, width_a: np.ndarray,
-                             heading_b: np.ndarray, length_b: np.ndarray, width_b: np.ndarray, tolerance_m: float,
-                             shape: tuple[int, ...]) -> np.ndarray:
-    """The separating-axis test of `boxes_overlap` (offset: centre b - centre a, (..., 2)) -> `shape` bool."""
-    half_a = (length_a / 2, width_a / 2)
-    half_b = (length_b / 2, width_b / 2)
-    axes_a = _box_axes(heading_a)
-    axes_b = _box_axes(heading_b)
+def _separating_axis_overlap(a: Boxes, b: Boxes, tolerance_m: float, shape: tuple[int, ...]) -> np.ndarray:
+    """The separating-axis test of `boxes_overlap` -> `shape` bool, on boxes with float64 fields in a frame
+    centred on a's box: b.center_m (..., 2) is b's centre minus a's, a.center_m (the origin) is not read."""
+    half_a = (a.length_m / 2, a.width_m / 2)
+    half_b = (b.length_m / 2, b.width_m / 2)
+    axes_a = _box_axes(a.heading_rad)
+    axes_b = _box_axes(b.heading_rad)
 
     def radius(axes: tuple[np.ndarray, np.ndarray], half: tuple[np.ndarray, np.ndarray],
                axis: np.ndarray) -> np.ndarray:
@@ -91,7 +108,7 @@ def _separating_axis_overlap(offset: np.ndarray, heading_a: np.ndarray, length_a
 
     separated = np.zeros(shape, dtype=bool)
     for axis in (*axes_a, *axes_b):
-        gap = np.abs(np.sum(offset * axis, -1)) - radius(axes_a, half_a, axis) - radius(axes_b, half_b, axis)
+        gap = np.abs(np.sum(b.center_m * axis, -1)) - radius(axes_a, half_a, axis) - radius(axes_b, half_b, axis)
         separated |= gap >= -tolerance_m
     return ~separated
 
@@ -113,8 +130,8 @@ def overlap_onsets(xy_m: np.ndarray, heading_rad: np.ndarray, length_m: np.ndarr
     both = valid[ii] & valid[jj]  # (P, T)
     # (boxes_overlap skips the exact test for pairs too far apart to touch: a 250-agent scene is
     # millions of pairs and steps, a few hundred of them near)
-    hit = boxes_overlap(xy_m[ii], heading_rad[ii], length[ii, None], width[ii, None],
-                        xy_m[jj], heading_rad[jj], length[jj, None], width[jj, None]) & both  # (P, T)
+    hit = boxes_overlap(Boxes(xy_m[ii], heading_rad[ii], length[ii, None], width[ii, None]),
+                        Boxes(xy_m[jj], heading_rad[jj], length[jj, None], width[jj, None])) & both  # (P, T)
     p, t = np.nonzero(hit & ~np.pad(hit, ((0, 0), (1, 0)))[:, :-1])  # the first step of each run
     return np.stack([ii[p], jj[p], t], axis=-1).astype(np.int64)  # (K, 3)
 

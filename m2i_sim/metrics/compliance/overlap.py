@@ -10,7 +10,7 @@ import numpy as np
 import shapely
 
 from m2i_sim.metrics.compliance.checks import check_tracks
-from m2i_sim.scenario.geometry import box_corners, boxes_overlap
+from m2i_sim.scenario.geometry import Boxes, box_corners, boxes_overlap
 
 # Boxes closer than this to touching count as touching, not overlapping (as in `boxes_overlap`).
 TOUCH_TOLERANCE_M = 1e-9
@@ -61,9 +61,9 @@ def overlaps(xy_m: np.ndarray, heading_rad: np.ndarray, length_m: np.ndarray, wi
     distance = np.linalg.norm(xy[i] - xy[j], axis=-1)  # (P, T)
     near = valid[i] & valid[j] & (distance < (radius[i] + radius[j])[:, None])
     p, t = np.nonzero(near)  # candidate (pair, step) entries
-    hit = boxes_overlap(xy[i[p], t], heading[i[p], t], length[i[p]], width[i[p]],
-                        xy[j[p], t], heading[j[p], t], length[j[p]], width[j[p]],
-                        tolerance_m=TOUCH_TOLERANCE_M)
+    hit = boxes_overlap(Boxes(xy[i[p], t], heading[i[p], t], length[i[p]], width[i[p]]),
+                        Boxes(xy[j[p], t], heading[j[p], t], length[j[p]], width[j[p]]),
+                        tolerance_m=TOUCH_TOLERANCE_M)  # (N,) of the candidates
     pair_hits = np.zeros((len(i), n_steps), bool)
     pair_hits[p[hit], t[hit]] = True
     return symmetric(pair_hits, i, j, n_agents, False)

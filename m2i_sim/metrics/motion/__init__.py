@@ -96,10 +96,11 @@ from m2i_sim.metrics.motion.overlap import (
     signed_boxes_overlap,
 )
 from m2i_sim.metrics.motion.scene import MotionScene, marginal_scene
-from m2i_sim.scenario.geometry import boxes_overlap
+from m2i_sim.scenario.geometry import Boxes, boxes_overlap
 
 __all__ = [
     "WOMD_MISS_THRESHOLDS_M",
+    "Boxes",
     "GroundTruthBoxes",
     "HorizonResult",
     "MotionMetricsAccumulator",

@@ -7,7 +7,7 @@ import dataclasses
 
 import numpy as np
 
-from m2i_sim.scenario.geometry import boxes_overlap
+from m2i_sim.scenario.geometry import Boxes, boxes_overlap
 
 
 def best_sample_index(scores: np.ndarray, max_predictions: int) -> int:
@@ -55,8 +55,8 @@ def signed_boxes_overlap(center_a_m: np.ndarray, heading_a_rad: np.ndarray, leng
     length_a, width_a = np.asarray(length_a_m, float), np.asarray(width_a_m, float)
     length_b, width_b = np.asarray(length_b_m, float), np.asarray(width_b_m, float)
     has_area = (length_a * width_a > 0) & (length_b * width_b > 0)
-    return boxes_overlap(center_a_m, heading_a_rad, np.abs(length_a), np.abs(width_a), center_b_m, heading_b_rad,
-                         np.abs(length_b), np.abs(width_b)) & has_area
+    return boxes_overlap(Boxes(center_a_m, heading_a_rad, np.abs(length_a), np.abs(width_a)),
+                         Boxes(center_b_m, heading_b_rad, np.abs(length_b), np.abs(width_b))) & has_area
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

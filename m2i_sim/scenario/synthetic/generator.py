@@ -18,7 +18,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from m2i_sim.errors import ScenarioError, SpecError
-from m2i_sim.scenario.geometry import boxes_overlap
+from m2i_sim.scenario.geometry import Boxes, boxes_overlap
 from m2i_sim.scenario.relation_labels import label_pair
 from m2i_sim.scenario.synthetic.layouts import Family, Maneuver, layout_for
 from m2i_sim.scenario.synthetic.oracle import (Behaviour, BehaviourSpec, DriverParams,
@@ -278,8 +278,8 @@ def physics_problem(tracks: Tracks) -> str | None:
     if near.any():
         p, t = np.nonzero(near)
         a, b = ii[p], jj[p]
-        hit = boxes_overlap(xy[a, t], tracks.heading_rad[a, t], tracks.length_m[a], tracks.width_m[a],
-                            xy[b, t], tracks.heading_rad[b, t], tracks.length_m[b], tracks.width_m[b])
+        hit = boxes_overlap(Boxes(xy[a, t], tracks.heading_rad[a, t], tracks.length_m[a], tracks.width_m[a]),
+                            Boxes(xy[b, t], tracks.heading_rad[b, t], tracks.length_m[b], tracks.width_m[b]))
         if hit.any():
             k = int(np.argmax(hit))
             return f"overlap of agents {a[k]} and {b[k]} at step {t[k]}"

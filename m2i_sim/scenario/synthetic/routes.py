@@ -16,7 +16,7 @@ import functools
 import cv2
 import numpy as np
 
-from m2i_sim.scenario.geometry import FloatPolyline, boxes_overlap
+from m2i_sim.scenario.geometry import Boxes, FloatPolyline, boxes_overlap
 from m2i_sim.scenario.synthetic.layouts import Family, RoadLayout, RouteSpec, layout_for
 
 ROUTE_STEP_M = 1.0
@@ -174,8 +174,8 @@ def _zones(route_a: Route, route_b: Route, dist: np.ndarray) -> list[tuple[ZoneK
     # k_a and one at b's sample k_b: a zone is where bodies, not just centre lines, can meet.
     reach_m = float(np.hypot(ZONE_BODY_LENGTH_M, ZONE_BODY_WIDTH_M))
     rows, cols = np.nonzero(dist < reach_m)
-    overlap = boxes_overlap(route_a.xy_m[rows], route_a.heading_rad[rows], ZONE_BODY_LENGTH_M, ZONE_BODY_WIDTH_M,
-                            route_b.xy_m[cols], route_b.heading_rad[cols], ZONE_BODY_LENGTH_M, ZONE_BODY_WIDTH_M)
+    overlap = boxes_overlap(Boxes(route_a.xy_m[rows], route_a.heading_rad[rows], ZONE_BODY_LENGTH_M, ZONE_BODY_WIDTH_M),
+                            Boxes(route_b.xy_m[cols], route_b.heading_rad[cols], ZONE_BODY_LENGTH_M, ZONE_BODY_WIDTH_M))
     mask = np.zeros(dist.shape, np.uint8)
     mask[rows[overlap], cols[overlap]] = 1
     count, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
