@@ -11,6 +11,7 @@ import shapely
 
 from m2i_sim.errors import ScenarioError
 from m2i_sim.metrics.compliance import (
+    Boxes,
     ComplianceSummary,
     PetResult,
     compliance_summary,
@@ -26,7 +27,7 @@ from m2i_sim.metrics.compliance import (
     progress_m,
     time_to_collision_s,
 )
-from m2i_sim.scenario.geometry import Boxes, boxes_overlap
+from m2i_sim.scenario.geometry import boxes_overlap
 
 SQRT2 = math.sqrt(2.0)
 
@@ -209,12 +210,12 @@ def test_ttc_matches_sampled_separating_axis_test() -> None:
 
 def test_overlap_interval_is_open_and_signed() -> None:
     # Head-on at 10 m/s closing, bumper gap 16 m: overlapping during (1.6, 2.4), sizes 4 x 2.
-    start, end = overlap_interval_s(np.zeros(2), 0.0, np.zeros(2), 4.0, 2.0, np.array([20.0, 0.0]), np.pi,
-                                    np.array([-10.0, 0.0]), 4.0, 2.0)
+    start, end = overlap_interval_s(Boxes(np.zeros(2), 0.0, 4.0, 2.0), np.zeros(2),
+                                    Boxes(np.array([20.0, 0.0]), np.pi, 4.0, 2.0), np.array([-10.0, 0.0]))
     assert (float(start), float(end)) == pytest.approx((1.6, 2.4))
     # Seen from a later time the interval is in the past.
-    start, end = overlap_interval_s(np.zeros(2), 0.0, np.zeros(2), 4.0, 2.0, np.array([-20.0, 0.0]), np.pi,
-                                    np.array([-10.0, 0.0]), 4.0, 2.0)
+    start, end = overlap_interval_s(Boxes(np.zeros(2), 0.0, 4.0, 2.0), np.zeros(2),
+                                    Boxes(np.array([-20.0, 0.0]), np.pi, 4.0, 2.0), np.array([-10.0, 0.0]))
     assert (float(start), float(end)) == pytest.approx((-2.4, -1.6))
 
 
@@ -235,7 +236,8 @@ def north(y0: float, metres_per_step: float = 1.0) -> np.ndarray:
 
 
 def pet_east_north(b_xy: np.ndarray, **kwargs) -> PetResult:
-    return post_encroachment(EAST, HEADING_EAST, 4.0, 2.0, ALL, b_xy, HEADING_NORTH, 4.0, 2.0, ALL, 0.1, **kwargs)
+    return post_encroachment(Boxes(EAST, HEADING_EAST, 4.0, 2.0), ALL, Boxes(b_xy, HEADING_NORTH, 4.0, 2.0), ALL, 0.1,
+                             **kwargs)
 
 
 @pytest.mark.parametrize(("y0", "speed", "first", "pet", "entry_b", "exit_b"), [
@@ -259,7 +261,8 @@ def test_pet_of_crossing_paths(y0: float, speed: float, first: int, pet: float, 
 @pytest.mark.parametrize("y0", [-30.0, -10.0])
 def test_pet_is_symmetric_in_the_agent_order(y0: float) -> None:
     ab = pet_east_north(north(y0))
-    ba = post_encroachment(north(y0), HEADING_NORTH, 4.0, 2.0, ALL, EAST, HEADING_EAST, 4.0, 2.0, ALL, 0.1)
+    ba = post_encroachment(Boxes(north(y0), HEADING_NORTH, 4.0, 2.0), ALL, Boxes(EAST, HEADING_EAST, 4.0, 2.0), ALL,
+                           0.1)
     assert ba.first == 1 - ab.first
     assert ba.pet_s == pytest.approx(ab.pet_s)
     assert (ba.entry_a_s, ba.exit_a_s, ba.entry_b_s, ba.exit_b_s) == pytest.approx(
@@ -268,8 +271,8 @@ def test_pet_is_symmetric_in_the_agent_order(y0: float) -> None:
 
 def test_parallel_paths_have_no_conflict() -> None:
     # b drives east 3 m to the left of a: the two 2 m wide swept strips only touch.
-    result = post_encroachment(EAST, HEADING_EAST, 4.0, 2.0, ALL, EAST + [0.0, 3.0], HEADING_EAST, 4.0, 2.0,
-                               ALL, 0.1)
+    result = post_encroachment(Boxes(EAST, HEADING_EAST, 4.0, 2.0), ALL,
+                               Boxes(EAST + [0.0, 3.0], HEADING_EAST, 4.0, 2.0), ALL, 0.1)
     assert result.first == -1
     assert math.isnan(result.pet_s) and math.isnan(result.entry_a_s) and math.isnan(result.exit_b_s)
     assert result.conflict_area_m2 == 0.0
@@ -292,8 +295,8 @@ def test_agent_that_stops_short_yields_only_with_its_path() -> None:
     # Neither reaches the crossing: a stops too.
     a_xy = EAST.copy()
     a_xy[11:, 0] = -10.0
-    neither = post_encroachment(a_xy, HEADING_EAST, 4.0, 2.0, ALL, b_xy, HEADING_NORTH, 4.0, 2.0, ALL, 0.1,
-                                path_a_xy_m=np.array([[-20.0, 0.0], [20.0, 0.0]]), path_b_xy_m=path)
+    neither = post_encroachment(Boxes(a_xy, HEADING_EAST, 4.0, 2.0), ALL, Boxes(b_xy, HEADING_NORTH, 4.0, 2.0), ALL,
+                                0.1, path_a_xy_m=np.array([[-20.0, 0.0], [20.0, 0.0]]), path_b_xy_m=path)
     assert neither.first == -1 and math.isnan(neither.pet_s)
     assert neither.conflict_area_m2 == pytest.approx(4.0)
 
@@ -306,13 +309,14 @@ def test_pet_ignores_invalid_steps() -> None:
     garbage[29:31] = np.nan
     heading = HEADING_NORTH.copy()
     heading[29:31] = np.nan
-    clean = post_encroachment(EAST, HEADING_EAST, 4.0, 2.0, ALL, b_xy, HEADING_NORTH, 4.0, 2.0, valid_b, 0.1)
-    dirty = post_encroachment(EAST, HEADING_EAST, 4.0, 2.0, ALL, garbage, heading, 4.0, 2.0, valid_b, 0.1)
+    clean = post_encroachment(Boxes(EAST, HEADING_EAST, 4.0, 2.0), ALL, Boxes(b_xy, HEADING_NORTH, 4.0, 2.0), valid_b,
+                              0.1)
+    dirty = post_encroachment(Boxes(EAST, HEADING_EAST, 4.0, 2.0), ALL, Boxes(garbage, heading, 4.0, 2.0), valid_b, 0.1)
     assert clean == dirty
     assert clean.first == 0 and clean.pet_s == pytest.approx(0.6)
     # Only b's steps 0..27 known: it never got there, so its swept area misses the crossing.
     valid_b[28:] = False
-    assert post_encroachment(EAST, HEADING_EAST, 4.0, 2.0, ALL, b_xy, HEADING_NORTH, 4.0, 2.0, valid_b,
+    assert post_encroachment(Boxes(EAST, HEADING_EAST, 4.0, 2.0), ALL, Boxes(b_xy, HEADING_NORTH, 4.0, 2.0), valid_b,
                              0.1).first == -1
 
 
@@ -479,8 +483,8 @@ def test_invalid_entries_do_not_change_results() -> None:
                                   time_to_collision_s(gxy, gheading, gvelocity, length, width, valid))
     np.testing.assert_array_equal(off_road(dxy, dheading, length, width, valid, LANE),
                                   off_road(gxy, gheading, length, width, valid, LANE))
-    assert (compliance_summary(dxy, dheading, dvelocity, length, width, valid, 0.1, (0, 1), LANE).as_dict()
-            == compliance_summary(gxy, gheading, gvelocity, length, width, valid, 0.1, (0, 1), LANE).as_dict())
+    assert (compliance_summary(Boxes(dxy, dheading, length, width), dvelocity, valid, 0.1, (0, 1), LANE).as_dict()
+            == compliance_summary(Boxes(gxy, gheading, length, width), gvelocity, valid, 0.1, (0, 1), LANE).as_dict())
     assert np.isinf(min_gap_m(dxy, dheading, length, width, valid)[3]).all()
 
 
@@ -530,14 +534,15 @@ def test_bad_tracks_raise_naming_the_argument(name: str, how: str) -> None:
 
 def test_other_bad_arguments_raise_naming_them() -> None:
     t = good_tracks()
+    boxes = Boxes(t["xy_m"], t["heading_rad"], t["length_m"], t["width_m"])
     with pytest.raises(ScenarioError, match="^horizon_s"):
         time_to_collision_s(**t, horizon_s=0.0)
     with pytest.raises(ScenarioError, match="^dt_s"):
         kinematics(t["xy_m"], t["valid"], -0.1)
     with pytest.raises(ScenarioError, match="^pair"):
-        compliance_summary(**t, dt_s=0.1, pair=(0, 0))
+        compliance_summary(boxes, t["velocity_mps"], t["valid"], dt_s=0.1, pair=(0, 0))
     with pytest.raises(ScenarioError, match=r"^pair\[1\]"):
-        compliance_summary(**t, dt_s=0.1, pair=(0, 7))
+        compliance_summary(boxes, t["velocity_mps"], t["valid"], dt_s=0.1, pair=(0, 7))
     with pytest.raises(ScenarioError, match="^area"):
         off_road(t["xy_m"], t["heading_rad"], t["length_m"], t["width_m"], t["valid"], area=[1, 2])
     with pytest.raises(ScenarioError, match="^route_xy_m"):
@@ -547,9 +552,9 @@ def test_other_bad_arguments_raise_naming_them() -> None:
     with pytest.raises(ScenarioError, match="^half_width_m"):
         drivable_area([np.zeros((2, 2))], [1.0, 2.0])
     with pytest.raises(ScenarioError, match="^xy_b_m"):
-        post_encroachment(EAST, HEADING_EAST, 4.0, 2.0, ALL, EAST[:-1], HEADING_EAST, 4.0, 2.0, ALL, 0.1)
+        post_encroachment(Boxes(EAST, HEADING_EAST, 4.0, 2.0), ALL, Boxes(EAST[:-1], HEADING_EAST, 4.0, 2.0), ALL, 0.1)
     with pytest.raises(ScenarioError, match="^width_a_m"):
-        post_encroachment(EAST, HEADING_EAST, 4.0, 0.0, ALL, EAST, HEADING_EAST, 4.0, 2.0, ALL, 0.1)
+        post_encroachment(Boxes(EAST, HEADING_EAST, 4.0, 0.0), ALL, Boxes(EAST, HEADING_EAST, 4.0, 2.0), ALL, 0.1)
     with pytest.raises(ScenarioError, match="^path_b_xy_m"):
         pet_east_north(north(-30.0), path_b_xy_m=np.zeros((1, 2)))
 
@@ -572,7 +577,8 @@ def crossing_scene(reactor_y0: float) -> tuple[np.ndarray, ...]:
 
 
 def test_summary_of_a_reactor_that_passes_behind() -> None:
-    summary = compliance_summary(*crossing_scene(-30.0), 0.1, (0, 1))
+    xy, heading, velocity, length, width, valid = crossing_scene(-30.0)
+    summary = compliance_summary(Boxes(xy, heading, length, width), velocity, valid, 0.1, (0, 1))
     assert isinstance(summary, ComplianceSummary)
     assert (summary.influencer, summary.reactor) == (0, 1)
     assert not summary.collided and not summary.pair_collision and math.isnan(summary.first_collision_s)
@@ -595,7 +601,7 @@ def test_summary_of_a_reactor_that_passes_behind() -> None:
 def test_summary_of_a_collision() -> None:
     xy, heading, velocity, length, width, valid = crossing_scene(-22.0)  # b enters at 2.0 s, a there until 2.2 s
     area = drivable_area([np.array([[-30.0, 0.0], [30.0, 0.0]]), np.array([[0.0, -40.0], [0.0, 30.0]])], 2.0)
-    summary = compliance_summary(xy, heading, velocity, length, width, valid, 0.1, (0, 1), area)
+    summary = compliance_summary(Boxes(xy, heading, length, width), velocity, valid, 0.1, (0, 1), area)
     assert summary.collided and summary.pair_collision
     # a's x-extent (-22 + k, -18 + k) meets |x| < 1 for k in 18..22, b's y-extent (-24 + k, -20 + k)
     # meets |y| < 1 for k in 20..24: overlapping at steps 20..22.

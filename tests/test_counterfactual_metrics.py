@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from m2i_sim.errors import ScenarioError
-from m2i_sim.metrics.compliance import PetResult, post_encroachment
+from m2i_sim.metrics.compliance import Boxes, PetResult, post_encroachment
 from m2i_sim.metrics.counterfactual import (
     CounterfactualComparison,
     counterfactual_comparison,
@@ -128,7 +128,7 @@ def test_comparison_of_two_crossing_rollouts() -> None:
     learned = np.stack([0.0 * k, -30.0 + k], -1)  # north: in at 2.8 s
     oracle = np.stack([0.0 * k, -40.0 + k], -1)  # 10 m further back: in at 3.8 s
     east, north, ok = np.zeros(51), np.full(51, np.pi / 2), np.ones(51, bool)
-    pets = [post_encroachment(influencer, east, 4.0, 2.0, ok, reactor, north, 4.0, 2.0, ok, 0.1)
+    pets = [post_encroachment(Boxes(influencer, east, 4.0, 2.0), ok, Boxes(reactor, north, 4.0, 2.0), ok, 0.1)
             for reactor in (learned, oracle)]
     result = counterfactual_comparison(learned, ok, oracle, ok, pets[0], pets[1])
     assert result.ade_m == pytest.approx(10.0) and result.fde_m == pytest.approx(10.0)

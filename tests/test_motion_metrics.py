@@ -255,7 +255,8 @@ def test_boxes_overlap(box_a: tuple[float, ...], box_b: tuple[float, ...], overl
     xa, ya, ha, la, wa = box_a
     xb, yb, hb, lb, wb = box_b
     assert bool(boxes_overlap(Boxes(np.array([xa, ya]), ha, la, wa), Boxes(np.array([xb, yb]), hb, lb, wb))) is overlap
-    assert bool(signed_boxes_overlap(np.array([xb, yb]), hb, lb, wb, np.array([xa, ya]), ha, la, wa)) is overlap
+    assert bool(signed_boxes_overlap(Boxes(np.array([xb, yb]), hb, lb, wb),
+                                     Boxes(np.array([xa, ya]), ha, la, wa))) is overlap
 
 
 @pytest.mark.parametrize(("size", "offset_y_m", "overlap"), [
@@ -268,7 +269,8 @@ def test_boxes_overlap(box_a: tuple[float, ...], box_b: tuple[float, ...], overl
 ])
 def test_signed_box_sizes_as_the_op_reads_them(size: tuple[float, float], offset_y_m: float, overlap: bool) -> None:
     # A box at the origin against a 2 x 2 box straight beside it.
-    got = signed_boxes_overlap(np.zeros(2), 0.0, size[0], size[1], np.array([0.0, offset_y_m]), 0.0, 2.0, 2.0)
+    got = signed_boxes_overlap(Boxes(np.zeros(2), 0.0, size[0], size[1]),
+                               Boxes(np.array([0.0, offset_y_m]), 0.0, 2.0, 2.0))
     assert bool(got) is overlap
 
 
@@ -293,7 +295,8 @@ def test_decision_6_the_corner_box_is_turned_half_way() -> None:
                    others=_parked((12.0, 2.0), num_steps=4, size=(1.0, 1.0)))
     assert [h.overlap for h in evaluate_scene(scene, TINY).horizons] == [True, True]
     for heading in (0.0, math.pi / 2):
-        assert not signed_boxes_overlap(np.array([10.0, 0.0]), heading, 6.0, 0.2, np.array([12.0, 2.0]), 0.0, 1.0, 1.0)
+        assert not signed_boxes_overlap(Boxes(np.array([10.0, 0.0]), heading, 6.0, 0.2),
+                                        Boxes(np.array([12.0, 2.0]), 0.0, 1.0, 1.0))
 
 
 # ------------------------------------------------------------------------------------------------

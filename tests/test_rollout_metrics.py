@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from m2i_sim.errors import ScenarioError
-from m2i_sim.metrics.compliance import compliance_summary, post_encroachment
+from m2i_sim.metrics.compliance import Boxes, compliance_summary, post_encroachment
 from m2i_sim.metrics.rollout_metrics import (closed_loop_tracks, collision_onsets, rollout_compliance,
                                              rollout_pet)
 from m2i_sim.sim.rollout import rollout
@@ -38,8 +38,8 @@ def crossing():
 def _searched(result, paths=None, area=None):
     """The compliance summary the pure function gives on the rollout's arrays, searching collisions itself."""
     t = closed_loop_tracks(result)
-    return compliance_summary(t.xy_m, t.heading_rad, t.velocity_mps, t.length_m, t.width_m, t.valid, result.dt_s,
-                              (result.influencer, result.reactor), area, paths_xy_m=paths)
+    return compliance_summary(Boxes(t.xy_m, t.heading_rad, t.length_m, t.width_m), t.velocity_mps, t.valid,
+                              result.dt_s, (result.influencer, result.reactor), area, paths_xy_m=paths)
 
 
 def test_collisions_are_read_off_the_events_with_the_numbers_a_search_gives(crossing):
@@ -60,7 +60,7 @@ def test_collisions_are_read_off_the_events_with_the_numbers_a_search_gives(cros
 def test_bad_collision_onsets_name_the_row(crossing):
     _, cv, _ = crossing
     t = closed_loop_tracks(cv)
-    args = (t.xy_m, t.heading_rad, t.velocity_mps, t.length_m, t.width_m, t.valid, cv.dt_s, (0, 1))
+    args = (Boxes(t.xy_m, t.heading_rad, t.length_m, t.width_m), t.velocity_mps, t.valid, cv.dt_s, (0, 1))
     with pytest.raises(ScenarioError, match=r"collision_onsets: row 1 is \[1, 0, 2\]"):
         compliance_summary(*args, collision_onsets=np.array([[0, 1, 3], [1, 0, 2]]))
     with pytest.raises(ScenarioError, match="collision_onsets: expected shape"):
@@ -81,8 +81,8 @@ def test_paths_come_from_the_scene_once_and_a_handed_on_pet_changes_nothing(cros
     # the fidelity's reference PET is the reference's own
     t = closed_loop_tracks(oracle)
     i, r = oracle.influencer, oracle.reactor
-    pet = post_encroachment(t.xy_m[i], t.heading_rad[i], float(t.length_m[i]), float(t.width_m[i]), t.valid[i],
-                            t.xy_m[r], t.heading_rad[r], float(t.length_m[r]), float(t.width_m[r]), t.valid[r],
+    pet = post_encroachment(Boxes(t.xy_m[i], t.heading_rad[i], float(t.length_m[i]), float(t.width_m[i])), t.valid[i],
+                            Boxes(t.xy_m[r], t.heading_rad[r], float(t.length_m[r]), float(t.width_m[r])), t.valid[r],
                             oracle.dt_s, path_a_xy_m=scoring.paths_xy_m[0], path_b_xy_m=scoring.paths_xy_m[1])
     assert scoring.pet(oracle).as_dict() == pet.as_dict()
     assert score_rollout(scene, oracle, oracle, area).fidelity.ade_m == 0.0

@@ -15,6 +15,7 @@ from m2i_sim.metrics.compliance import ComplianceSummary, PetResult, compliance_
 from m2i_sim.metrics.counterfactual import CounterfactualComparison, counterfactual_comparison
 from m2i_sim.metrics.road_edges import RoadEdges
 from m2i_sim.metrics.wosac_interaction import rounded_box_collisions, ttc_to_object_in_front_s
+from m2i_sim.scenario.geometry import Boxes
 from m2i_sim.scenario.types import Tracks
 from m2i_sim.sim.types import EventKind, Rollout
 
@@ -39,8 +40,8 @@ def rollout_compliance(rollout: Rollout, paths_xy_m: Paths | None = None, area: 
     """`compliance_summary` of the rollout's closed-loop part for its (influencer, reactor) pair, its
     collisions read off its events."""
     t = closed_loop_tracks(rollout)
-    return compliance_summary(t.xy_m, t.heading_rad, t.velocity_mps, t.length_m, t.width_m, t.valid, rollout.dt_s,
-                              (rollout.influencer, rollout.reactor), area, paths_xy_m=paths_xy_m,
+    return compliance_summary(Boxes(t.xy_m, t.heading_rad, t.length_m, t.width_m), t.velocity_mps, t.valid,
+                              rollout.dt_s, (rollout.influencer, rollout.reactor), area, paths_xy_m=paths_xy_m,
                               road_edges=road_edges, collision_onsets=collision_onsets(rollout))
 
 
@@ -51,8 +52,8 @@ def rollout_pet(rollout: Rollout, paths_xy_m: Paths | None = None) -> PetResult:
     a, b = rollout.influencer, rollout.reactor
     paths = paths_xy_m if paths_xy_m is not None else (None, None)
     xy = t.xy_m  # (A, F, 2)
-    return post_encroachment(xy[a], t.heading_rad[a], float(t.length_m[a]), float(t.width_m[a]), t.valid[a],
-                             xy[b], t.heading_rad[b], float(t.length_m[b]), float(t.width_m[b]), t.valid[b],
+    return post_encroachment(Boxes(xy[a], t.heading_rad[a], float(t.length_m[a]), float(t.width_m[a])), t.valid[a],
+                             Boxes(xy[b], t.heading_rad[b], float(t.length_m[b]), float(t.width_m[b])), t.valid[b],
                              rollout.dt_s, path_a_xy_m=paths[0], path_b_xy_m=paths[1])
 
 

@@ -17,6 +17,9 @@ parts are frozen dataclasses; `summary.compliance_summary` combines them for one
 Conventions:
 - Footprints are oriented boxes, `length_m` along the heading. Boxes that only touch do not overlap
   (`overlaps`, `time_to_collision_s`, the PET occupancy test) but are 0 m apart (`min_gap_m`).
+  `Boxes` (from `scenario.geometry`, re-exported here) carries centres, headings and sizes where a
+  function takes two agents' boxes (`overlap_interval_s`, `post_encroachment`) or all agents'
+  (`compliance_summary`).
 - Pairwise results are (A, A) or (A, A, T) and symmetric. The diagonal (an agent with itself) is
   False for overlaps and inf for gaps and TTC, so `gap[i].min()` is agent i's gap to the others.
 - inf means "never": no step where both agents are valid, no collision within the TTC horizon, the
@@ -48,11 +51,13 @@ from m2i_sim.metrics.compliance.progress import progress_m
 from m2i_sim.metrics.compliance.road import drivable_area, off_road
 from m2i_sim.metrics.compliance.summary import ComplianceSummary, compliance_summary
 from m2i_sim.metrics.compliance.ttc import overlap_interval_s, time_to_collision_s
+from m2i_sim.scenario.geometry import Boxes
 
 __all__ = [
     "TOUCH_TOLERANCE_M",
     "WAYMAX_ACCEL_LIMIT_MPS2",
     "WAYMAX_CURVATURE_LIMIT_1PM",
+    "Boxes",
     "ComplianceSummary",
     "Feasibility",
     "Kinematics",

@@ -16,6 +16,7 @@ from m2i_sim.errors import ScenarioError
 from m2i_sim.json_values import dataclass_json
 from m2i_sim.metrics.compliance.checks import check_dt, check_points, check_size, check_valid, masked_floats
 from m2i_sim.metrics.compliance.overlap import footprints
+from m2i_sim.scenario.geometry import Boxes
 
 # Intersection areas at or below this are numerical slivers, not occupancy.
 _SLIVER_AREA_M2 = 1e-9
@@ -63,12 +64,14 @@ def _swept_area(footprints_valid: np.ndarray, path_xy_m: np.ndarray | None, widt
     return shapely.union_all(np.array(parts, dtype=object)) if parts else shapely.Polygon()
 
 
-def post_encroachment(xy_a_m: np.ndarray, heading_a_rad: np.ndarray, length_a_m: float, width_a_m: float,
-                      valid_a: np.ndarray, xy_b_m: np.ndarray, heading_b_rad: np.ndarray, length_b_m: float,
-                      width_b_m: float, valid_b: np.ndarray, dt_s: float, *,
+def post_encroachment(a: Boxes, valid_a: np.ndarray, b: Boxes, valid_b: np.ndarray, dt_s: float, *,
                       path_a_xy_m: np.ndarray | None = None, path_b_xy_m: np.ndarray | None = None,
                       min_conflict_area_m2: float = 0.01) -> PetResult:
-    """Post-encroachment time (PET) of agents a and b: xy (T, 2), heading (T,), valid (T,), sizes floats.
+    """Post-encroachment time (PET) of agents a and b over T steps.
+
+    Each agent's `Boxes`: center_m (T, 2) metres, heading_rad (T,), length_m and width_m one positive
+    number of metres each; valid_a, valid_b (T,) bool (entries at invalid steps are never read). A bad
+    argument is named as xy_a_m, heading_a_rad, length_a_m, width_a_m, valid_a (and _b likewise).
 
     The conflict area is the intersection of the two swept areas, each the union of the agent's
     footprints over its valid steps; with `path_*_xy_m` (n, 2), the corridor of that intended path
@@ -90,14 +93,12 @@ def post_encroachment(xy_a_m: np.ndarray, heading_a_rad: np.ndarray, length_a_m:
     if not (math.isfinite(min_conflict_area_m2) and min_conflict_area_m2 >= 0):
         raise ScenarioError(f"min_conflict_area_m2: expected >= 0, got {min_conflict_area_m2}")
     agents = []
-    for tag, xy, heading, length, width, valid, path in (
-            ("a", xy_a_m, heading_a_rad, length_a_m, width_a_m, valid_a, path_a_xy_m),
-            ("b", xy_b_m, heading_b_rad, length_b_m, width_b_m, valid_b, path_b_xy_m)):
+    for tag, boxes, valid, path in (("a", a, valid_a, path_a_xy_m), ("b", b, valid_b, path_b_xy_m)):
         dims: dict[str, int] = {}
         mask = check_valid(f"valid_{tag}", valid, ("T",), dims)
-        xy = masked_floats(f"xy_{tag}_m", xy, ("T", 2), dims, mask)
-        heading = masked_floats(f"heading_{tag}_rad", heading, ("T",), dims, mask)
-        size = (check_size(f"length_{tag}_m", length), check_size(f"width_{tag}_m", width))
+        xy = masked_floats(f"xy_{tag}_m", boxes.center_m, ("T", 2), dims, mask)
+        heading = masked_floats(f"heading_{tag}_rad", boxes.heading_rad, ("T",), dims, mask)
+        size = (check_size(f"length_{tag}_m", boxes.length_m), check_size(f"width_{tag}_m", boxes.width_m))
         steps = np.flatnonzero(mask)  # (V,)
         fps = footprints(xy[steps, 0], xy[steps, 1], heading[steps], size[0], size[1])  # (V,)
         agents.append((steps, fps, _swept_area(fps, path, size[1], f"path_{tag}_xy_m")))

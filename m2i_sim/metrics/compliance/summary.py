@@ -18,7 +18,7 @@ from m2i_sim.metrics.compliance.pet import PetResult, post_encroachment
 from m2i_sim.metrics.compliance.road import off_road
 from m2i_sim.metrics.compliance.ttc import time_to_collision_s
 from m2i_sim.metrics.road_edges import RoadEdges, off_road_wosac
-from m2i_sim.scenario.geometry import overlap_onsets
+from m2i_sim.scenario.geometry import Boxes, overlap_onsets
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,24 +81,28 @@ def _checked_onsets(value: object, n_agents: int, n_steps: int) -> np.ndarray:
     return onsets
 
 
-def compliance_summary(xy_m: np.ndarray, heading_rad: np.ndarray, velocity_mps: np.ndarray, length_m: np.ndarray,
-                       width_m: np.ndarray, valid: np.ndarray, dt_s: float, pair: tuple[int, int],
+def compliance_summary(boxes: Boxes, velocity_mps: np.ndarray, valid: np.ndarray, dt_s: float, pair: tuple[int, int],
                        area: shapely.Geometry | None = None, *, ttc_horizon_s: float = 5.0,
                        paths_xy_m: tuple[np.ndarray | None, np.ndarray | None] | None = None,
                        off_road_tolerance_m2: float = 0.5, accel_limit_mps2: float = WAYMAX_ACCEL_LIMIT_MPS2,
                        curvature_limit_1pm: float = WAYMAX_CURVATURE_LIMIT_1PM,
                        road_edges: RoadEdges | None = None,
                        collision_onsets: np.ndarray | None = None) -> ComplianceSummary:
-    """Compliance of one rollout: tracks as `time_to_collision_s`, `pair` = (influencer, reactor).
+    """Compliance of one rollout of A agents over T steps, `pair` = (influencer, reactor).
     With `road_edges` the reactor's off-road steps are also counted by WOSAC's definition.
 
+    `boxes`: the agents' footprints in the layout of tracks (not broadcast): center_m (A, T, 2),
+    heading_rad (A, T), length_m and width_m (A,) metres; velocity_mps (A, T, 2); valid (A, T) bool.
+    They are checked as `time_to_collision_s` checks its tracks (a bad one is named xy_m, heading_rad,
+    length_m, width_m, velocity_mps or valid).
     `paths_xy_m` = (influencer path, reactor path), each (n, 2) or None, is passed to
     `post_encroachment` (see there: it lets a reactor that stops short still count as yielding).
     `collision_onsets`: (K, 3) int rows (a, b, t), a < b, the first step t (counted from the first
     of the arrays given) of each run of overlapping footprints, as a rollout's COLLISION events
     record them (`scenario.geometry.overlap_onsets`, which is called here when None).
     """
-    xy, heading, length, width, valid, velocity = check_tracks(xy_m, heading_rad, length_m, width_m, valid, velocity_mps)
+    xy, heading, length, width, valid, velocity = check_tracks(boxes.center_m, boxes.heading_rad, boxes.length_m,
+                                                               boxes.width_m, valid, velocity_mps)
     dt_s = check_dt("dt_s", dt_s)
     n_agents = valid.shape[0]
     if len(pair) != 2:
@@ -117,9 +121,9 @@ def compliance_summary(xy_m: np.ndarray, heading_rad: np.ndarray, velocity_mps: 
     ttc = time_to_collision_s(xy[sub], heading[sub], velocity[sub], length[sub],
                               width[sub], valid[sub], horizon_s=ttc_horizon_s)
     paths = paths_xy_m if paths_xy_m is not None else (None, None)
-    pet = post_encroachment(xy[inf_i], heading[inf_i], length[inf_i], width[inf_i],
-                            valid[inf_i], xy[rea], heading[rea], length[rea], width[rea],
-                            valid[rea], dt_s, path_a_xy_m=paths[0], path_b_xy_m=paths[1])
+    pet = post_encroachment(Boxes(xy[inf_i], heading[inf_i], length[inf_i], width[inf_i]), valid[inf_i],
+                            Boxes(xy[rea], heading[rea], length[rea], width[rea]), valid[rea], dt_s,
+                            path_a_xy_m=paths[0], path_b_xy_m=paths[1])
     off_road_steps = None
     if area is not None:
         off = off_road(*(x[[rea]] for x in args), area=area, tolerance_m2=off_road_tolerance_m2)

@@ -11,16 +11,15 @@ import numpy as np
 
 from m2i_sim.metrics.compliance.checks import check_dt, check_tracks
 from m2i_sim.metrics.compliance.overlap import TOUCH_TOLERANCE_M, pairs, symmetric
+from m2i_sim.scenario.geometry import Boxes
 
 
-def overlap_interval_s(center_a_m: np.ndarray, heading_a_rad: np.ndarray, velocity_a_mps: np.ndarray,
-                       length_a_m: np.ndarray, width_a_m: np.ndarray, center_b_m: np.ndarray,
-                       heading_b_rad: np.ndarray, velocity_b_mps: np.ndarray, length_b_m: np.ndarray,
-                       width_b_m: np.ndarray,
+def overlap_interval_s(a: Boxes, velocity_a_mps: np.ndarray, b: Boxes, velocity_b_mps: np.ndarray,
                        tolerance_m: float = TOUCH_TOLERANCE_M) -> tuple[np.ndarray, np.ndarray]:
     """The open time interval (start_s, end_s) in which two boxes moving at constant velocity overlap.
 
-    Args broadcast: centres and velocities (..., 2), headings and sizes (...). Headings are held.
+    Args broadcast: boxes a and b (`Boxes`: centres (..., 2), headings and sizes (...)) and their
+    velocities (..., 2), m/s. Headings are held.
     Returns (start_s, end_s), each (...), times from now (negative = in the past, +-inf allowed); the
     boxes overlap at time tau iff start_s < tau < end_s, so start_s >= end_s means never.
 
@@ -28,14 +27,14 @@ def overlap_interval_s(center_a_m: np.ndarray, heading_a_rad: np.ndarray, veloci
     + r_b(n). Under translation the left side is |s + q tau| with s, q fixed, so each axis allows an
     open interval of tau and the overlap set is their intersection.
     """
-    offset = np.asarray(center_b_m, float) - np.asarray(center_a_m, float)  # (..., 2)
+    offset = np.asarray(b.center_m, float) - np.asarray(a.center_m, float)  # (..., 2)
     closing = np.asarray(velocity_b_mps, float) - np.asarray(velocity_a_mps, float)  # (..., 2) b relative to a
-    ha, hb = np.asarray(heading_a_rad, float), np.asarray(heading_b_rad, float)
+    ha, hb = np.asarray(a.heading_rad, float), np.asarray(b.heading_rad, float)
     axes = np.stack([np.stack([np.cos(ha), np.sin(ha)], -1), np.stack([-np.sin(ha), np.cos(ha)], -1),
                      np.stack([np.cos(hb), np.sin(hb)], -1), np.stack([-np.sin(hb), np.cos(hb)], -1)],
                     axis=-2)  # (..., 4, 2): a forward, a left, b forward, b left
-    la, wa = np.asarray(length_a_m, float) / 2, np.asarray(width_a_m, float) / 2
-    lb, wb = np.asarray(length_b_m, float) / 2, np.asarray(width_b_m, float) / 2
+    la, wa = np.asarray(a.length_m, float) / 2, np.asarray(a.width_m, float) / 2
+    lb, wb = np.asarray(b.length_m, float) / 2, np.asarray(b.width_m, float) / 2
     cos, sin = np.abs(np.cos(hb - ha)), np.abs(np.sin(hb - ha))
     # Sum of the two boxes' half extents projected on each normal (a box's own axis gives its half size).
     reach = np.stack(np.broadcast_arrays(la + lb * cos + wb * sin, wa + lb * sin + wb * cos,
@@ -70,9 +69,9 @@ def time_to_collision_s(xy_m: np.ndarray, heading_rad: np.ndarray, velocity_mps:
         step_s = check_dt("step_s", step_s)
     n_agents, _ = valid.shape
     i, j = pairs(n_agents)
-    start, end = overlap_interval_s(xy[i], heading[i], velocity[i], length[i, None],
-                                    width[i, None], xy[j], heading[j], velocity[j],
-                                    length[j, None], width[j, None])  # (P, T) each
+    start, end = overlap_interval_s(Boxes(xy[i], heading[i], length[i, None], width[i, None]), velocity[i],
+                                    Boxes(xy[j], heading[j], length[j, None], width[j, None]),
+                                    velocity[j])  # (P, T) each
     if step_s is None:
         ttc = np.maximum(start, 0.0)
     else:  # first grid time strictly after the start (0 when overlapping now)

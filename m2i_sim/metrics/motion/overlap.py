@@ -44,19 +44,17 @@ def overlap_headings_rad(xy_m: np.ndarray) -> np.ndarray:
     return np.concatenate([direction[:, :1], middle, direction[:, -1:]], axis=1)  # (M, T)
 
 
-def signed_boxes_overlap(center_a_m: np.ndarray, heading_a_rad: np.ndarray, length_a_m: np.ndarray,
-                         width_a_m: np.ndarray, center_b_m: np.ndarray, heading_b_rad: np.ndarray,
-                         length_b_m: np.ndarray, width_b_m: np.ndarray) -> np.ndarray:
-    """`boxes_overlap` reading sizes as the op's box polygons do (broadcasting as `boxes_overlap`).
+def signed_boxes_overlap(a: Boxes, b: Boxes) -> np.ndarray:
+    """`boxes_overlap` reading sizes as the op's box polygons do (boxes broadcasting as `boxes_overlap`'s).
 
     A box whose length * width is not positive (one side negative, or zero) has no area and never
     overlaps; one with both sides negative is the |length| x |width| box (tf.Example pads sizes with -1).
     """
-    length_a, width_a = np.asarray(length_a_m, float), np.asarray(width_a_m, float)
-    length_b, width_b = np.asarray(length_b_m, float), np.asarray(width_b_m, float)
+    length_a, width_a = np.asarray(a.length_m, float), np.asarray(a.width_m, float)
+    length_b, width_b = np.asarray(b.length_m, float), np.asarray(b.width_m, float)
     has_area = (length_a * width_a > 0) & (length_b * width_b > 0)
-    return boxes_overlap(Boxes(center_a_m, heading_a_rad, np.abs(length_a), np.abs(width_a)),
-                         Boxes(center_b_m, heading_b_rad, np.abs(length_b), np.abs(width_b))) & has_area
+    return boxes_overlap(Boxes(a.center_m, a.heading_rad, np.abs(length_a), np.abs(width_a)),
+                         Boxes(b.center_m, b.heading_rad, np.abs(length_b), np.abs(width_b))) & has_area
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -88,9 +86,9 @@ def overlap_steps(pred_xy_m: np.ndarray, length_m: np.ndarray, width_m: np.ndarr
     heading = overlap_headings_rad(xy)  # (M, TP)
     present = np.where(targets.present[..., None], targets.xy_m, 0.0)  # (Q, TP, 2), no NaN padding
     hit = signed_boxes_overlap(
-        xy[:, None], heading[:, None], length_m[:, None], width_m[:, None],
-        present[None], np.where(targets.present, targets.heading_rad, 0.0)[None],
-        targets.length_m[None], targets.width_m[None])  # (M, Q, TP)
+        Boxes(xy[:, None], heading[:, None], length_m[:, None], width_m[:, None]),
+        Boxes(present[None], np.where(targets.present, targets.heading_rad, 0.0)[None],
+              targets.length_m[None], targets.width_m[None]))  # (M, Q, TP)
     not_self = targets.agent_row[None, :] != np.arange(xy.shape[0])[:, None]  # (M, Q)
     hit &= targets.present[None] & not_self[..., None] & np.asarray(tested, bool)[:, None]
     return hit.any(axis=(0, 1))  # (TP,)
