@@ -5,6 +5,7 @@ relation, derived events, and equal content for the same rollouts."""
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import types
 from pathlib import Path
@@ -22,10 +23,11 @@ from m2i_sim.sim.scene import PolicyKind
 from m2i_sim.sim.scene_policies import make_policies
 from m2i_sim.sim.spec import load_spec
 from m2i_sim.sim.types import RolloutConfig
+from m2i_sim.viz import overview as overview_module
 from m2i_sim.viz import recording
 from m2i_sim.metrics.rollout_events import fallback_events, yield_events
 from m2i_sim.viz.overview import (SweepOverview, SweepPoint, colour_key_image, driven_since_now_m, order_overview,
-                                  pair_response, scale_colour, sweep_overview)
+                                  pair_response, response_images, scale_colour, sweep_overview)
 from m2i_sim.viz.recording import MAX_OVERLAID, events_of, part, recording_content, write_recording
 from m2i_sim.viz.viewer import BIND, viewer_command
 
@@ -289,6 +291,36 @@ def test_sweep_overview_from_rows_and_axes():
     cat_rows = [{"variant": "v0", "status": "ok", "route": "straight"}]
     cat = sweep_overview(cat_rows, [categorical], "cv")
     assert cat.points["v0"].value == 1.0 and cat.x_ticks == ((0.0, "left"), (1.0, "straight"))
+
+
+def test_response_plots_show_the_values_the_sweep_scored(monkeypatch, runs):
+    """A sweep's rows carry each variant's PET and gap and its oracle reference's (`oracle_`): the plots
+    read them (None in a row, inf or nan, draws no point) and score no rollout again; without the
+    reference's columns every run is scored by `pair_response`, as before."""
+    delay = types.SimpleNamespace(name="delay", values=(0.0, 1.0), label="delay (s)", categorical=False)
+    rows = [{"variant": "v0", "status": "ok", "delay": 0.0, "pet_s": 1.5, "min_gap_m": 2.0, "oracle_pet_s": None,
+             "oracle_min_gap_m": 0.5},
+            {"variant": "v1", "status": "ok", "delay": 1.0, "pet_s": -0.2, "min_gap_m": 0.0, "oracle_pet_s": 2.5,
+             "oracle_min_gap_m": 3.0}]
+    overview = sweep_overview(rows, [delay], "cv")
+    assert (overview.points["v1"].pet_s, overview.points["v1-oracle"].min_gap_m) == (-0.2, 3.0)
+    assert math.isnan(overview.points["v0-oracle"].pet_s)
+    sweep = {**{v: runs["cv"] for v in ("v0", "v1")}, **{f"{v}-oracle": runs["oracle"] for v in ("v0", "v1")}}
+    scored_again = []
+
+    def counted(result):
+        scored_again.append(result)
+        return {"pet_s": 1.0, "min_gap_m": 1.0}
+
+    monkeypatch.setattr(overview_module, "pair_response", counted)
+    images = response_images(sweep, overview)
+    assert set(images) == {"pet_s", "min_gap_m"} and not scored_again
+    other = response_images(sweep, sweep_overview([dict(rows[0], pet_s=3.0), rows[1]], [delay], "cv"))
+    assert not np.array_equal(other["pet_s"], images["pet_s"])  # the plotted PET is the row's
+    assert np.array_equal(other["min_gap_m"], images["min_gap_m"])
+    bare = [{k: v for k, v in row.items() if not k.startswith("oracle_")} for row in rows]
+    response_images(sweep, sweep_overview(bare, [delay], "cv"))
+    assert len(scored_again) == 4
 
 
 def test_colour_key_and_bad_overviews():

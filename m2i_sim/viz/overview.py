@@ -8,7 +8,8 @@ Entity tree (`<variant>` escaped as in `recording`):
     overview/progress/<variant>      scalar: the metres the reactor has driven since "now" (the fan:
                                      a reactor that yields flattens out, one that goes climbs)
     overview/response/<metric>       static image: PET and minimum gap against the swept value, one line
-                                     per series (e.g. per value of a second axis), references dashed
+                                     per series (e.g. per value of a second axis), references dashed; a
+                                     sweep's plots show the values its rows scored (results.csv)
     overview/colour_key              static image: which colour is which swept value
 
 Colours run from blue (the smallest swept value) through cyan, green and yellow to red (the
@@ -47,12 +48,16 @@ MAX_ORDER_TICKS = 12  # an order overview labels its x axis with the variant nam
 class SweepPoint:
     """Where one variant sits in the sweep: `value` on the swept axis (a category's index for a
     categorical axis), the response-plot line it belongs to, its tab title; `reference`: a reference
-    run (the oracle reactor), dashed in the plots and not in the fan."""
+    run (the oracle reactor), dashed in the plots and not in the fan. `pet_s` and `min_gap_m`: the
+    pair's PET (s) and minimum gap (m) as the sweep scored the run (its row, with the conflict paths;
+    nan where the row has none), None when it was not scored (`pair_response` then computes them)."""
 
     value: float
     series: str
     title: str
     reference: bool = False
+    pet_s: float | None = None
+    min_gap_m: float | None = None
 
     def __post_init__(self) -> None:
         if not math.isfinite(self.value):
@@ -114,11 +119,25 @@ def _value_text(value: Any) -> str:
     return value if isinstance(value, str) else f"{value:g}"
 
 
+def _scored(row: Mapping[str, Any], prefix: str) -> dict[str, float | None]:
+    """The PET and minimum gap a sweep row scored for its reactor (`prefix` "") or its oracle reference
+    ("oracle_"): nan where the column holds None (inf and nan are written as None), None where the
+    row has no such column."""
+    def value(key: str) -> float | None:
+        if key not in row:
+            return None
+        return float("nan") if row[key] is None else float(row[key])
+
+    return {"pet_s": value(f"{prefix}pet_s"), "min_gap_m": value(f"{prefix}min_gap_m")}
+
+
 def sweep_overview(rows: Sequence[Mapping[str, Any]], axes: Sequence[Any], policy: str) -> SweepOverview | None:
     """The overview of a sweep from its rows and axes (anything with `name`, `values`, `label` and
     `categorical`, like `studies.sweep.GridAxis`): coloured by the first axis with more than one
     value, one response line per combination of the other axes, each ok variant's oracle run
-    (`<variant>-oracle`) as its reference. None when nothing was swept or no variant is ok."""
+    (`<variant>-oracle`) as its reference. Each point carries the PET and minimum gap its row scored
+    (the reference's from the `oracle_` columns), so the response plots show results.csv's values
+    instead of scoring the rollouts again. None when nothing was swept or no variant is ok."""
     swept = [a for a in axes if len(a.values) > 1]
     ok = [r for r in rows if r.get("status") == "ok"]
     if not swept or not ok:
@@ -130,16 +149,18 @@ def sweep_overview(rows: Sequence[Mapping[str, Any]], axes: Sequence[Any], polic
         value = index[row[axis.name]] if axis.categorical else float(row[axis.name])
         rest = " ".join(f"{a.name}={_value_text(row[a.name])}" for a in others)
         title = f"{row['variant']}: " + ", ".join(f"{a.name} {_value_text(row[a.name])}" for a in swept)
-        points[row["variant"]] = SweepPoint(value, f"{policy} {rest}".strip(), title)
-        points[f"{row['variant']}-oracle"] = SweepPoint(value, f"oracle {rest}".strip(), f"{title}, oracle", True)
+        points[row["variant"]] = SweepPoint(value, f"{policy} {rest}".strip(), title, **_scored(row, ""))
+        points[f"{row['variant']}-oracle"] = SweepPoint(value, f"oracle {rest}".strip(), f"{title}, oracle", True,
+                                                        **_scored(row, "oracle_"))
     ticks = tuple((k, str(v)) for v, k in index.items()) if axis.categorical else None
     return SweepOverview(axis.label, points, ticks)
 
 
 # ------------------------------------------------------------------------------------------ responses
 def pair_response(result: Rollout) -> dict[str, float]:
-    """The pair's PET (from the footprints both drive from "now" on; inf: the second never reached
-    the conflict area, nan: no conflict area) and minimum box-to-box gap over those steps."""
+    """The pair's PET (from the footprints both drive from "now" on, without the conflict paths a
+    sweep's scoring adds; inf: the second never reached the conflict area, nan: no conflict area) and
+    minimum box-to-box gap over those steps: what the response plots show of runs nobody scored."""
     future, pair = result.tracks.since(result.current_index), [result.influencer, result.reactor]
     xy, heading = future.xy_m[pair], future.heading_rad[pair]  # (2, F, 2), (2, F)
     valid, length, width = future.valid[pair], future.length_m[pair], future.width_m[pair]
@@ -151,8 +172,15 @@ def pair_response(result: Rollout) -> dict[str, float]:
 
 
 def response_images(rollouts: Mapping[str, Rollout], overview: SweepOverview) -> dict[str, np.ndarray]:
-    """metric -> (H, W, 3) uint8 RGB plot of the metric against the swept value (one line per series)."""
-    responses = {v: pair_response(rollouts[v]) for v in overview.points}
+    """metric -> (H, W, 3) uint8 RGB plot of the metric against the swept value (one line per series).
+
+    When every point carries the values its sweep scored (`SweepPoint.pet_s`, `min_gap_m`: a sweep's
+    variants and their oracle references), the plots show those, the PET results.csv shows (with the
+    conflict paths), and no rollout is scored again; otherwise each run's `pair_response`.
+    """
+    scored = all(p.pet_s is not None and p.min_gap_m is not None for p in overview.points.values())
+    responses = ({v: {"pet_s": p.pet_s, "min_gap_m": p.min_gap_m} for v, p in overview.points.items()} if scored
+                 else {v: pair_response(rollouts[v]) for v in overview.points})
     series_names = list(dict.fromkeys(p.series for p in overview.points.values()))
     reference_of = {name: any(p.reference for p in overview.points.values() if p.series == name) for name in series_names}
     plain = [n for n in series_names if not reference_of[n]]
