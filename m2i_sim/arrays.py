@@ -71,7 +71,7 @@ def _check_shape(name: str, arr: np.ndarray, shape: Sequence[Dim], dims: dict[st
 def check_array(name: str, value: object, shape: Sequence[Dim], *, error: type[M2ISimError],
                 kinds: str | None = None, dtype: npt.DTypeLike | None = None, dims: dict[str, int] | None = None,
                 finite: bool | np.ndarray = True, require_ndarray: bool = False,
-                expected_dtype: str | None = None) -> np.ndarray:
+                expected_dtype: str | None = None, exact_dtype: bool = False) -> np.ndarray:
     """`value` as a checked numpy array; raises `error` with a message that starts with `name`.
 
     Args:
@@ -88,11 +88,18 @@ def check_array(name: str, value: object, shape: Sequence[Dim], *, error: type[M
         require_ndarray: the value must already be a numpy array (it is returned as it is, never
             copied, when no conversion is asked for).
         expected_dtype: how the dtype message names the wanted array; default from `kinds` or
-            `dtype` ("a bool array", "a float array", "a numeric array", ...).
+            `dtype` ("a bool array", "a float array", "a numeric array", ...; "a float32 array" with
+            `exact_dtype`).
+        exact_dtype: (with `dtype`) the values must already have exactly `dtype` (a float64 array
+            is no float32 one); nothing is converted (`kinds` is not read).
     """
     if require_ndarray and not isinstance(value, np.ndarray):
         raise error(f"{name}: expected a numpy array, got {type(value).__name__}")
-    if kinds is None and dtype is not None:
+    if exact_dtype:
+        arr = np.asarray(value)
+        if arr.dtype != np.dtype(dtype):
+            raise error(f"{name}: expected {expected_dtype or f'a {np.dtype(dtype)} array'}, got dtype {arr.dtype}")
+    elif kinds is None and dtype is not None:
         try:
             arr = np.asarray(value, dtype=dtype)
         except (TypeError, ValueError) as exc:
@@ -102,7 +109,7 @@ def check_array(name: str, value: object, shape: Sequence[Dim], *, error: type[M
         if kinds is not None and arr.dtype.kind not in kinds:
             raise error(f"{name}: expected {expected_dtype or _wanted(kinds, dtype)}, got dtype {arr.dtype}")
     _check_shape(name, arr, shape, {} if dims is None else dims, error)
-    if dtype is not None and kinds is not None:
+    if dtype is not None and kinds is not None and not exact_dtype:
         arr = arr.astype(dtype)
     if arr.dtype.kind in "fc" and finite is not False:
         check_finite(name, arr, error=error, where=finite if isinstance(finite, np.ndarray) else None)

@@ -38,6 +38,7 @@ import numpy as np
 from tqdm import tqdm
 
 from m2i_sim.atomic_write import write_json_atomically
+from m2i_sim.arrays import check_array
 from m2i_sim.errors import SpecError
 from m2i_sim.features.batch import NUM_PAIR_FEATURES
 from m2i_sim.features.builder import AgentSample
@@ -187,14 +188,9 @@ class CacheKey:
 
 
 def _checked(sample: AgentSample, where: str, name: str, dtype: str, shape: tuple[int | None, ...]) -> np.ndarray:
-    """`sample.<name>` if it is an ndarray of exactly `dtype` and `shape` (None: any length)."""
-    value = getattr(sample, name)
-    ok = (isinstance(value, np.ndarray) and value.dtype == np.dtype(dtype) and value.ndim == len(shape)
-          and all(want is None or have == want for have, want in zip(value.shape, shape)))
-    if not ok:
-        raise SpecError(f"{where}.{name}: expected a {dtype} array of shape {shape} (None: any), got "
-                        f"{getattr(value, 'dtype', type(value).__name__)} {getattr(value, 'shape', '')}")
-    return value
+    """`sample.<name>` if it is an ndarray of exactly `dtype` and `shape` (None: any length), as it is."""
+    return check_array(f"{where}.{name}", getattr(sample, name), shape, dtype=dtype, exact_dtype=True,
+                       require_ndarray=True, finite=False, error=SpecError)
 
 
 def _encode(samples: Sequence[AgentSample], config: FeatureConfig, first_row: int) -> dict[str, np.ndarray]:
