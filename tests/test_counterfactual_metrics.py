@@ -61,7 +61,7 @@ def test_distance_bad_input_names_the_argument() -> None:
         trajectory_distance(TRAJ, REF, None, np.ones(4, int))
     traj = TRAJ.copy()
     traj[1] = np.nan
-    with pytest.raises(ScenarioError, match="^xy_m: non-finite value at valid step 1"):
+    with pytest.raises(ScenarioError, match=r"^xy_m: non-finite value at index \(1, 0\)"):
         trajectory_distance(traj, REF)
 
 

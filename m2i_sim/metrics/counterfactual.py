@@ -18,6 +18,7 @@ import math
 
 import numpy as np
 
+from m2i_sim.arrays import check_array, check_finite
 from m2i_sim.errors import ScenarioError
 from m2i_sim.metrics.compliance import PetResult, dataclass_json
 
@@ -41,24 +42,11 @@ class TrajectoryDistance:
         return dataclass_json(self)
 
 
-def _check_mask(name: str, value: np.ndarray | None, n_steps: int) -> np.ndarray:
+def _check_mask(name: str, value: np.ndarray | None, dims: dict[str, int]) -> np.ndarray:
+    """(T,) bool `value` (T bound in `dims`), or every step valid when None."""
     if value is None:
-        return np.ones(n_steps, bool)
-    mask = np.asarray(value)
-    if mask.dtype.kind != "b" or mask.shape != (n_steps,):
-        raise ScenarioError(f"{name}: expected a bool array of shape (T,) = ({n_steps},), got {mask.dtype} "
-                            f"{mask.shape}")
-    return mask
-
-
-def _check_xy(name: str, value: np.ndarray) -> np.ndarray:
-    try:
-        xy = np.asarray(value, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise ScenarioError(f"{name}: expected a float array ({exc})") from exc
-    if xy.ndim != 2 or xy.shape[1] != 2:
-        raise ScenarioError(f"{name}: expected shape (T, 2), got {xy.shape}")
-    return xy
+        return np.ones(dims["T"], bool)
+    return check_array(name, value, ("T",), kinds="b", dims=dims, error=ScenarioError)
 
 
 def trajectory_distance(xy_m: np.ndarray, reference_xy_m: np.ndarray, valid: np.ndarray | None = None,
@@ -68,14 +56,13 @@ def trajectory_distance(xy_m: np.ndarray, reference_xy_m: np.ndarray, valid: np.
     `valid`, `reference_valid`: (T,) bool each, None = every step valid. Entries at steps not
     compared may hold anything; compared entries must be finite.
     """
-    xy, ref = _check_xy("xy_m", xy_m), _check_xy("reference_xy_m", reference_xy_m)
-    if ref.shape != xy.shape:
-        raise ScenarioError(f"reference_xy_m: expected the shape of xy_m {xy.shape}, got {ref.shape}")
-    common = _check_mask("valid", valid, len(xy)) & _check_mask("reference_valid", reference_valid, len(xy))
+    dims: dict[str, int] = {}
+    xy = check_array("xy_m", xy_m, ("T", 2), dtype=float, dims=dims, finite=False, error=ScenarioError)  # (T, 2)
+    ref = check_array("reference_xy_m", reference_xy_m, ("T", 2), dtype=float, dims=dims, finite=False,
+                      error=ScenarioError)  # (T, 2)
+    common = _check_mask("valid", valid, dims) & _check_mask("reference_valid", reference_valid, dims)  # (T,)
     for name, arr in (("xy_m", xy), ("reference_xy_m", ref)):
-        bad = common & ~np.isfinite(arr).all(axis=1)
-        if bad.any():
-            raise ScenarioError(f"{name}: non-finite value at valid step {int(np.flatnonzero(bad)[0])}")
+        check_finite(name, arr, where=common, error=ScenarioError)
     steps = np.flatnonzero(common)
     if len(steps) == 0:
         return TrajectoryDistance(float("nan"), float("nan"), 0)

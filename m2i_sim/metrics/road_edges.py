@@ -22,6 +22,7 @@ from collections.abc import Sequence
 import numpy as np
 import shapely
 
+from m2i_sim.arrays import check_array
 from m2i_sim.errors import ScenarioError
 from m2i_sim.scenario.geometry import box_corners
 
@@ -207,10 +208,10 @@ def off_road_wosac(xy_m: np.ndarray, heading_rad: np.ndarray, length_m: np.ndarr
                    valid: np.ndarray, edges: RoadEdges) -> np.ndarray:
     """(A, T) bool: some corner of the box is on the off-road side of its nearest road edge (WOSAC's
     definition); False at invalid steps. Shapes as `compliance.off_road`."""
-    xy = np.asarray(xy_m, np.float64)
-    valid = np.asarray(valid, bool)
-    if xy.ndim != 3 or xy.shape[2] != 2 or valid.shape != xy.shape[:2]:
-        raise ScenarioError(f"xy_m / valid: expected (A, T, 2) and (A, T), got {xy.shape} and {valid.shape}")
+    dims: dict[str, int] = {}
+    xy = check_array("xy_m", xy_m, ("A", "T", 2), dtype=np.float64, dims=dims, finite=False,
+                     error=ScenarioError)  # (A, T, 2)
+    valid = check_array("valid", valid, ("A", "T"), dtype=bool, dims=dims, error=ScenarioError)  # (A, T)
     a, t = np.nonzero(valid)
     out = np.zeros(valid.shape, bool)
     if not len(a):

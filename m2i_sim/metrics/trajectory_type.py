@@ -20,6 +20,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
+from m2i_sim.arrays import check_array, check_finite
 from m2i_sim.errors import ScenarioError
 
 MAX_SPEED_FOR_STATIONARY_MPS = 2.0
@@ -94,24 +95,22 @@ def classify_trajectory(xy_m: np.ndarray, heading_rad: np.ndarray, speed_mps: np
     Raises:
         ScenarioError: on wrong shapes or non-finite values at the two rows read.
     """
-    xy = np.asarray(xy_m, dtype=float)
-    heading = np.asarray(heading_rad, dtype=float)
-    speed = np.asarray(speed_mps, dtype=float)
-    mask = np.asarray(valid)
-    if mask.ndim != 1 or mask.dtype.kind != "b":
-        raise ScenarioError(f"valid: expected a bool array of shape (T,), got {mask.dtype} {mask.shape}")
+    dims: dict[str, int] = {}
+    mask = check_array("valid", valid, ("T",), kinds="b", dims=dims, error=ScenarioError)  # (T,)
+    xy = check_array("xy_m", xy_m, ("T", 2), dtype=float, dims=dims, finite=False, error=ScenarioError)  # (T, 2)
+    heading = check_array("heading_rad", heading_rad, ("T",), dtype=float, dims=dims, finite=False,
+                          error=ScenarioError)  # (T,)
+    speed = check_array("speed_mps", speed_mps, ("T",), dtype=float, dims=dims, finite=False,
+                        error=ScenarioError)  # (T,)
     num_steps = mask.shape[0]
-    for name, arr, shape in (("xy_m", xy, (num_steps, 2)), ("heading_rad", heading, (num_steps,)),
-                             ("speed_mps", speed, (num_steps,))):
-        if arr.shape != shape:
-            raise ScenarioError(f"{name}: expected shape {shape}, got {arr.shape}")
     later = np.flatnonzero(mask[1:])
     if num_steps == 0 or not mask[0] or later.size == 0:
         return None
     last = int(later[-1]) + 1
-    read = np.array([*xy[0], *xy[last], heading[0], heading[last], speed[0], speed[last]])
-    if not np.isfinite(read).all():
-        raise ScenarioError(f"xy_m/heading_rad/speed_mps: non-finite value at row 0 or {last}")
+    read = np.zeros(num_steps, bool)  # (T,) the two rows the rule reads
+    read[[0, last]] = True
+    for name, arr in (("xy_m", xy), ("heading_rad", heading), ("speed_mps", speed)):
+        check_finite(name, arr, where=read, error=ScenarioError)
 
     delta_m = xy[last] - xy[0]  # (2,)
     cos_h, sin_h = np.cos(heading[0]), np.sin(heading[0])
