@@ -14,6 +14,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from m2i_sim.arrays import check_array, check_finite
 from m2i_sim.errors import ScenarioError, SpecError
 from m2i_sim.features import raster as raster_lib
 from m2i_sim.features.batch import NUM_PAIR_FEATURES, FeatureBatch
@@ -80,17 +81,15 @@ def _check_index(name: str, value: object, num_agents: int) -> int:
 
 
 def _check_influencer(future: object, valid: object) -> tuple[np.ndarray, np.ndarray]:
-    want = (NUM_FUTURE_STEPS, 2)
-    if not isinstance(future, np.ndarray) or future.shape != want or future.dtype.kind not in "fiu":
-        shape = getattr(future, "shape", type(future).__name__)
-        raise ScenarioError(f"influencer_future_xy_m: expected a numeric array of shape {want}, got {shape}")
+    """The influencer's future: (T_f, 2) numeric numpy positions, finite where `valid` ((T_f,) bool numpy,
+    None: every step) holds -> float64 positions with 0 at invalid steps, and the mask."""
+    future = check_array("influencer_future_xy_m", future, (NUM_FUTURE_STEPS, 2), kinds="fiu",
+                         require_ndarray=True, finite=False, error=ScenarioError)  # (T_f, 2)
     if valid is None:
         valid = np.ones(NUM_FUTURE_STEPS, bool)
-    if not isinstance(valid, np.ndarray) or valid.shape != (NUM_FUTURE_STEPS,) or valid.dtype != bool:
-        raise ScenarioError(f"influencer_future_valid: expected a bool array of shape ({NUM_FUTURE_STEPS},)")
-    bad = ~np.isfinite(future).all(-1) & valid
-    if bad.any():
-        raise ScenarioError(f"influencer_future_xy_m: non-finite value at valid step {int(np.argmax(bad))}")
+    valid = check_array("influencer_future_valid", valid, (NUM_FUTURE_STEPS,), kinds="b", require_ndarray=True,
+                        error=ScenarioError)  # (T_f,)
+    check_finite("influencer_future_xy_m", future, where=valid, error=ScenarioError)
     return np.where(valid[:, None], future, 0.0).astype(np.float64), valid
 
 

@@ -16,6 +16,7 @@ import dataclasses
 
 import numpy as np
 
+from m2i_sim.arrays import check_array
 from m2i_sim.errors import SpecError
 from m2i_sim.predict.types import logsumexp
 
@@ -42,10 +43,11 @@ class JointSelection:
 
 
 def _vector(name: str, value: object) -> np.ndarray:
-    arr = np.asarray(value)
-    if arr.dtype.kind not in "fiu" or arr.ndim != 1 or arr.shape[0] < 1:
-        raise SpecError(f"{name}: expected a non-empty 1-D float array, got shape {arr.shape} {arr.dtype}")
-    return arr.astype(np.float64)
+    """(n,) numeric log-probabilities, n >= 1, as float64 (not checked for finiteness: -inf is a value)."""
+    arr = check_array(name, value, (None,), kinds="fiu", dtype=np.float64, finite=False, error=SpecError)  # (n,)
+    if arr.shape[0] < 1:
+        raise SpecError(f"{name}: expected at least one sample, got shape {arr.shape}")
+    return arr
 
 
 def select_joint(influencer_log_probs: np.ndarray, reactor_log_probs: np.ndarray, k: int = 6) -> JointSelection:
@@ -59,9 +61,10 @@ def select_joint(influencer_log_probs: np.ndarray, reactor_log_probs: np.ndarray
       SpecError: on bad shapes, NaN or +inf, k < 1, or when every candidate has probability 0.
     """
     first = _vector("influencer_log_probs", influencer_log_probs)  # (N,)
-    second = np.asarray(reactor_log_probs, dtype=np.float64)
-    if second.ndim != 2 or second.shape[0] != first.shape[0] or second.shape[1] < 1:
-        raise SpecError(f"reactor_log_probs: expected shape ({first.shape[0]}, M), got {second.shape}")
+    second = check_array("reactor_log_probs", reactor_log_probs, (first.shape[0], "M"), dtype=np.float64,
+                         finite=False, error=SpecError)  # (N, M)
+    if second.shape[1] < 1:
+        raise SpecError(f"reactor_log_probs: expected at least one reactor sample, got shape {second.shape}")
     if isinstance(k, bool) or not isinstance(k, int | np.integer) or k < 1:
         raise SpecError(f"k: expected a positive int, got {k!r}")
     joint = first[:, None] + second  # (N, M)

@@ -30,6 +30,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from m2i_sim.arrays import check_array
 from m2i_sim.errors import ScenarioError
 from m2i_sim.scenario.types import DT_S, Relation, Tracks
 
@@ -103,13 +104,11 @@ def closest_approach(xy1: np.ndarray, valid1: np.ndarray, xy2: np.ndarray,
       `ClosestApproach` with steps as indices into the given arrays (first minimum in row-major
       (t1, t2) order), or `ClosestApproach.none()` when either track has no valid step.
     """
-    xy1, xy2 = np.asarray(xy1, np.float64), np.asarray(xy2, np.float64)
-    valid1, valid2 = np.asarray(valid1, bool), np.asarray(valid2, bool)
-    for name, xy, valid in (("1", xy1, valid1), ("2", xy2, valid2)):
-        if xy.ndim != 2 or xy.shape[1] != 2:
-            raise ScenarioError(f"closest_approach: xy{name} must have shape (T, 2), got {xy.shape}")
-        if valid.shape != xy.shape[:1]:
-            raise ScenarioError(f"closest_approach: valid{name} must have shape {xy.shape[:1]}, got {valid.shape}")
+    dims: dict[str, int] = {}
+    xy1 = check_array("xy1", xy1, ("T1", 2), dtype=np.float64, dims=dims, finite=False, error=ScenarioError)
+    valid1 = check_array("valid1", valid1, ("T1",), dtype=bool, dims=dims, error=ScenarioError)  # (T1,)
+    xy2 = check_array("xy2", xy2, ("T2", 2), dtype=np.float64, dims=dims, finite=False, error=ScenarioError)
+    valid2 = check_array("valid2", valid2, ("T2",), dtype=bool, dims=dims, error=ScenarioError)  # (T2,)
     distance, step_1, step_2 = _closest_batch(xy1[None], valid1[None], xy2[None], valid2[None])
     if step_1[0] < 0:
         return ClosestApproach.none()
