@@ -6,9 +6,20 @@ escaping the library is a bug.
 
 from __future__ import annotations
 
+from typing import NoReturn
+
 
 class M2ISimError(Exception):
     """Base class of every error the toolkit raises on purpose."""
+
+
+def fail(field: str, why: str, *, error: type[M2ISimError]) -> NoReturn:
+    """Raise `error` in the project's message form, the field first: "Scenario.dt_s: must be ...".
+
+    Each layer passes its own error class (`ScenarioError` for scenes and predictions, `SpecError` for
+    configs), as `m2i_sim.arrays.check_array` takes it.
+    """
+    raise error(f"{field}: {why}")
 
 
 class ScenarioError(M2ISimError, ValueError):

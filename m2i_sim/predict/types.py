@@ -12,7 +12,7 @@ import dataclasses
 import numpy as np
 
 from m2i_sim.arrays import check_array
-from m2i_sim.errors import ScenarioError
+from m2i_sim.errors import ScenarioError, fail
 from m2i_sim.scenario.types import Relation
 
 _NORMALISED_ATOL = 1e-4  # |logsumexp(log_probs)| allowed: float32 model outputs summed in float64
@@ -28,15 +28,11 @@ def logsumexp(values: np.ndarray, axis: int = -1) -> np.ndarray:
     return np.squeeze(out, axis=axis)
 
 
-def _fail(field: str, why: str) -> None:
-    raise ScenarioError(f"{field}: {why}")
-
-
 def _trajectories(field: str, value: object, leading: tuple[int | None, ...]) -> np.ndarray:
     """Finite float64 positions of shape (*leading, T_f, 2) (None: any size), at least one sample and step."""
     arr = check_array(field, value, (*leading, "T_f", 2), kinds="fiu", dtype=np.float64, error=ScenarioError)
     if arr.shape[0] < 1 or arr.shape[-2] < 1:
-        _fail(field, f"expected at least one sample and one step, got shape {arr.shape}")
+        fail(field, f"expected at least one sample and one step, got shape {arr.shape}", error=ScenarioError)
     return arr
 
 
@@ -44,10 +40,11 @@ def _log_probs(field: str, value: object, size: int) -> np.ndarray:
     """(size,) float64 log-probabilities, finite or -inf, normalised."""
     arr = check_array(field, value, (size,), kinds="fiu", dtype=np.float64, finite=False, error=ScenarioError)
     if np.isnan(arr).any() or (arr == np.inf).any():
-        _fail(field, "log-probabilities must be finite or -inf")
+        fail(field, "log-probabilities must be finite or -inf", error=ScenarioError)
     total = float(logsumexp(arr))
     if not abs(total) <= _NORMALISED_ATOL:
-        _fail(field, f"log-probabilities must be normalised (logsumexp 0), got logsumexp {total:.6g}")
+        fail(field, f"log-probabilities must be normalised (logsumexp 0), got logsumexp {total:.6g}",
+             error=ScenarioError)
     return arr
 
 
@@ -70,7 +67,7 @@ class AgentPrediction:
 
     def validate(self) -> None:
         if isinstance(self.agent, bool) or not isinstance(self.agent, int | np.integer) or self.agent < 0:
-            _fail("AgentPrediction.agent", f"expected an agent index >= 0, got {self.agent!r}")
+            fail("AgentPrediction.agent", f"expected an agent index >= 0, got {self.agent!r}", error=ScenarioError)
         object.__setattr__(self, "agent", int(self.agent))
         traj = _trajectories("AgentPrediction.trajectories", self.trajectories, (None,))
         object.__setattr__(self, "trajectories", traj)
@@ -114,15 +111,18 @@ class JointPrediction:
     def validate(self) -> None:
         agents = np.asarray(self.agents)
         if agents.shape != (2,) or agents.dtype.kind not in "iu" or agents.min() < 0 or agents[0] == agents[1]:
-            _fail("JointPrediction.agents", f"expected two distinct agent indices >= 0, got {agents.tolist()}")
+            fail("JointPrediction.agents", f"expected two distinct agent indices >= 0, got {agents.tolist()}",
+                 error=ScenarioError)
         object.__setattr__(self, "agents", agents.astype(np.int64))
         traj = _trajectories("JointPrediction.trajectories", self.trajectories, (None, 2))
         object.__setattr__(self, "trajectories", traj)
         object.__setattr__(self, "log_probs", _log_probs("JointPrediction.log_probs", self.log_probs, traj.shape[0]))
         if not isinstance(self.relation, Relation):
-            _fail("JointPrediction.relation", f"expected a Relation, got {type(self.relation).__name__}")
+            fail("JointPrediction.relation", f"expected a Relation, got {type(self.relation).__name__}",
+                 error=ScenarioError)
         if not self.relation.is_none and {self.relation.influencer, self.relation.reactor} != set(agents.tolist()):
-            _fail("JointPrediction.relation", f"{self.relation} does not concern the agents {agents.tolist()}")
+            fail("JointPrediction.relation", f"{self.relation} does not concern the agents {agents.tolist()}",
+                 error=ScenarioError)
         if self.relation_log_probs is not None:
             object.__setattr__(self, "relation_log_probs",
                                _log_probs("JointPrediction.relation_log_probs", self.relation_log_probs, 3))

@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from m2i_sim.arrays import check_array
-from m2i_sim.errors import ScenarioError
+from m2i_sim.errors import ScenarioError, fail
 
 DT_S = 0.1  # WOMD and our synthetic scenes: 10 Hz
 CURRENT_INDEX = 10  # 11 history steps (0..10), the last one is "now"
@@ -56,10 +56,6 @@ class RelationLabel(enum.IntEnum):
     FIRST_INFLUENCES = 0
     SECOND_INFLUENCES = 1
     NONE = 2
-
-
-def _fail(field: str, why: str) -> None:
-    raise ScenarioError(f"{field}: {why}")
 
 
 def _check_array(field: str, value: Any, shape: tuple[int | None, ...], kinds: str) -> np.ndarray:
@@ -168,7 +164,7 @@ class Tracks:
 
     def validate(self) -> None:
         if not isinstance(self.x_m, np.ndarray) or self.x_m.ndim != 2:
-            _fail("Tracks.x_m", "expected a 2-D (A, T) numpy array")
+            fail("Tracks.x_m", "expected a 2-D (A, T) numpy array", error=ScenarioError)
         num_agents, num_steps = self.x_m.shape
         for name in MOTION_FIELDS:
             _check_array(f"Tracks.{name}", getattr(self, name), (num_agents, num_steps), "f")
@@ -176,13 +172,15 @@ class Tracks:
         for name in SIZE_FIELDS:
             value = _check_array(f"Tracks.{name}", getattr(self, name), (num_agents,), "f")
             if (value <= 0).any():
-                _fail(f"Tracks.{name}", f"sizes must be positive, agent {int(np.argmax(value <= 0))} has {value[value <= 0][0]}")
+                fail(f"Tracks.{name}",
+                     f"sizes must be positive, agent {int(np.argmax(value <= 0))} has {value[value <= 0][0]}",
+                     error=ScenarioError)
         kinds = _check_array("Tracks.agent_type", self.agent_type, (num_agents,), "iu")
         if kinds.size and (kinds.min() < 0 or kinds.max() > max(AgentType)):
-            _fail("Tracks.agent_type", f"values must be AgentType codes 0..{int(max(AgentType))}")
+            fail("Tracks.agent_type", f"values must be AgentType codes 0..{int(max(AgentType))}", error=ScenarioError)
         ids = _check_array("Tracks.track_id", self.track_id, (num_agents,), "iu")
         if len(np.unique(ids)) != num_agents:
-            _fail("Tracks.track_id", "identifiers must be unique within the scene")
+            fail("Tracks.track_id", "identifiers must be unique within the scene", error=ScenarioError)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -223,12 +221,14 @@ class RoadMap:
         num_lines = types.shape[0]
         starts = _check_array("RoadMap.polyline_start", self.polyline_start, (num_lines + 1,), "iu")
         if starts[0] != 0 or starts[-1] != points.shape[0] or (np.diff(starts) < 1).any():
-            _fail("RoadMap.polyline_start", "offsets must start at 0, end at len(points_m) and strictly increase")
+            fail("RoadMap.polyline_start", "offsets must start at 0, end at len(points_m) and strictly increase",
+                 error=ScenarioError)
         ids = _check_array("RoadMap.polyline_id", self.polyline_id, (num_lines,), "iu")
         if len(np.unique(ids)) != num_lines:
-            _fail("RoadMap.polyline_id", "identifiers must be unique")
+            fail("RoadMap.polyline_id", "identifiers must be unique", error=ScenarioError)
         if num_lines and (types.min() < min(RoadType) or types.max() > max(RoadType)):
-            _fail("RoadMap.polyline_type", f"values must be RoadType codes {int(min(RoadType))}..{int(max(RoadType))}")
+            fail("RoadMap.polyline_type", f"values must be RoadType codes {int(min(RoadType))}..{int(max(RoadType))}",
+                 error=ScenarioError)
         _check_array("RoadMap.lane_successors", self.lane_successors, (None, 2), "iu")
 
     @staticmethod
@@ -343,27 +343,33 @@ class Scenario:
 
     def validate(self) -> None:
         if not isinstance(self.tracks, Tracks):
-            _fail("Scenario.tracks", f"expected Tracks, got {type(self.tracks).__name__}")
+            fail("Scenario.tracks", f"expected Tracks, got {type(self.tracks).__name__}", error=ScenarioError)
         if not isinstance(self.road, RoadMap):
-            _fail("Scenario.road", f"expected RoadMap, got {type(self.road).__name__}")
+            fail("Scenario.road", f"expected RoadMap, got {type(self.road).__name__}", error=ScenarioError)
         num_agents, num_steps = self.tracks.num_agents, self.tracks.num_steps
         if not (isinstance(self.dt_s, float | int) and np.isfinite(self.dt_s) and self.dt_s > 0):
-            _fail("Scenario.dt_s", f"must be a positive finite number of seconds, got {self.dt_s!r}")
+            fail("Scenario.dt_s", f"must be a positive finite number of seconds, got {self.dt_s!r}",
+                 error=ScenarioError)
         if not (isinstance(self.current_index, int | np.integer) and 0 <= self.current_index < num_steps):
-            _fail("Scenario.current_index", f"must be an index into the {num_steps} steps, got {self.current_index!r}")
+            fail("Scenario.current_index", f"must be an index into the {num_steps} steps, got {self.current_index!r}",
+                 error=ScenarioError)
         pair = _check_array("Scenario.interacting", self.interacting, (2,), "iu")
         if pair.min() < 0 or pair.max() >= num_agents or pair[0] == pair[1]:
-            _fail("Scenario.interacting", f"must be two distinct agent indices below {num_agents}, got {pair.tolist()}")
+            fail("Scenario.interacting", f"must be two distinct agent indices below {num_agents}, got {pair.tolist()}",
+                 error=ScenarioError)
         if self.relation is not None:
             if not isinstance(self.relation, Relation):
-                _fail("Scenario.relation", f"expected Relation or None, got {type(self.relation).__name__}")
+                fail("Scenario.relation", f"expected Relation or None, got {type(self.relation).__name__}",
+                     error=ScenarioError)
             if not self.relation.is_none and {self.relation.influencer, self.relation.reactor} != set(pair.tolist()):
-                _fail("Scenario.relation", f"{self.relation} does not match the interacting pair {pair.tolist()}")
+                fail("Scenario.relation", f"{self.relation} does not match the interacting pair {pair.tolist()}",
+                     error=ScenarioError)
         predict = _check_array("Scenario.tracks_to_predict", self.tracks_to_predict, (None,), "iu")
         if predict.size and (predict.min() < 0 or predict.max() >= num_agents):
-            _fail("Scenario.tracks_to_predict", f"indices must be below {num_agents}")
+            fail("Scenario.tracks_to_predict", f"indices must be below {num_agents}", error=ScenarioError)
         if self.traffic_lights is not None and self.traffic_lights.state.shape[0] != num_steps:
-            _fail("Scenario.traffic_lights.state", f"expected {num_steps} steps, got {self.traffic_lights.state.shape[0]}")
+            fail("Scenario.traffic_lights.state",
+                 f"expected {num_steps} steps, got {self.traffic_lights.state.shape[0]}", error=ScenarioError)
 
     @property
     def relation_label(self) -> RelationLabel | None:
