@@ -139,9 +139,9 @@ def test_all_agents_at_once_equal_one_agent_at_a_time(scenes, predictor):
                     assert not vectors[a].any() and not mask[a].any()
 
 
-def reference_rasterize(config, road_points, road_types, xy, heading, valid, sizes, groups, future, future_valid,
-                        width_m):
+def reference_rasterize(config, road_points, road_types, agents, future, future_valid, width_m):
     """The raster as first written: pixel conversion per road polyline, per box group, per disc group."""
+    xy, heading, valid, sizes, groups = agents.xy_m, agents.heading_rad, agents.valid, agents.size_m, agents.groups
     planes = raster_lib.empty_planes(config)
     group_of = {int(t): g for g, (_, types) in enumerate(raster_lib.ROAD_GROUPS) for t in types}
     lines = {}
@@ -192,7 +192,8 @@ def test_raster_equals_the_per_group_reference(scenes, predictor):
         future, future_valid = ground_truth_future(scene, influencer)
         future = frame.points_to_local(future)
         future_valid = future_valid & (rng.uniform(size=len(future_valid)) < 0.7)
-        args = (config, road_points, road_types, xy, heading, valid, sizes, groups, future, future_valid, 2.0)
+        agents = raster_lib.RasterAgents(xy_m=xy, heading_rad=heading, valid=valid, size_m=sizes, groups=groups)
+        args = (config, road_points, road_types, agents, future, future_valid, 2.0)
         assert np.array_equal(raster_lib.rasterize(*args), reference_rasterize(*args))
         expected_groups = [raster_lib.agent_group(int(tracks.agent_type[a]), a == reactor, a == influencer)
                            for a in range(tracks.num_agents)]

@@ -275,8 +275,9 @@ def prepare_sample(scene: Scenario, agent: int, config: FeatureConfig, *, other:
     valid_hist = tracks.valid[:, steps] & exists[None]  # (A, 11)
     groups = raster_lib.agent_group_indices(tracks.agent_type, agent, other)  # (A,)
     sizes = np.stack([tracks.length_m, tracks.width_m], -1)  # (A, 2)
-    scene_raster = raster_lib.scene_planes(config, road_points, road_types, xy_hist, heading_hist, valid_hist,
-                                           sizes, groups)  # (R_scene, H, W)
+    raster_agents = raster_lib.RasterAgents(xy_m=xy_hist, heading_rad=heading_hist, valid=valid_hist, size_m=sizes,
+                                            groups=groups)
+    scene_raster = raster_lib.scene_planes(config, road_points, road_types, raster_agents)  # (R_scene, H, W)
 
     # --- goals and ground truth
     goals = goal_candidates(scene.road, frame, config)  # (G_s, 2)

@@ -17,6 +17,7 @@ Values are 0 or 1: uint8 in an `AgentSample`, float32 in a `FeatureBatch`.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import cv2
@@ -188,21 +189,38 @@ def influencer_channel(config: FeatureConfig, group: int) -> int:
     return len(ROAD_GROUPS) + config.raster_history_groups * len(AGENT_GROUPS) + group
 
 
-def rasterize(config: FeatureConfig, road_points_local: list[np.ndarray], road_types: list[int],
-              agent_xy_m: np.ndarray, agent_heading_rad: np.ndarray, agent_valid: np.ndarray,
-              agent_size_m: np.ndarray, agent_groups: np.ndarray,
-              influencer_future_m: np.ndarray | None = None, influencer_valid: np.ndarray | None = None,
-              influencer_width_m: float = 2.0) -> np.ndarray:
-    """Draw one sample's raster: `scene_planes`, then (conditional) `draw_influencer`.
+@dataclasses.dataclass(frozen=True, eq=False)
+class RasterAgents:
+    """The boxes the history channels draw: every agent over the 11 history slots, in the target agent's frame.
 
-    Args (agent frame, N agents, 11 history slots):
-      agent_xy_m: (N, 11, 2); agent_heading_rad: (N, 11); agent_valid: (N, 11) bool;
-      agent_size_m: (N, 2) length, width; agent_groups: (N,) AGENT_GROUPS index.
+    Attributes (N agents):
+      xy_m:        (N, 11, 2) float, box centres, metres.
+      heading_rad: (N, 11) float, box headings, radians, counter-clockwise from the agent frame's +x.
+      valid:       (N, 11) bool, the boxes to draw (the other entries may hold anything finite).
+      size_m:      (N, 2) float, box length and width, metres.
+      groups:      (N,) int, each agent's AGENT_GROUPS index (`agent_group_indices`).
+    Not validated: the feature builder fills it from a validated scene, once per target agent.
+    """
+
+    xy_m: np.ndarray
+    heading_rad: np.ndarray
+    valid: np.ndarray
+    size_m: np.ndarray
+    groups: np.ndarray
+
+
+def rasterize(config: FeatureConfig, road_points_local: list[np.ndarray], road_types: list[int],
+              agents: RasterAgents, influencer_future_m: np.ndarray | None = None,
+              influencer_valid: np.ndarray | None = None, influencer_width_m: float = 2.0) -> np.ndarray:
+    """Draw one sample's raster: `scene_planes`, then (conditional) `with_influencer`.
+
+    Args (agent frame):
+      road_points_local: one (n, 2) array per road polyline, metres; road_types: their `RoadType` codes.
+      agents: the agents' history boxes.
       influencer_future_m: (T_f, 2) and influencer_valid (T_f,), only with a conditional config.
     Returns (R, H, W) uint8 in {0, 1} (4x smaller to keep; `collate` turns it into float32).
     """
-    scene = scene_planes(config, road_points_local, road_types, agent_xy_m, agent_heading_rad, agent_valid,
-                         agent_size_m, agent_groups)  # (R_scene, H, W)
+    scene = scene_planes(config, road_points_local, road_types, agents)  # (R_scene, H, W)
     return with_influencer(scene, config, influencer_future_m, influencer_valid, influencer_width_m)
 
 
@@ -212,27 +230,32 @@ def scene_channels(config: FeatureConfig) -> int:
 
 
 def scene_planes(config: FeatureConfig, road_points_local: list[np.ndarray], road_types: list[int],
-                 agent_xy_m: np.ndarray, agent_heading_rad: np.ndarray, agent_valid: np.ndarray,
-                 agent_size_m: np.ndarray, agent_groups: np.ndarray) -> np.ndarray:
+                 agents: RasterAgents) -> np.ndarray:
     """The road and history channels, (R_scene, H, W) uint8 (arguments as `rasterize`): what the
     conditional and the unconditional raster of one target agent share."""
     size = config.raster_size_px
     planes = np.zeros((scene_channels(config), size, size), np.uint8)  # (R_scene, H, W)
     draw_road(planes, road_points_local, road_types, config)
-    N = len(agent_groups)
-    if N and agent_valid.any():
-        corners = box_corners(agent_xy_m[..., 0], agent_xy_m[..., 1], agent_heading_rad,
-                              agent_size_m[:, None, 0], agent_size_m[:, None, 1])  # (N, 11, 4, 2)
+    draw_history(planes, agents, config)
+    return planes  # (R_scene, H, W) uint8
+
+
+def draw_history(planes: np.ndarray, agents: RasterAgents, config: FeatureConfig) -> None:
+    """Draw the agents' valid boxes into their history channels of planes (uint8, in place)."""
+    N = len(agents.groups)
+    if N and agents.valid.any():
+        xy, size = agents.xy_m, agents.size_m
+        corners = box_corners(xy[..., 0], xy[..., 1], agents.heading_rad,
+                              size[:, None, 0], size[:, None, 1])  # (N, 11, 4, 2)
         pixels = _fixed(to_pixels(corners, config))  # (N, 11, 4, 2) fixed-point (col, row)
         slot_group = _slot_groups(config.raster_history_groups)  # (11,) history slot -> channel group
-        agent_index, slot = np.nonzero(agent_valid)  # (k,) each: every valid box
+        agent_index, slot = np.nonzero(agents.valid)  # (k,) each: every valid box
         channels = (len(ROAD_GROUPS) + slot_group[slot] * len(AGENT_GROUPS)
-                    + np.asarray(agent_groups)[agent_index])  # (k,) = history_channel(group, agent group)
+                    + np.asarray(agents.groups)[agent_index])  # (k,) = history_channel(group, agent group)
         # one call per box: fillPoly on a list would XOR overlapping boxes (filling is idempotent, so
         # the drawing order does not matter)
         for box, channel in zip(pixels[agent_index, slot], channels.tolist()):
             cv2.fillConvexPoly(planes[channel], box, 1, cv2.LINE_8, _SHIFT)
-    return planes  # (R_scene, H, W) uint8
 
 
 def with_influencer(scene: np.ndarray, config: FeatureConfig, influencer_future_m: np.ndarray | None = None,
