@@ -156,10 +156,8 @@ def select_goals_nms(goals_m: torch.Tensor, log_probs: torch.Tensor, goal_mask: 
         if not available[rows, first].all():  # rare: a row has nothing left to pick; the general loop
             unsorted = np.zeros_like(available)
             unsorted[column, order] = available
-            scores = torch.from_numpy(score)
-            taken = [torch.from_numpy(i) for i in picks]
-            return _nms_steps(goals_m, scores, goal_mask, torch.from_numpy(unsorted), taken,
-                              [scores[torch.arange(B), i] for i in taken], radius_m, num_modes)
+            return _nms_steps(goals_m, torch.from_numpy(score), goal_mask, torch.from_numpy(unsorted),
+                              [torch.from_numpy(i) for i in picks], radius_m, num_modes)
         picks.append(order[rows, first])
         distance = _vector_norm_f32(x - x[rows, first][:, None], y - y[rows, first][:, None])  # (B, G)
         available &= distance >= radius
@@ -172,15 +170,18 @@ def select_goals_nms_reference(goals_m: torch.Tensor, log_probs: torch.Tensor, g
                                radius_m: torch.Tensor, num_modes: int) -> tuple[torch.Tensor, torch.Tensor]:
     """`select_goals_nms`, step by step as stated there (any radius)."""
     scores = log_probs.masked_fill(~goal_mask, float("-inf"))  # (B, G)
-    return _nms_steps(goals_m, scores, goal_mask, goal_mask.clone(), [], [], radius_m, num_modes)
+    return _nms_steps(goals_m, scores, goal_mask, goal_mask.clone(), [], radius_m, num_modes)
 
 
 def _nms_steps(goals_m: torch.Tensor, scores: torch.Tensor, goal_mask: torch.Tensor, available: torch.Tensor,
-               indices: list[torch.Tensor], picked_scores: list[torch.Tensor], radius_m: torch.Tensor,
-               num_modes: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """The general NMS loop from the state after len(indices) picks (`available`: not yet suppressed)."""
+               picks: list[torch.Tensor], radius_m: torch.Tensor, num_modes: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The general NMS loop from the state after len(picks) picks: goals (B, G, 2), masked scores (B, G),
+    mask (B, G), `available` (B, G) not yet suppressed (updated in place), picks: (B,) candidate indices, each
+    a candidate still available when it was taken (its score is `scores` there), radius (B,)."""
     B = goals_m.shape[0]
     rows = torch.arange(B, device=goals_m.device)
+    indices = list(picks)  # (B,) each
+    picked_scores = [scores[rows, index] for index in indices]  # (B,) each
     unpicked = goal_mask.clone()  # not yet taken
     for index in indices:
         unpicked[rows, index] = False
