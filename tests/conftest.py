@@ -7,6 +7,12 @@ from pathlib import Path
 import pytest
 
 from m2i_sim.scenario.womd import iter_womd
+from m2i_sim.training.torch_threads import one_torch_thread
+
+# One intra-op torch thread in every test, set here once, before any test module is imported: the
+# count the product runs with (parallel workers, batch-1 replanning, the CLI's subprocesses under
+# OMP_NUM_THREADS=1), so in-process results have the float sums those runs have.
+one_torch_thread()
 
 SHARED_WOMD = Path(__file__).resolve().parents[2] / "shared" / "data" / "womd"
 

@@ -24,6 +24,7 @@ from m2i_sim.scenario.dataset import generate_dataset, iter_dataset
 from m2i_sim.scenario.synthetic.generator import GENERATOR_VERSION, SyntheticEpisodes
 from m2i_sim.training import (TrainConfig, build_samples, collate_fn_for, distributed, feature_config_for,
                               feature_config_to_dict, fit, model_config_for, new_model)
+from m2i_sim.training.torch_threads import one_torch_thread
 
 KIND, BATCH, WORLD = "relation", 4, 2
 
@@ -60,7 +61,7 @@ def _first_step_gradients(samples, out: Path, context=None) -> list[torch.Tensor
 
 def _rank(rank: int, port: int, samples, out: str) -> None:
     os.environ.update(WORLD_SIZE=str(WORLD), RANK=str(rank), MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
-    torch.set_num_threads(1)
+    one_torch_thread()  # a spawned process: conftest's setting is the parent's only
     context = distributed.init_from_env()  # what `m2i-sim train` does under torchrun
     try:
         assert context.active and context.rank == rank
@@ -90,12 +91,7 @@ def samples(tmp_path_factory):
 
 @pytest.mark.slow
 def test_two_gloo_ranks_give_the_one_process_gradients(tmp_path, samples):
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        single = _first_step_gradients(samples, tmp_path / "single")
-    finally:
-        torch.set_num_threads(before)
+    single = _first_step_gradients(samples, tmp_path / "single")
     mp.spawn(_rank, args=(_free_port(), samples, str(tmp_path)), nprocs=WORLD, join=True)
     ranks = [torch.load(tmp_path / f"rank{r}.pt", weights_only=True) for r in range(WORLD)]
 

@@ -23,7 +23,6 @@ from m2i_sim.scenario.synthetic.generator import GENERATOR_VERSION, SyntheticEpi
 from m2i_sim.scenario.types import Relation, RelationLabel
 from m2i_sim.studies.evaluation import evaluate, format_tables
 
-torch.set_num_threads(1)
 NUM_SCENES = 12
 METRIC_KEYS = {"minADE", "minFDE", "MR", "OR", "mAP", "num_scenes", "by_horizon"}
 

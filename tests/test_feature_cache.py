@@ -30,8 +30,6 @@ from m2i_sim.training.feature_cache import CacheKey, build_cache, cached_split_s
 from m2i_sim.training.samples import feature_config_for, iter_sample_chunks, load_split_samples
 from m2i_sim.training.train import train_kind
 
-torch.set_num_threads(1)
-
 
 def make_dataset(out: Path, episodes: int, seed: int) -> Path:
     maker = SyntheticEpisodes()

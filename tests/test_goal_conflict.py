@@ -24,7 +24,6 @@ from m2i_sim.training.config import TrainConfig
 
 from test_predict import tiny_config  # noqa: E402
 
-torch.set_num_threads(1)
 FEATURES = FeatureConfig.cpu(conditional=True)
 
 

@@ -39,7 +39,6 @@ from m2i_sim.predict.m2i import ConditionalQuery, MarginalQuery
 from m2i_sim.scenario.synthetic.generator import generate_episode
 from m2i_sim.scenario.types import RoadMap, RoadType
 
-torch.set_num_threads(1)
 # Float32 rounding only. The worst trajectory difference over this file's cases, measured: 7.6e-6 m for the
 # shipped models against the reference pipeline and for batch against alone (one float32 ulp at 64-128 m,
 # the size of the agent-frame outputs the models predict), 3.8e-6 m on the random batches. 2e-5 m (the

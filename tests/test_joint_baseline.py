@@ -16,7 +16,6 @@ from m2i_sim.models.joint_baseline import DEFAULT_TOP_K, JointBaselinePredictor
 from m2i_sim.scenario.synthetic.generator import generate_episode
 from m2i_sim.training import model_config_for, new_model
 
-torch.set_num_threads(1)
 FEATURES = FeatureConfig.cpu()
 CONFIG = model_config_for(FEATURES, "cpu")
 

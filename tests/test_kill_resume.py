@@ -11,7 +11,7 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -29,15 +29,6 @@ SPEC = Path(__file__).resolve().parents[1] / "scenarios" / "unprotected_left.tom
 EPISODES, SEED, SHARD_SIZE = 24, 5, 4  # 8 shards (a shard never spans two splits)
 SWEEP_GRID = ("delay=0:2.75:0.25",)  # 12 variants
 POLL_S = 0.005
-
-
-@pytest.fixture
-def one_torch_thread() -> Iterator[None]:
-    """In-process runs on one thread, as the subprocesses (OMP_NUM_THREADS=1): the same float sums."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def _kill_once(args: list[str], ready: Callable[[], bool], log: Path, timeout_s: float = 120.0) -> None:
@@ -158,7 +149,7 @@ def _state(path: Path) -> dict:
 
 
 @pytest.mark.slow
-def test_train_killed_after_an_epoch_resumes_from_it(tmp_path, dataset, one_torch_thread):
+def test_train_killed_after_an_epoch_resumes_from_it(tmp_path, dataset):
     straight = tmp_path / "straight"
     assert main(_train_args(dataset, straight)) == 0
 
@@ -210,11 +201,8 @@ def _fit(samples, out: Path, resume: bool = False):
 
 @pytest.fixture(scope="module")
 def straight_fit(marginal_samples, tmp_path_factory):
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
     out = tmp_path_factory.mktemp("fit") / "straight"
     _fit(marginal_samples, out)
-    torch.set_num_threads(before)
     return out
 
 
@@ -225,7 +213,7 @@ def _best_epoch(history: list[dict]) -> int:
 
 @pytest.mark.parametrize("killed_at", range(6))  # each file write of two epochs (last.pt, history, marginal.pt)
 def test_a_kill_at_any_write_of_training_resumes_to_the_uninterrupted_run(tmp_path, marginal_samples, straight_fit,
-                                                                         monkeypatch, killed_at, one_torch_thread):
+                                                                         monkeypatch, killed_at):
     writes = {"count": 0}
 
     def counted(write):

@@ -13,7 +13,6 @@ from m2i_sim.features.batch import FeatureBatch
 from m2i_sim.models import (FORMAT_VERSION, ModelConfig, ModelKind, RelationPredictor, TrajectoryPredictor,
                             load_checkpoint, nms_radius_m, save_checkpoint, select_goals_nms, to_tensors)
 
-torch.set_num_threads(1)
 
 B, P, V, C, G, R, S = 3, 6, 5, 8, 20, 3, 16
 

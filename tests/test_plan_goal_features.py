@@ -24,7 +24,6 @@ from m2i_sim.scenario.synthetic.generator import GENERATOR_VERSION, SyntheticEpi
 
 from test_predict import tiny_config  # noqa: E402
 
-torch.set_num_threads(1)
 FEATURES = FeatureConfig.cpu(conditional=True)
 T_F = 80
 

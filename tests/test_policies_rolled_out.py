@@ -8,7 +8,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 from m2i_sim.cli import main
 from m2i_sim.policies.learned import LearnedPolicyConfig, Reactor
@@ -27,10 +26,7 @@ SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
 
 @pytest.fixture(scope="module")
 def predictor() -> M2IPredictor:
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)  # batch-1 replanning, as `m2i-sim rollout` runs it: threads cost more than they bring
-    yield M2IPredictor.from_checkpoints()
-    torch.set_num_threads(before)
+    return M2IPredictor.from_checkpoints()
 
 
 @pytest.fixture(scope="module")

@@ -18,7 +18,6 @@ from m2i_sim.predict.types import logsumexp
 from m2i_sim.scenario.synthetic.generator import generate_episode
 from m2i_sim.scenario.types import Relation, RoadMap, RoadType, Scenario, Tracks
 
-torch.set_num_threads(1)
 T_F = 80
 
 

@@ -37,7 +37,6 @@ from m2i_sim.sim.types import RolloutConfig
 
 from test_predict import tiny_config, write_checkpoints as write_tiny_checkpoints  # noqa: E402
 
-torch.set_num_threads(1)
 T_F = 80
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
 FEATURES = FeatureConfig.cpu(conditional=True)

@@ -31,7 +31,6 @@ from m2i_sim.training.feature_cache import cached_split_samples
 from m2i_sim.training.samples import load_split_samples
 from m2i_sim.training.train import model_config_for, new_model
 
-torch.set_num_threads(1)
 
 OFF = FeatureConfig.cpu()
 ON = dataclasses.replace(OFF, relation_pair_features=True)

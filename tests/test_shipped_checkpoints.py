@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 
 from m2i_sim.metrics.motion import MotionMetricsAccumulator, MotionMetricsConfig
 from m2i_sim.models import ModelKind, load_checkpoint
@@ -44,7 +43,6 @@ def test_shipped_checkpoints_are_small_and_load_as_their_kind():
 
 
 def test_shipped_m2i_predicts_a_normalised_joint_distribution():
-    torch.set_num_threads(1)
     predictor = M2IPredictor.from_checkpoints()
     scene = generate_episode(4242)
     joint = predictor.predict_pair(scene)
@@ -57,7 +55,6 @@ def test_shipped_m2i_predicts_a_normalised_joint_distribution():
 
 
 def test_shipped_models_beat_constant_velocity_on_fresh_scenes(fresh_scenes):
-    torch.set_num_threads(1)
     cv = joint_min_fde_m(ConstantVelocityPredictor(), fresh_scenes)
     m2i = joint_min_fde_m(M2IPredictor.from_checkpoints(), fresh_scenes)
     joint = joint_min_fde_m(JointBaselinePairPredictor.from_checkpoint(DEFAULT_CHECKPOINT_DIR / JOINT_FILE),

@@ -20,7 +20,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-import torch
 
 from m2i_sim.policies.learned import LearnedPolicyConfig, Reactor
 from m2i_sim.policies.perturbations import Compose, Perturbation, StopAndWait
@@ -45,7 +44,6 @@ CASES = [("unprotected_left", Compose(()), INFLUENCER_FIRST), ("unprotected_left
 
 @pytest.fixture(scope="module")
 def predictor() -> M2IPredictor:
-    torch.set_num_threads(1)
     return M2IPredictor.from_checkpoints()
 
 

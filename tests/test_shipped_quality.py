@@ -75,7 +75,6 @@ def scenes() -> list[Scenario]:
 
 @pytest.fixture(scope="module")
 def shipped() -> M2IPredictor:
-    torch.set_num_threads(1)
     return M2IPredictor.from_checkpoints()
 
 

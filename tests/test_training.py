@@ -25,7 +25,6 @@ from m2i_sim.training import (TrainConfig, build_samples, collate_fn_for, featur
                               new_model, train_kind)
 from m2i_sim.training.train_all import ship_checkpoints, train_all
 
-torch.set_num_threads(1)
 EPISODES, SEED = 20, 0
 
 
