@@ -37,6 +37,7 @@ from m2i_sim.sim.rollout import rollout  # noqa: E402
 from m2i_sim.sim.scene import PolicyKind  # noqa: E402
 from m2i_sim.sim.scene_policies import make_policies  # noqa: E402
 from m2i_sim.sim.spec import load_spec  # noqa: E402
+from m2i_sim.training.torch_threads import one_torch_thread  # noqa: E402
 from timing import timed  # noqa: E402  (benchmarks/timing.py)
 
 # column label -> (what it is, the reactor's policy, the m2i reactor model (None: not learned), others on IDM)
@@ -69,7 +70,7 @@ def main() -> None:
     parser.add_argument("--checkpoints", type=Path, default=None,
                         help="checkpoint directory (default: the shipped ones); its reactor.pt for the plan-aware rows")
     args = parser.parse_args()
-    torch.set_num_threads(1)
+    one_torch_thread()
     predictor = M2IPredictor.from_checkpoints(args.checkpoints)
     labels = [label for label, (_, _, reactor, _) in POLICIES.items()
               if reactor is not Reactor.PLAN_AWARE or predictor.has_reactor]

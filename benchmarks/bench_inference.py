@@ -57,6 +57,7 @@ from m2i_sim.predict import M2IPredictor  # noqa: E402
 from m2i_sim.predict.m2i import ConditionalQuery, MarginalQuery  # noqa: E402
 from m2i_sim.scenario.synthetic.generator import generate_episode  # noqa: E402
 from m2i_sim.scenario.types import NUM_FUTURE_STEPS, Relation  # noqa: E402
+from m2i_sim.training.torch_threads import one_torch_thread  # noqa: E402
 from timing import p50_p90_ms, timed  # noqa: E402  (benchmarks/timing.py)
 
 
@@ -181,7 +182,7 @@ def main() -> None:
                         help="checkpoint directory for the replan costs (default: the shipped checkpoints)")
     parser.add_argument("--random-replan", action="store_true", help="random-init models for the replan costs")
     args = parser.parse_args()
-    torch.set_num_threads(1)
+    one_torch_thread()
     torch.manual_seed(0)
 
     make_features = FeatureConfig.paper if args.preset == "paper" else FeatureConfig.cpu

@@ -25,6 +25,7 @@ import torch  # noqa: E402
 
 from m2i_sim.features.batch import FeatureBatch  # noqa: E402
 from m2i_sim.models import ModelConfig, RelationPredictor, TrajectoryPredictor, to_tensors  # noqa: E402
+from m2i_sim.training.torch_threads import one_torch_thread  # noqa: E402
 from timing import timed  # noqa: E402  (benchmarks/timing.py)
 
 FUTURE_STEPS = 80
@@ -68,7 +69,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=200)
     parser.add_argument("--train-steps", type=int, default=10)
     args = parser.parse_args()
-    torch.set_num_threads(1)
+    one_torch_thread()
     torch.manual_seed(0)
     sizes = {} if args.raster_size is None else {"raster_size_px": args.raster_size}
     relation_config = ModelConfig.preset(args.preset, vector_channels=args.vector_channels,

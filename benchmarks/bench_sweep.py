@@ -59,9 +59,7 @@ SPEED_FACTORS = tuple(float(v) for v in np.round(np.linspace(0.65, 1.35, 8), 3))
 
 def one_rollout_s(learned: LearnedPolicyConfig, predictor: M2IPredictor, repeats: int = 3) -> float:
     """Median seconds of one m2i rollout of the spec, alone, in this process (one thread)."""
-    import torch
-
-    torch.set_num_threads(1)
+    one_torch_thread()
     scene = load_spec(SPEC)
     rollout(scene, make_policies(scene, PolicyKind.M2I, predictor=predictor, learned=learned))  # warm-up
     times = []

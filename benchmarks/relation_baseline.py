@@ -41,6 +41,7 @@ from m2i_sim import load_dataset  # noqa: E402
 from m2i_sim.features.pair_geometry import (FAR_M, FEATURE_NAMES, AgentNow, _densify,  # noqa: E402
                                             agent_now, lane_paths, pair_features, path_meeting)
 from m2i_sim.scenario.types import RelationLabel, Scenario  # noqa: E402
+from m2i_sim.training.torch_threads import one_torch_thread  # noqa: E402
 
 SWAP = np.array([int(RelationLabel.SECOND_INFLUENCES), int(RelationLabel.FIRST_INFLUENCES), int(RelationLabel.NONE)])
 
@@ -225,7 +226,7 @@ def main() -> None:
                         help="also the traffic features (TRAFFIC_FEATURE_NAMES) of each agent of the pair")
     parser.add_argument("--json", type=Path, help="also write the results here")
     args = parser.parse_args()
-    torch.set_num_threads(1)
+    one_torch_thread()
     def features(path: Path, split: str | None) -> dict[str, np.ndarray]:
         data = dataset_features(path, split, args.cache)
         return with_traffic(data, dataset_traffic(path, split, args.cache)) if args.traffic_features else data
