@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from m2i_sim.errors import ScenarioError
-from m2i_sim.metrics.compliance import PetResult, post_encroachment
+from m2i_sim.metrics.compliance import Boxes, PetResult, post_encroachment
 from m2i_sim.metrics.counterfactual import (
     CounterfactualComparison,
     counterfactual_comparison,
@@ -61,7 +61,7 @@ def test_distance_bad_input_names_the_argument() -> None:
         trajectory_distance(TRAJ, REF, None, np.ones(4, int))
     traj = TRAJ.copy()
     traj[1] = np.nan
-    with pytest.raises(ScenarioError, match="^xy_m: non-finite value at valid step 1"):
+    with pytest.raises(ScenarioError, match=r"^xy_m: non-finite value at index \(1, 0\)"):
         trajectory_distance(traj, REF)
 
 
@@ -128,7 +128,7 @@ def test_comparison_of_two_crossing_rollouts() -> None:
     learned = np.stack([0.0 * k, -30.0 + k], -1)  # north: in at 2.8 s
     oracle = np.stack([0.0 * k, -40.0 + k], -1)  # 10 m further back: in at 3.8 s
     east, north, ok = np.zeros(51), np.full(51, np.pi / 2), np.ones(51, bool)
-    pets = [post_encroachment(influencer, east, 4.0, 2.0, ok, reactor, north, 4.0, 2.0, ok, 0.1)
+    pets = [post_encroachment(Boxes(influencer, east, 4.0, 2.0), ok, Boxes(reactor, north, 4.0, 2.0), ok, 0.1)
             for reactor in (learned, oracle)]
     result = counterfactual_comparison(learned, ok, oracle, ok, pets[0], pets[1])
     assert result.ade_m == pytest.approx(10.0) and result.fde_m == pytest.approx(10.0)
