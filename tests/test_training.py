@@ -23,7 +23,7 @@ from m2i_sim.scenario.types import RelationLabel
 from m2i_sim.training import (TrainConfig, build_samples, collate_fn_for, feature_config_for,
                               feature_config_from_dict, feature_config_to_dict, fit, model_config_for,
                               new_model, train_kind)
-from m2i_sim.training.train_all import ship_checkpoints, train_all
+from m2i_sim.training.train_all import SHIPPED_GOAL_CONFLICT_WEIGHT, ship_checkpoints, train_all
 
 EPISODES, SEED = 20, 0
 
@@ -211,6 +211,7 @@ def test_train_all_end_to_end_and_ship(tmp_path, dataset, capsys):
     assert reactor_meta["extra"]["init_from"]["path"] == str((out / "checkpoints" / "conditional.pt").resolve())
     # the shipped reactor's head options, from the conditional model that lacks them
     assert reactor_meta["config"].goal_plan_features and reactor_meta["config"].speed_anchored_completion
+    assert reactor_meta["extra"]["train_config"]["goal_conflict_weight"] == SHIPPED_GOAL_CONFLICT_WEIGHT > 0
     assert "head.plan_goal.weight" in reactor_meta["extra"]["init_from"]["fresh_parameters"]
     assert json.loads((out / "train_all.json").read_text())["samples"]["joint"]["train"] == 2
     for kind in kinds:

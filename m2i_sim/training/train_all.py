@@ -6,7 +6,7 @@ Layout under `out_dir`:
                              scene of data/ (the plan-aware reactor's extra training data)
   train/<kind>/              each kind's run (last.pt, <kind>.pt, history.json; a rerun resumes); the
                              reactor's starts from the conditional model's weights (`train --init-from`), with
-                             the head options of the shipped reactor.pt (`reactor_options`)
+                             the options of the shipped reactor.pt (`reactor_options`)
   checkpoints/<kind>.pt      the final checkpoints
   train_all.json             seconds of every stage, sample counts and final validation metrics
                              (a rerun keeps the earlier runs' reports under "earlier_runs")
@@ -30,13 +30,15 @@ from m2i_sim.training.train import train_kind
 
 DEFAULT_EPISODES = 4000
 DEFAULT_COUNTERFACTUAL_VARIANTS = 1  # per scene, for the reactor kind
+SHIPPED_GOAL_CONFLICT_WEIGHT = 30.0  # the shipped reactor.pt's last fine-tuning (README, Measured)
 SHIP_LIMIT_BYTES = 25 * 1024 * 1024
 
 
 def reactor_options(config: TrainConfig) -> TrainConfig:
-    """The reactor's head options of the shipped reactor.pt: goals that read the plan, modes completed from
-    the current speed."""
-    return dataclasses.replace(config, goal_plan_features=True, speed_anchored_completion=True)
+    """The reactor's options of the shipped reactor.pt: goals that read the plan, modes completed from the
+    current speed, and the goal-conflict term at the weight it was fine-tuned with."""
+    return dataclasses.replace(config, goal_plan_features=True, speed_anchored_completion=True,
+                               goal_conflict_weight=SHIPPED_GOAL_CONFLICT_WEIGHT)
 PACKAGE_CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
 
 
