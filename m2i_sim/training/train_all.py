@@ -30,7 +30,7 @@ from m2i_sim.training.train import train_kind
 
 DEFAULT_EPISODES = 4000
 DEFAULT_COUNTERFACTUAL_VARIANTS = 1  # per scene, for the reactor kind
-SHIPPED_GOAL_CONFLICT_WEIGHT = 100.0  # the shipped reactor.pt's last fine-tuning (README, Measured)
+SHIPPED_GOAL_CONFLICT_WEIGHT = 300.0  # the shipped reactor.pt's last fine-tuning (README, Measured)
 SHIP_LIMIT_BYTES = 25 * 1024 * 1024
 
 
