@@ -32,8 +32,8 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from m2i_sim.errors import SpecError
-from m2i_sim.metrics.compliance import min_gap_m, post_encroachment
-from m2i_sim.scenario.geometry import Boxes
+from m2i_sim.metrics.compliance import min_gap_m
+from m2i_sim.metrics.rollout_metrics import closed_loop_tracks, rollout_pet
 from m2i_sim.sim.types import Rollout
 from m2i_sim.viz.entities import MAP_BACKGROUND, TIMELINE, closed_footprints, part, send_strips
 from m2i_sim.viz.plots import FONT, PALETTE_BGR, TEXT_BGR, Series, line_plot, nice_ticks
@@ -161,12 +161,10 @@ def pair_response(result: Rollout) -> dict[str, float]:
     """The pair's PET (from the footprints both drive from "now" on, without the conflict paths a
     sweep's scoring adds; inf: the second never reached the conflict area, nan: no conflict area) and
     minimum box-to-box gap over those steps: what the response plots show of runs nobody scored."""
-    future, pair = result.tracks.since(result.current_index), [result.influencer, result.reactor]
+    future, pair = closed_loop_tracks(result), [result.influencer, result.reactor]
     xy, heading = future.xy_m[pair], future.heading_rad[pair]  # (2, F, 2), (2, F)
     valid, length, width = future.valid[pair], future.length_m[pair], future.width_m[pair]
-    dt_s = result.dt_s
-    pet = post_encroachment(Boxes(xy[0], heading[0], float(length[0]), float(width[0])), valid[0],
-                            Boxes(xy[1], heading[1], float(length[1]), float(width[1])), valid[1], dt_s)
+    pet = rollout_pet(result)  # no conflict paths
     gap = float(min_gap_m(xy, heading, length, width, valid)[0, 1])
     return {"pet_s": float(pet.pet_s), "min_gap_m": gap if math.isfinite(gap) else float("nan")}
 
