@@ -131,11 +131,9 @@ def train_kind(kind: str, data_dir: str | Path, out_dir: str | Path, *, preset: 
             if kind != "relation":
                 raise SpecError(f"relation_pair_features: only for the relation kind, not {kind}")
             features = dataclasses.replace(features, relation_pair_features=True)
-        for flag in ("goal_plan_features", "speed_anchored_completion"):
-            if getattr(config, flag) and kind != "reactor":
-                raise SpecError(f"{flag}: only for the reactor kind, not {kind}")
-        if config.goal_conflict_weight and kind != "reactor":
-            raise SpecError(f"goal_conflict_weight: only for the reactor kind, not {kind}")
+        for option in ("goal_plan_features", "speed_anchored_completion", "goal_conflict_weight"):
+            if getattr(config, option) and kind != "reactor":  # a flag set, or a weight above 0
+                raise SpecError(f"{option}: only for the reactor kind, not {kind}")
         show = progress and context.is_main
         limit = config.max_samples
         cache = None if feature_cache is None else Path(feature_cache)
