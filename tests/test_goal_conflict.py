@@ -17,11 +17,11 @@ from m2i_sim.features import FeatureConfig, collate
 from m2i_sim.features.training import reactor_samples
 from m2i_sim.models import ModelKind, build_model, load_checkpoint
 from m2i_sim.models.reactor import GOAL_CONFLICT_CANDIDATES
-from m2i_sim.scenario.dataset import generate_dataset
 from m2i_sim.scenario.synthetic.counterfactual import CounterfactualEpisodes
-from m2i_sim.scenario.synthetic.generator import GENERATOR_VERSION, SyntheticEpisodes, generate_episode
+from m2i_sim.scenario.synthetic.generator import generate_episode
 from m2i_sim.training.config import TrainConfig
 
+from test_plan_goal_features import four_scene_dataset  # noqa: E402
 from test_predict import tiny_config  # noqa: E402
 
 FEATURES = FeatureConfig.cpu(conditional=True)
@@ -108,10 +108,7 @@ def test_other_kinds_refuse_it_and_old_configs_read_as_zero():
 
 
 def test_cli_train_reactor_with_it(tmp_path, capsys):
-    splits = (("train", 0.5), ("val", 0.5))
-    maker = SyntheticEpisodes()
-    generate_dataset(tmp_path / "data", 4, 21, maker, config=maker.config(), generator_version=GENERATOR_VERSION,
-                     splits=splits, progress=False)
+    four_scene_dataset(tmp_path / "data")
     args = ["train", "reactor", "--data", str(tmp_path / "data"), "--epochs", "1", "--workers", "1", "--quiet",
             "--max-samples", "4", "--goal-conflict-weight", "0.5"]
     assert main(args + ["--out", str(tmp_path / "run")]) == 0

@@ -108,11 +108,15 @@ def test_folded_scorer_equals_the_unfolded_one_with_them(batch):
         model.head.goal_log_probs(context, polylines, mask, t["goals_m"], t["goal_mask"])
 
 
-def test_cli_train_reactor_with_them(tmp_path, capsys):
-    splits = (("train", 0.5), ("val", 0.5))
+def four_scene_dataset(directory):
+    """A 4-scene dataset (seed 21), half train, half val: enough for one `train reactor` epoch."""
     maker = SyntheticEpisodes()
-    generate_dataset(tmp_path / "data", 4, 21, maker, config=maker.config(), generator_version=GENERATOR_VERSION,
-                     splits=splits, progress=False)
+    generate_dataset(directory, 4, 21, maker, config=maker.config(), generator_version=GENERATOR_VERSION,
+                     splits=(("train", 0.5), ("val", 0.5)), progress=False)
+
+
+def test_cli_train_reactor_with_them(tmp_path, capsys):
+    four_scene_dataset(tmp_path / "data")
     args = ["train", "reactor", "--data", str(tmp_path / "data"), "--epochs", "1", "--workers", "1", "--quiet",
             "--max-samples", "4", "--goal-plan-features"]
     assert main(args + ["--out", str(tmp_path / "run")]) == 0
