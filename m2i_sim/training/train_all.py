@@ -32,6 +32,7 @@ DEFAULT_EPISODES = 4000
 DEFAULT_COUNTERFACTUAL_VARIANTS = 1  # per scene, for the reactor kind
 SHIPPED_GOAL_CONFLICT_WEIGHT = 300.0  # the shipped reactor.pt's last fine-tuning (README, Measured)
 SHIP_LIMIT_BYTES = 25 * 1024 * 1024
+PACKAGE_CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
 
 
 def reactor_options(config: TrainConfig) -> TrainConfig:
@@ -39,7 +40,6 @@ def reactor_options(config: TrainConfig) -> TrainConfig:
     current speed, and the goal-conflict term at the weight it was fine-tuned with."""
     return dataclasses.replace(config, goal_plan_features=True, speed_anchored_completion=True,
                                goal_conflict_weight=SHIPPED_GOAL_CONFLICT_WEIGHT)
-PACKAGE_CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
 
 
 def ship_checkpoints(checkpoints: dict[str, Path], target: Path = PACKAGE_CHECKPOINTS,
