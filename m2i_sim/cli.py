@@ -25,9 +25,10 @@ def _generate(args: argparse.Namespace) -> int:
     if args.counterfactual is not None:
         from m2i_sim.scenario.synthetic.counterfactual import CounterfactualEpisodes
 
-        maker = CounterfactualEpisodes(families, variant=args.counterfactual, recovery=args.recovery)
-    elif args.recovery:
-        raise SpecError("--recovery: only with --counterfactual K")
+        maker = CounterfactualEpisodes(families, variant=args.counterfactual, recovery=args.recovery,
+                                       combined=args.combined)
+    elif args.recovery or args.combined:
+        raise SpecError(f"{'--recovery' if args.recovery else '--combined'}: only with --counterfactual K")
     manifest = generate_dataset(
         args.out, args.episodes, args.seed, maker, shard_size=args.shard_size, workers=args.workers,
         resume=args.resume, config=maker.config(), generator_version=GENERATOR_VERSION,
@@ -285,6 +286,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="with --counterfactual: change the responder's own last 0.5-2 s instead (slower or faster "
                           "than the oracle drove it; half of them also change the other's plan), the oracle's "
                           "answer from there (what a learned reactor's closed-loop histories look like)")
+    gen.add_argument("--combined", action="store_true",
+                     help="with --counterfactual: the changed plan is a delay and a speed scale at once (as a "
+                          "sweep's delay x speed grid composes them), not one of the five single perturbations")
     gen.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
     gen.add_argument("--shard-size", type=int, default=256, help="scenes per shard (default 256)")
     gen.add_argument("--resume", action="store_true", help="finish an interrupted run in --out")

@@ -17,7 +17,8 @@ from m2i_sim.scenario.dataset import generate_dataset
 from m2i_sim.scenario.relation_labels import label_pair
 from m2i_sim.scenario.synthetic.counterfactual import (MAX_ACCEL_MPS2, MAX_DECEL_MPS2, NOW_STEP,
                                                        CounterfactualEpisodes, CounterfactualPerturbation,
-                                                       PerturbationKind, counterfactual_scene, draw_perturbation,
+                                                       PerturbationKind, counterfactual_scene, draw_combined,
+                                                       draw_perturbation,
                                                        perturbed_simulation, variant_rng)
 from m2i_sim.scenario.synthetic.generator import (DEFAULT_FAMILIES, GENERATOR_VERSION, SyntheticEpisodes,
                                                   episode_rng, generate_episode, generate_scene, physics_problem,
@@ -93,7 +94,8 @@ def test_the_variant_stream_and_the_draws():
     assert variant_rng(5, 1).integers(1 << 30) != variant_rng(5, 2).integers(1 << 30)
     rng = np.random.default_rng(0)
     kinds = {draw_perturbation(rng).kind for _ in range(200)}
-    assert kinds == set(PerturbationKind) - {PerturbationKind.NONE}  # every kind is drawn, never NONE
+    # every single kind is drawn, never NONE (and the combined one only by draw_combined)
+    assert kinds == set(PerturbationKind) - {PerturbationKind.NONE, PerturbationKind.DELAY_AND_SPEED}
     assert CounterfactualPerturbation(PerturbationKind.NONE, value=3.0).name == "none"
     assert CounterfactualPerturbation(PerturbationKind.STOP, 12.5, 2.0).name == "stop(12.5,2,0)"
 
@@ -172,6 +174,43 @@ def test_a_delay_makes_the_condition_agent_arrive_later():
     assert checked >= 3
 
 
+def test_a_delay_and_speed_scale_together_slow_more_than_either_alone():
+    checked = 0
+    for seed in (0, 3, 4, 6):
+        _, setup, tables, base = _base_simulation(seed)
+        for condition in setup.pair:
+            if base.v_mps[-1, condition] < 1.0:
+                continue
+            runs = {name: perturbed_simulation(setup, tables, base, condition, CounterfactualPerturbation(kind, **kw))
+                    for name, kind, kw in (("delay", PerturbationKind.DELAY, dict(value=2.0)),
+                                           ("speed", PerturbationKind.SPEED_SCALE, dict(value=0.7)),
+                                           ("both", PerturbationKind.DELAY_AND_SPEED, dict(value=2.0, extra=0.7)))}
+            travelled = {name: sim.s_m[-1, condition] - sim.s_m[NOW_STEP, condition] for name, sim in runs.items()}
+            assert travelled["both"] < min(travelled["delay"], travelled["speed"]) - 1.0, (seed, condition, travelled)
+            np.testing.assert_array_equal(runs["both"].s_m[:NOW_STEP + 1], base.s_m[:NOW_STEP + 1])
+            assert np.diff(runs["both"].v_mps[NOW_STEP:, condition]).min() >= -MAX_DECEL_MPS2 * DT_S - 1e-6
+            checked += 1
+    assert checked >= 3
+
+
+def test_a_combined_maker_draws_only_combined_perturbations():
+    rng = np.random.default_rng(0)
+    draws = [draw_combined(rng) for _ in range(200)]
+    assert {d.kind for d in draws} == {PerturbationKind.DELAY_AND_SPEED}
+    delays, factors = np.array([d.value for d in draws]), np.array([d.extra for d in draws])
+    assert -1.5 <= delays.min() and delays.max() <= 3.0 and 0.5 <= factors.min() and factors.max() <= 1.4
+    maker = CounterfactualEpisodes(variant=3, combined=True)
+    assert maker.config()["counterfactual_combined"] is True
+    assert "counterfactual_combined" not in CounterfactualEpisodes(variant=3).config()
+    scenes = [maker(seed) for seed in range(6)]
+    kinds = {scene.source.rsplit("/", 1)[-1].split("(")[0] for scene in scenes}
+    assert kinds <= {"delay_and_speed", "none"} and "delay_and_speed" in kinds, kinds
+    base = generate_episode(0)
+    np.testing.assert_array_equal(scenes[0].tracks.x_m[:, :NUM_HISTORY], base.tracks.x_m[:, :NUM_HISTORY])
+    with pytest.raises(ScenarioError, match="combined"):
+        CounterfactualEpisodes(variant=1, combined=1)
+
+
 def test_none_is_the_base_simulation():
     _, setup, tables, base = _base_simulation(0)
     assert perturbed_simulation(setup, tables, base, setup.pair[0],
@@ -236,6 +275,13 @@ def test_cli_generate_counterfactual_writes_variants(datasets):
         assert f"/{seed}/counterfactual-1/" in scene.source and len(scene.tracks_to_predict) == 1
         base = generate_episode(seed)
         np.testing.assert_array_equal(scene.tracks.x_m[:, :NUM_HISTORY], base.tracks.x_m[:, :NUM_HISTORY])
+
+
+def test_cli_generate_combined_needs_counterfactual(tmp_path, capsys):
+    assert main(["generate", "--episodes", "2", "--seed", "0", "--combined", "--out", str(tmp_path / "x"),
+                 "--quiet"]) == 2
+    assert "--combined: only with --counterfactual" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
 
 
 def test_cli_generate_rejects_variant_zero(tmp_path, capsys):

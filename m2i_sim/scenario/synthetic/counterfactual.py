@@ -12,7 +12,9 @@ braked later, stopped, hesitated or went bolder?".
 The perturbations mirror the closed-loop suite's (`studies/suite.py`), here on arc length along the
 route: a delay or advance (the same time warp as `policies.perturbations.TimeShift`), a speed scale,
 a stop at a distance ahead with a wait, a hard brake down to a speed with a hold, and a bolder or more
-timid gap acceptance (the condition agent stays an oracle driver, with its critical gap scaled). The
+timid gap acceptance (the condition agent stays an oracle driver, with its critical gap scaled); with
+`combined`, a delay and a speed scale at once, as a sweep's grid composes them (a late and slow oncoming
+car crawls where neither alone takes it). The
 scripted speed profiles are followed through a rate limit (braking at most `MAX_DECEL_MPS2`,
 accelerating at most `MAX_ACCEL_MPS2`), so every variant is physically drivable. A variant whose
 tracks are not clean (overlap, running off a route) is redrawn; after `MAX_DRAWS` the base scene's
@@ -65,6 +67,7 @@ class PerturbationKind(enum.Enum):
     STOP = "stop"  # stop `value` m ahead, wait `extra` s, go on
     HARD_BRAKE = "hard_brake"  # from `start_s` after now, brake at `value` m/s^2 to `extra` m/s, hold 1 s, go on
     GAP_ACCEPTANCE = "gap_acceptance"  # an oracle driver whose critical gap is `value` x its own
+    DELAY_AND_SPEED = "delay_and_speed"  # a delay of `value` s and `extra` x the speeds at once (a sweep's grid)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -101,6 +104,13 @@ def draw_perturbation(rng: np.random.Generator) -> CounterfactualPerturbation:
     return CounterfactualPerturbation(kind, value=float(rng.uniform(0.2, 0.6) if bold else rng.uniform(1.5, 3.0)))
 
 
+def draw_combined(rng: np.random.Generator) -> CounterfactualPerturbation:
+    """A delay (or advance) and a speed scale at once, as a sweep's delay x speed grid composes them:
+    together they reach the crawling or rushing plans that neither reaches alone."""
+    return CounterfactualPerturbation(PerturbationKind.DELAY_AND_SPEED, value=float(rng.uniform(-1.5, 3.0)),
+                                      extra=float(rng.uniform(0.5, 1.4)))
+
+
 def _smoothstep(u: np.ndarray) -> np.ndarray:
     u = np.clip(u, 0.0, 1.0)
     return u * u * (3.0 - 2.0 * u)
@@ -111,12 +121,13 @@ def _target_speeds(perturbation: CounterfactualPerturbation, t_s: np.ndarray, s_
     """(F,) the speeds the perturbed plan aims for at future times `t_s` (seconds after now), from the
     original future arc lengths `s_m` and speeds `v_mps` ((F + 1,), now first)."""
     kind, future_t = perturbation.kind, np.concatenate([[0.0], t_s])
-    if kind is PerturbationKind.DELAY:
+    if kind in (PerturbationKind.DELAY, PerturbationKind.DELAY_AND_SPEED):
         span = max(3.0, 2.5 * abs(perturbation.value))
         warped = future_t - perturbation.value * _smoothstep(future_t / span)  # (F + 1,) original time reached
         # the original arc length at the warped times (an advance reads past the end: the last speed held)
         s_warped = np.interp(warped, future_t, s_m) + v_mps[-1] * np.maximum(warped - future_t[-1], 0.0)
-        return np.diff(s_warped) / DT_S
+        scale = perturbation.extra if kind is PerturbationKind.DELAY_AND_SPEED else 1.0
+        return scale * np.diff(s_warped) / DT_S
     if kind is PerturbationKind.SPEED_SCALE:
         return perturbation.value * v_mps[1:]
     return v_mps[1:].copy()  # STOP and HARD_BRAKE: the original speeds wherever the event does not cap them
@@ -217,8 +228,11 @@ def recovered_simulation(setup: SceneSetup, tables: RouteTables, base: Simulatio
 
 
 def counterfactual_scene(family: Family, rng: np.random.Generator, scene_seed: int, variant: int,
-                         variant_rng: np.random.Generator, recovery: bool = False) -> Scenario:
-    """Variant `variant` (>= 1) of the scene `generate_scene(family, rng, scene_seed)` would make."""
+                         variant_rng: np.random.Generator, recovery: bool = False,
+                         combined: bool = False) -> Scenario:
+    """Variant `variant` (>= 1) of the scene `generate_scene(family, rng, scene_seed)` would make
+    (`combined`: its perturbation a delay and a speed scale at once, `draw_combined`)."""
+    draw_one = draw_combined if combined else draw_perturbation
     base_scene, setup = generate_scene(family, rng, scene_seed)
     tables = route_tables(family)
     base = simulate(setup, tables)  # the simulation behind base_scene (deterministic)
@@ -226,7 +240,7 @@ def counterfactual_scene(family: Family, rng: np.random.Generator, scene_seed: i
     for draw in range(MAX_DRAWS + 1):
         condition = int(setup.pair[int(variant_rng.integers(2))])
         responder = setup.pair[0] if condition == setup.pair[1] else setup.pair[1]
-        perturbation = (draw_perturbation(variant_rng) if draw < MAX_DRAWS
+        perturbation = (draw_one(variant_rng) if draw < MAX_DRAWS
                         else CounterfactualPerturbation(PerturbationKind.NONE))
         if recovery and draw < MAX_DRAWS:  # the responder's past changed; in half of them the condition's future too
             change = draw_recovery(variant_rng)
@@ -266,24 +280,29 @@ class CounterfactualEpisodes:
     families: tuple[Family, ...] = DEFAULT_FAMILIES
     variant: int = 1
     recovery: bool = False  # the responder's own recent past changed (see the module docstring)
+    combined: bool = False  # the condition agent's future delayed and speed-scaled at once (`draw_combined`)
 
     def __post_init__(self) -> None:
         if isinstance(self.variant, bool) or not isinstance(self.variant, int) or self.variant < 1:
             raise ScenarioError(f"counterfactual variant: expected an int >= 1, got {self.variant!r}")
         if not self.families:
             raise ScenarioError("families: at least one family is needed")
-        if not isinstance(self.recovery, bool):
-            raise ScenarioError(f"recovery: expected a bool, got {self.recovery!r}")
+        for name in ("recovery", "combined"):
+            if not isinstance(getattr(self, name), bool):
+                raise ScenarioError(f"{name}: expected a bool, got {getattr(self, name)!r}")
 
     def __call__(self, episode_seed: int) -> Scenario:
         rng = episode_rng(episode_seed)
         family = self.families[int(rng.integers(len(self.families)))]
         return counterfactual_scene(family, rng, episode_seed, self.variant,
-                                    variant_rng(episode_seed, self.variant, self.recovery), self.recovery)
+                                    variant_rng(episode_seed, self.variant, self.recovery), self.recovery,
+                                    self.combined)
 
     def config(self) -> dict[str, object]:
         config: dict[str, object] = {"families": [f.value for f in self.families], "warmup_steps": WARMUP_STEPS,
                                      "counterfactual_variant": self.variant, "num_steps": NUM_STEPS}
         if self.recovery:  # only when set: a plain variant dataset's config is as before
             config["counterfactual_recovery"] = True
+        if self.combined:  # likewise
+            config["counterfactual_combined"] = True
         return config
