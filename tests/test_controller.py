@@ -1,4 +1,4 @@
-"""The tracking controller: plans that end standing still, and the steering rate bound."""
+"""The tracking controller: plans that end standing still, the steering rate bound, and the bend of the driven path."""
 
 from __future__ import annotations
 
@@ -7,7 +7,8 @@ from highway_env.road.lane import StraightLane
 from highway_env.road.road import Road, RoadNetwork
 
 from m2i_sim.policies.plan import Plan
-from m2i_sim.sim.controller import ControllerConfig, track
+from m2i_sim.metrics.compliance.dynamics import WAYMAX_CURVATURE_LIMIT_1PM, kinematics
+from m2i_sim.sim.controller import PATH_BEND_MIN_SPEED_MPS, ControllerConfig, steering_within_path_bend, track
 from m2i_sim.sim.vehicles import PlanVehicle
 
 
@@ -56,3 +57,51 @@ def test_the_steering_turns_at_a_bounded_rate():
     steps = np.abs(np.diff(steering))
     assert steps.max() <= config.max_steering_rate_radps * 0.1 + 1e-12
     assert max(steering) > 0.2  # it does turn, towards the plan
+
+
+def _tight_turn_rollout(speed_mps: float, config: ControllerConfig, steps: int = 40) -> np.ndarray:
+    """(steps + 1, 2) positions of a vehicle at `speed_mps` told to follow a circle of radius 3.4 m (curvature
+    0.29 1/m, just inside the steering bound) from a straight start: its wheels turn in at the rate bound."""
+    network = RoadNetwork()
+    network.add_lane("a", "b", StraightLane(np.array([0.0, 0.0]), np.array([100.0, 0.0])))
+    road = Road(network=network, np_random=np.random.default_rng(0))
+    vehicle = PlanVehicle(road, np.array([0.0, 0.0]), 0.0, speed_mps, length_m=4.5, width_m=2.0, controller=config,
+                          exact=False, clock_s=0.0, dt_s=0.1)
+    t = np.arange(0.0, 8.05, 0.1)
+    angle = speed_mps * t / 3.4
+    vehicle.set_plan(Plan(t, 3.4 * np.sin(angle), 3.4 * (1.0 - np.cos(angle)), angle, np.full_like(t, speed_mps)))
+    xy = [vehicle.position.copy()]
+    for _ in range(steps):
+        vehicle.act()
+        vehicle.step(0.1)
+        xy.append(vehicle.position.copy())
+    return np.array(xy)
+
+
+def test_the_driven_path_bends_within_the_feasibility_limit_at_low_speed():
+    bounded = ControllerConfig()
+    unbounded = ControllerConfig(path_curvature_margin=1e6)  # only the steady-state steering bound
+    for speed_mps in (1.3, 2.0):
+        curvature = {}
+        for name, config in (("bounded", bounded), ("unbounded", unbounded)):
+            xy = _tight_turn_rollout(speed_mps, config)
+            kin = kinematics(xy[None], np.ones((1, len(xy)), bool), 0.1)
+            curvature[name] = float(np.nanmax(np.abs(kin.curvature_1pm)))
+        # a steering change alone bends the path past the limit at this speed: the bound keeps it inside
+        assert curvature["unbounded"] > WAYMAX_CURVATURE_LIMIT_1PM, (speed_mps, curvature)
+        assert curvature["bounded"] <= bounded.path_curvature_margin * bounded.max_curvature_1pm + 0.005, curvature
+
+
+def test_the_path_bend_bound_leaves_slow_and_gentle_steering_alone():
+    config = ControllerConfig()
+    # below the speed the feasibility metric measures at: unchanged
+    assert steering_within_path_bend(0.8, 0.0, 0.0, 0.5 * PATH_BEND_MIN_SPEED_MPS, 5.0, 0.1, config) == 0.8
+    # a course that stays within the allowed bend: unchanged
+    assert steering_within_path_bend(0.01, 0.0, 0.0, 10.0, 10.0, 0.1, config) == 0.01
+    # a big steering jump at 2 m/s: the new course (heading + slip angle) stays within the bend of the last one
+    steering = steering_within_path_bend(0.6, 0.0, 0.0, 2.0, 2.0, 0.1, config)
+    beta = np.arctan(0.5 * np.tan(steering))
+    assert 0.0 < steering < 0.6
+    assert abs(beta) <= config.path_curvature_margin * config.max_curvature_1pm * 2.0 * 0.1 + 1e-12
+    # and symmetric to the right
+    assert steering_within_path_bend(-0.6, 0.0, 0.0, 2.0, 2.0, 0.1, config) == -steering

@@ -34,6 +34,9 @@ class ControllerConfig:
     max_steering_rate_radps: how fast the front wheels turn. highway-env's bicycle model turns the
       velocity with the steering at once, so a steering jump is a kink in the path; bounded, a new
       plan is taken up smoothly.
+    path_curvature_margin: the share of max_curvature_1pm that the driven path may bend between two
+      steps (`steering_within_path_bend`): at low speed a change of steering alone bends it past the
+      steady-state bound.
     """
 
     lookahead_min_m: float = 3.0
@@ -44,6 +47,7 @@ class ControllerConfig:
     max_decel_mps2: float = 8.0
     max_curvature_1pm: float = 0.3
     max_steering_rate_radps: float = 0.5
+    path_curvature_margin: float = 0.95
 
 
 @dataclasses.dataclass(frozen=True)
@@ -199,3 +203,29 @@ def track(plan: Plan | PlanSamples, t_s: float, x_m: float, y_m: float, heading_
              + config.position_gain_1ps2 * along_error)
     accel = min(max(accel, -config.max_decel_mps2), config.max_accel_mps2)
     return Control(accel, steering, along_error, cross)
+
+
+# Below this speed the feasibility metric does not measure curvature (`metrics.compliance.kinematics`), and
+# the path bend is left to the steering-rate bound alone (a car pulling away may turn its wheels).
+PATH_BEND_MIN_SPEED_MPS = 1.0
+
+
+def steering_within_path_bend(steering_rad: float, heading_rad: float, last_course_rad: float,
+                              last_speed_mps: float, speed_mps: float, dt_s: float, config: ControllerConfig) -> float:
+    """`steering_rad`, bounded so that the path driven by highway-env's bicycle model bends by no more than
+    `path_curvature_margin * max_curvature_1pm` from the last step to the next.
+
+    The model moves the vehicle along its course, heading + slip angle (beta = arctan(tan(steering) / 2)),
+    so the course turns by the heading's own turn plus the change of beta: at speed v a steering change
+    bends the path by d(beta) / (v dt), which at a few m/s is more than the steady-state curvature the
+    steering bound allows (0.31 1/m at 1.3 m/s on a real turn). `last_course_rad` / `last_speed_mps`:
+    the course and speed of the last step; `heading_rad` / `speed_mps`: now. Unchanged below
+    PATH_BEND_MIN_SPEED_MPS (either step)."""
+    step_m = min(last_speed_mps, speed_mps) * dt_s
+    if step_m < PATH_BEND_MIN_SPEED_MPS * dt_s:
+        return steering_rad
+    bend = config.path_curvature_margin * config.max_curvature_1pm * step_m  # the course change allowed, rad
+    turn = math.atan2(math.sin(last_course_rad - heading_rad), math.cos(last_course_rad - heading_rad))
+    beta = math.atan(0.5 * math.tan(steering_rad))
+    bounded = min(max(beta, turn - bend), turn + bend)  # the course stays within `bend` of the last one
+    return steering_rad if bounded == beta else math.atan(2.0 * math.tan(bounded))

@@ -12,6 +12,8 @@ every lane of the network.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from highway_env.road.road import Road
 from highway_env.vehicle.kinematics import Vehicle
@@ -21,7 +23,7 @@ from m2i_sim.policies.external import ExternalPolicy
 from m2i_sim.policies.idm import bicycle_step
 from m2i_sim.policies.plan import Plan
 from m2i_sim.policies.route_tracking import RouteLanes, RouteProgress
-from m2i_sim.sim.controller import ControllerConfig, PlanSamples, track
+from m2i_sim.sim.controller import ControllerConfig, PlanSamples, steering_within_path_bend, track
 
 
 class PlanVehicle(Vehicle):
@@ -55,6 +57,7 @@ class PlanVehicle(Vehicle):
         self.plan: Plan | None = None
         self._samples: PlanSamples | None = None  # the plan as the controller reads it (made on first use)
         self.steering_rad: float | None = None  # the steering applied last (the rate bound starts from it)
+        self.last_course: tuple[float, float] | None = None  # (course rad, speed m/s) of the last model step
 
     def set_plan(self, plan: Plan) -> None:
         if plan is not self.plan:
@@ -87,6 +90,9 @@ class PlanVehicle(Vehicle):
         if self.steering_rad is not None:
             turn = self.controller.max_steering_rate_radps * self.dt_s
             steering = min(max(steering, self.steering_rad - turn), self.steering_rad + turn)
+        if self.last_course is not None:
+            steering = steering_within_path_bend(steering, float(self.heading), *self.last_course, float(self.speed),
+                                                 self.dt_s, self.controller)
         self.steering_rad = steering
         self.action = {"acceleration": accel, "steering": self.steering_rad}
 
@@ -101,6 +107,8 @@ class PlanVehicle(Vehicle):
         if self.crashed or self.impact is not None:  # never with collisions off; highway-env's own handling
             super().step(dt)
         else:
+            steering = float(self.action["steering"])
+            self.last_course = (float(self.heading) + math.atan(0.5 * math.tan(steering)), float(self.speed))
             bicycle_step(self, dt)
         self.speed = max(self.speed, 0.0)
         self.clock_s += dt
