@@ -82,7 +82,7 @@ def main() -> None:
     parser.add_argument("--policies", default="oracle,idm,cv,m2i")
     parser.add_argument("--horizon-s", type=float, default=8.0)
     parser.add_argument("--traffic", default="log", choices=["log", "idm", "oracle"])
-    parser.add_argument("--reactor", default=Reactor.PAPER.value, choices=[r.value for r in Reactor])
+    parser.add_argument("--reactor", default=Reactor.PLAN_AWARE.value, choices=[r.value for r in Reactor])
     parser.add_argument("--mode", default=ModeChoice.CLEAR_OF_PLANS.value,
                         choices=[ModeChoice.CLEAR_OF_PLANS.value, ModeChoice.MOST_LIKELY.value])
     parser.add_argument("--replan-hz", type=float, default=LearnedPolicyConfig.replan_hz)

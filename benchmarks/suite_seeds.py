@@ -1,6 +1,6 @@
 """The closed-loop suite over several seeds: the issue targets' mean and worst, and where the error is.
 
-    python benchmarks/suite_seeds.py --seeds 1 2 3 4 5 6 7 --out runs/suite_pa [--reactor plan_aware]
+    python benchmarks/suite_seeds.py --seeds 1 2 3 4 5 6 7 --out runs/suite_pa [--reactor paper]
         [--checkpoints DIR] [--mode most_likely] [--workers 2]
 
 runs `m2i-sim suite --seed S --policies m2i marginal --json OUT/seed_S.json` for each seed (a seed whose JSON
@@ -72,7 +72,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3, 4, 5, 6, 7])
     parser.add_argument("--out", type=Path, required=True, help="directory for the suite JSONs and summary.json")
-    parser.add_argument("--reactor", default="paper", choices=("paper", "plan_aware"))
+    parser.add_argument("--reactor", default="plan_aware", choices=("paper", "plan_aware"))
     parser.add_argument("--mode", default="clear_of_plans", choices=("clear_of_plans", "most_likely", "sample"))
     parser.add_argument("--checkpoints", type=Path, help="model directory (default: the shipped checkpoints)")
     parser.add_argument("--workers", type=int, default=2)

@@ -85,9 +85,9 @@ def _add_learned_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mode", default="clear_of_plans", choices=("clear_of_plans", "most_likely", "sample"),
                         help="which predicted mode a learned reactor drives: the most likely one clear of the "
                              "influencer's plan (default), the most likely, or one sampled (seeded)")
-    parser.add_argument("--reactor", default="paper", choices=("paper", "plan_aware"),
-                        help="m2i: the paper's relation gate + conditional predictor (default), or the plan-aware "
-                             "reactor model (reactor.pt), one forward per replan")
+    parser.add_argument("--reactor", default="plan_aware", choices=("paper", "plan_aware"),
+                        help="m2i: the plan-aware reactor model (reactor.pt), one forward per replan (default), or "
+                             "the paper's relation gate + conditional predictor")
     parser.add_argument("--no-relation-gate", action="store_true",
                         help="m2i --reactor paper: always condition on the influencer (skip the relation gate)")
     parser.add_argument("--no-leader-guard", action="store_true",

@@ -254,7 +254,9 @@ def test_without_reactor_pt_the_plan_aware_policy_refuses(without_reactor, scene
         without_reactor.responses([ConditionalQuery(scene, a, b, _future(scene, b))])
     with pytest.raises(CheckpointError, match="reactor.pt"):
         M2IReactorPolicy(without_reactor, LearnedPolicyConfig(reactor=Reactor.PLAN_AWARE))
-    M2IReactorPolicy(without_reactor)  # the default, the paper's reactor, needs no reactor.pt
+    with pytest.raises(CheckpointError, match="--reactor paper"):
+        M2IReactorPolicy(without_reactor)  # the default is the plan-aware reactor; the error says what else to use
+    M2IReactorPolicy(without_reactor, LearnedPolicyConfig(reactor=Reactor.PAPER))  # the paper's needs no reactor.pt
 
 
 def test_the_predictor_checks_the_reactor_arguments(without_reactor):

@@ -14,8 +14,10 @@ import shapely
 import m2i_sim
 from m2i_sim.errors import SpecError
 from m2i_sim.metrics.compliance import drivable_area, off_road
+from m2i_sim.policies.learned import LearnedPolicyConfig, Reactor
 from m2i_sim.policies.perturbations import HardBrake
 from m2i_sim.predict.m2i import M2IPredictor
+from m2i_sim.scenario.lane_graph import distances_to_polyline
 from m2i_sim.scenario.relation_labels import label_pair
 from m2i_sim.scenario.types import AgentType, RoadType
 from m2i_sim.sim.rollout import rollout
@@ -142,17 +144,26 @@ def test_every_vehicle_valid_now_has_a_route_its_log_follows(scene):
         assert scene.network.get_lane(candidate.spec.lanes[0]).length >= candidate.length_m - 2.0
 
 
-def test_idm_and_the_route_following_m2i_reactor_drive_a_real_scene(scenario):
+@pytest.mark.parametrize("reactor, max_ade_m", [(Reactor.PLAN_AWARE, 5.0), (Reactor.PAPER, 3.0)])
+def test_idm_and_the_route_following_m2i_reactor_drive_a_real_scene(scenario, reactor, max_ade_m):
     long_scene = scene_from_womd(scenario, horizon_s=8.0)
     area = scene_drivable_area(long_scene)
     idm = rollout(long_scene, make_policies(long_scene, PolicyKind.IDM))
     assert idm.policies[long_scene.reactor] == "idm" and np.isfinite(idm.tracks.xy_m[long_scene.reactor]).all()
-    m2i = rollout(long_scene, make_policies(long_scene, PolicyKind.M2I, predictor=M2IPredictor.from_checkpoints()))
+    m2i = rollout(long_scene, make_policies(long_scene, PolicyKind.M2I, predictor=M2IPredictor.from_checkpoints(),
+                                            learned=LearnedPolicyConfig(reactor=reactor)))
     reference = rollout(long_scene, make_policies(long_scene, PolicyKind.LOG))
     score = score_rollout(long_scene, m2i, reference, area)
     assert score.compliance.reactor_off_road_steps == 0
-    assert score.compliance.reactor_accel_ok and score.compliance.reactor_curvature_ok  # feasible
-    assert score.fidelity.ade_m < 3.0  # it keeps to the road its log drove (21.6 m before routes)
+    # feasible (the plan-aware reactor's turn at 1.3 m/s bent its path to 0.31 1/m before the controller bounded
+    # the bend of the driven path, not only the steering)
+    assert score.compliance.reactor_accel_ok and score.compliance.reactor_curvature_ok
+    # it keeps to the road its log drove (21.6 m ADE before routes): within a lane's half width of the logged path
+    ci, r = long_scene.current_index, long_scene.reactor
+    log_path = reference.tracks.xy_m[r, ci:]
+    assert distances_to_polyline(m2i.tracks.xy_m[r, ci:], log_path).max() < 1.5
+    # and along it not far from the log's timing (the plan-aware reactor, 4.2 m, brakes earlier than the log)
+    assert score.fidelity.ade_m < max_ade_m
 
 
 def test_scene_from_womd_puts_the_interacting_pair_in_charge(scenario, scene):

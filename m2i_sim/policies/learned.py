@@ -9,12 +9,11 @@ returns it as a `Plan`.
 
 The `m2i` reactor conditions on its influencer's current plan: the 80 future positions the plan
 says the influencer will take from now. Two reactors answer (`Reactor`):
-  - `PLAN_AWARE`: the plan-aware reactor model (`models/reactor.py`), one forward per replan,
+  - `PLAN_AWARE` (the default): the plan-aware reactor model (`models/reactor.py`), one forward per replan,
     conditioned on the plan in every case: it was trained to go first when the plan leaves room, to
-    yield when it does not, and to ignore a plan that does not touch it (not yet the default: it agrees
-    with the oracle more often on who passes first, but its trajectories are further from the oracle's;
-    README, Closed loop);
-  - `PAPER` (the default): the paper's models. By default the relation predictor runs first and decides whether to
+    yield when it does not, and to ignore a plan that does not touch it (it needs `reactor.pt` beside
+    the other checkpoints);
+  - `PAPER`: the paper's models. By default the relation predictor runs first and decides whether to
     condition at all (if it calls the pair NONE, or names this agent the influencer, the reactor falls
     back to its marginal prediction, as M2I does for a NONE or swapped relation), then the
     conditional predictor, which saw only reactors in training.
@@ -94,7 +93,7 @@ class LearnedPolicyConfig:
     replan_hz: replanning rate, 1 to 10 Hz (2 Hz: every 5 steps at 10 Hz).
     mode: which of the model's samples becomes the plan.
     seed: the generator for `ModeChoice.SAMPLE`.
-    reactor: m2i only: the paper's models (default) or the plan-aware reactor model.
+    reactor: m2i only: the plan-aware reactor model (default) or the paper's models.
     gate_by_relation: m2i with the paper's reactor only: run the relation predictor first and condition
       only when it names this agent's influencer as the influencer (else predict marginally).
     follow_route: where the agent has a known route, keep the model's progress over time (how far
@@ -114,7 +113,7 @@ class LearnedPolicyConfig:
     seed: int = 0
     gate_by_relation: bool = True
     follow_route: bool = True
-    reactor: Reactor = Reactor.PAPER
+    reactor: Reactor = Reactor.PLAN_AWARE
     route_choice: RouteChoice = RouteChoice.GIVEN
     clear_of_leaders: bool = True
 

@@ -12,8 +12,8 @@ what evaluation and the closed loop use. The lower-level steps (`relation_log_pr
 
 With a plan-aware reactor model (`reactor.pt`, `models/reactor.py`), `responses` answers "what does
 this agent do given the other's plan?" in one forward: the agent's samples and the pair's relation
-given the plan. The closed loop's m2i reactor asks that with `--reactor plan_aware`; the paper's three
-models stay for joint prediction and as the `paper` reactor (the default).
+given the plan. The closed loop's m2i reactor asks that by default (`--reactor plan_aware`); the paper's
+three models stay for joint prediction and as the `paper` reactor (`--reactor paper`).
 """
 
 from __future__ import annotations
