@@ -144,12 +144,16 @@ def test_every_vehicle_valid_now_has_a_route_its_log_follows(scene):
         assert scene.network.get_lane(candidate.spec.lanes[0]).length >= candidate.length_m - 2.0
 
 
-@pytest.mark.parametrize("reactor, max_ade_m", [(Reactor.PLAN_AWARE, 5.0), (Reactor.PAPER, 3.0)])
-def test_idm_and_the_route_following_m2i_reactor_drive_a_real_scene(scenario, reactor, max_ade_m):
+def test_idm_drives_a_real_scene(scenario):
     long_scene = scene_from_womd(scenario, horizon_s=8.0)
-    area = scene_drivable_area(long_scene)
     idm = rollout(long_scene, make_policies(long_scene, PolicyKind.IDM))
     assert idm.policies[long_scene.reactor] == "idm" and np.isfinite(idm.tracks.xy_m[long_scene.reactor]).all()
+
+
+@pytest.mark.parametrize("reactor, max_ade_m", [(Reactor.PLAN_AWARE, 5.0), (Reactor.PAPER, 3.0)])
+def test_the_route_following_m2i_reactor_drives_a_real_scene(scenario, reactor, max_ade_m):
+    long_scene = scene_from_womd(scenario, horizon_s=8.0)
+    area = scene_drivable_area(long_scene)
     m2i = rollout(long_scene, make_policies(long_scene, PolicyKind.M2I, predictor=M2IPredictor.from_checkpoints(),
                                             learned=LearnedPolicyConfig(reactor=reactor)))
     reference = rollout(long_scene, make_policies(long_scene, PolicyKind.LOG))

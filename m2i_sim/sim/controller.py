@@ -205,6 +205,11 @@ def track(plan: Plan | PlanSamples, t_s: float, x_m: float, y_m: float, heading_
     return Control(accel, steering, along_error, cross)
 
 
+def slip_angle_rad(steering_rad: float) -> float:
+    """highway-env's bicycle model: the slip angle beta = arctan(tan(steering) / 2) between heading and course."""
+    return math.atan(0.5 * math.tan(steering_rad))
+
+
 # Below this speed the feasibility metric does not measure curvature (`metrics.compliance.kinematics`), and
 # the path bend is left to the steering-rate bound alone (a car pulling away may turn its wheels).
 PATH_BEND_MIN_SPEED_MPS = 1.0
@@ -226,6 +231,6 @@ def steering_within_path_bend(steering_rad: float, heading_rad: float, last_cour
         return steering_rad
     bend = config.path_curvature_margin * config.max_curvature_1pm * step_m  # the course change allowed, rad
     turn = math.atan2(math.sin(last_course_rad - heading_rad), math.cos(last_course_rad - heading_rad))
-    beta = math.atan(0.5 * math.tan(steering_rad))
+    beta = slip_angle_rad(steering_rad)
     bounded = min(max(beta, turn - bend), turn + bend)  # the course stays within `bend` of the last one
     return steering_rad if bounded == beta else math.atan(2.0 * math.tan(bounded))

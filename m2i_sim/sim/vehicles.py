@@ -12,8 +12,6 @@ every lane of the network.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from highway_env.road.road import Road
 from highway_env.vehicle.kinematics import Vehicle
@@ -23,7 +21,7 @@ from m2i_sim.policies.external import ExternalPolicy
 from m2i_sim.policies.idm import bicycle_step
 from m2i_sim.policies.plan import Plan
 from m2i_sim.policies.route_tracking import RouteLanes, RouteProgress
-from m2i_sim.sim.controller import ControllerConfig, PlanSamples, steering_within_path_bend, track
+from m2i_sim.sim.controller import ControllerConfig, PlanSamples, slip_angle_rad, steering_within_path_bend, track
 
 
 class PlanVehicle(Vehicle):
@@ -107,8 +105,7 @@ class PlanVehicle(Vehicle):
         if self.crashed or self.impact is not None:  # never with collisions off; highway-env's own handling
             super().step(dt)
         else:
-            steering = float(self.action["steering"])
-            self.last_course = (float(self.heading) + math.atan(0.5 * math.tan(steering)), float(self.speed))
+            self.last_course = (float(self.heading) + slip_angle_rad(float(self.action["steering"])), float(self.speed))
             bicycle_step(self, dt)
         self.speed = max(self.speed, 0.0)
         self.clock_s += dt
