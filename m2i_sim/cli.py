@@ -233,7 +233,7 @@ def _train_config(args: argparse.Namespace):
     from m2i_sim.training.config import TrainConfig
 
     overrides = {name: getattr(args, name) for name in ("epochs", "num_workers", "max_samples", "seed", "lr",
-                                                         "goal_conflict_weight")
+                                                         "goal_conflict_weight", "relation_future_weight")
                  if getattr(args, name, None) is not None}
     for flag in ("relation_both_orders", "relation_pair_features", "goal_plan_features", "speed_anchored_completion"):
         if getattr(args, flag, False):
@@ -340,6 +340,9 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--goal-conflict-weight", type=float, metavar="W",
                        help="reactor: weight of the loss term that keeps the goal scorer's probability off goals "
                             "whose trajectories run into the other agent's plan (default 0: none)")
+    train.add_argument("--relation-future-weight", type=float, metavar="W",
+                       help="relation: weight of an auxiliary loss that regresses both agents' positions at 1 .. 8 s "
+                            "from the relation head (the ingredients of the label; training only; default 0: none)")
     train.add_argument("--feature-cache", type=Path, metavar="DIR",
                        help="read the samples from memory-mapped caches in DIR (built there on first use, reused "
                             "after; a cache of another dataset or feature config is an error)")

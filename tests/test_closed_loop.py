@@ -281,7 +281,7 @@ def test_a_predicted_cycle_is_broken_at_its_weakest_edge(predictor, monkeypatch)
     reacts to it, and the lead (the scripted influencer) has no influencer."""
     edges = {(2, 1): 0.9, (1, 0): 0.8, (0, 2): 0.6}
 
-    def scripted_log_probs(items, bases=None):
+    def scripted_log_probs(items, bases=None, both_orders=True):
         rows = []
         for _, (first, second) in items:
             if (first, second) in edges:

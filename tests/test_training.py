@@ -23,7 +23,8 @@ from m2i_sim.scenario.types import RelationLabel
 from m2i_sim.training import (TrainConfig, build_samples, collate_fn_for, feature_config_for,
                               feature_config_from_dict, feature_config_to_dict, fit, model_config_for,
                               new_model, train_kind)
-from m2i_sim.training.train_all import SHIPPED_GOAL_CONFLICT_WEIGHT, ship_checkpoints, train_all
+from m2i_sim.training.train_all import (SHIPPED_GOAL_CONFLICT_WEIGHT, SHIPPED_RELATION_FUTURE_WEIGHT,
+                                        ship_checkpoints, train_all)
 
 EPISODES, SEED = 20, 0
 
@@ -214,6 +215,10 @@ def test_train_all_end_to_end_and_ship(tmp_path, dataset, capsys):
     assert reactor_meta["extra"]["train_config"]["goal_conflict_weight"] == SHIPPED_GOAL_CONFLICT_WEIGHT > 0
     assert "head.plan_goal.weight" in reactor_meta["extra"]["init_from"]["fresh_parameters"]
     assert json.loads((out / "train_all.json").read_text())["samples"]["joint"]["train"] == 2
+    # the shipped relation model's options: both orders, and the auxiliary future head
+    relation_meta = load_checkpoint(out / "checkpoints" / "relation.pt", expected_kind="relation")[1]
+    assert relation_meta["extra"]["train_config"]["relation_both_orders"]
+    assert relation_meta["config"].relation_future_weight == SHIPPED_RELATION_FUTURE_WEIGHT > 0
     for kind in kinds:
         load_checkpoint(out / "checkpoints" / f"{kind}.pt", expected_kind=kind)
         assert (ship / f"{kind}.pt").is_file()

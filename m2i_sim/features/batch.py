@@ -39,6 +39,10 @@ class FeatureBatch:
       pair_features:  (B, F) float32, `pair_geometry.pair_features` of the sample's ordered pair (agent, other)
                       when the feature config has `relation_pair_features` (zeros otherwise, and for a
                       sample without an other agent). Left out (None) it is filled with zeros.
+      other_future_m: (B, T_f, 2) float32, the other agent's ground-truth future in this agent's frame when the
+                      feature config has `relation_other_future` (a training target of the relation model's
+                      auxiliary head, never an input); zeros otherwise. Left out (None): zeros.
+      other_future_valid: (B, T_f) bool, with `other_future_m` (left out: all False).
     """
 
     vectors: np.ndarray
@@ -55,10 +59,18 @@ class FeatureBatch:
     influencer_future_m: np.ndarray
     has_influencer: np.ndarray
     pair_features: np.ndarray | None = None
+    other_future_m: np.ndarray | None = None
+    other_future_valid: np.ndarray | None = None
 
     def __post_init__(self) -> None:
-        if self.pair_features is None:  # a batch built without them: zeros, so every batch has the field
+        # fields a batch may be built without: zeros (and False), so every batch has them
+        if self.pair_features is None:
             object.__setattr__(self, "pair_features", np.zeros((self.size, NUM_PAIR_FEATURES), np.float32))
+        steps = self.future_m.shape[1]
+        if self.other_future_m is None:
+            object.__setattr__(self, "other_future_m", np.zeros((self.size, steps, 2), np.float32))
+        if self.other_future_valid is None:
+            object.__setattr__(self, "other_future_valid", np.zeros((self.size, steps), bool))
 
     @property
     def size(self) -> int:

@@ -51,6 +51,10 @@ class AgentSample:
       scenario_id, agent, other: where the sample came from.
       pair_features:  (F,) float32 `pair_geometry.pair_features(scene, agent, other)` when the config has
                       `relation_pair_features` and the sample an `other`, else None (collate: zeros).
+      other_future_m: (T_f, 2) float32 ground-truth future of `other` in this frame (zeros where not valid) when
+                      the config has `relation_other_future` and the sample an `other`, else None: a target of
+                      the relation model's auxiliary head, never an input.
+      other_future_valid: (T_f,) bool, with `other_future_m`.
     """
 
     vectors: np.ndarray
@@ -70,6 +74,8 @@ class AgentSample:
     agent: int
     other: int | None
     pair_features: np.ndarray | None = None
+    other_future_m: np.ndarray | None = None
+    other_future_valid: np.ndarray | None = None
 
 
 def _check_index(name: str, value: object, num_agents: int) -> int:
@@ -135,10 +141,10 @@ def build_sample(scene: Scenario, agent: int, config: FeatureConfig, *,
 
 
 def _base_config(config: FeatureConfig) -> FeatureConfig:
-    """`config` without what `SampleBase.sample` adds (conditioning, pair features)."""
-    if not config.conditional and not config.relation_pair_features:
+    """`config` without what `SampleBase.sample` adds (conditioning, pair features, the other's future)."""
+    if not config.conditional and not config.relation_pair_features and not config.relation_other_future:
         return config
-    return dataclasses.replace(config, conditional=False, relation_pair_features=False)
+    return dataclasses.replace(config, conditional=False, relation_pair_features=False, relation_other_future=False)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -146,12 +152,13 @@ class SampleBase:
     """Everything of an `AgentSample` of (scene, agent, other) but the influencer-future conditioning.
 
     `prepare_sample` makes it; `sample` finishes it, for its own config or for the same config with
-    `conditional` or `relation_pair_features` set (the relation and the conditional model of M2I read the
-    same target agent of the same window, so a closed-loop replan builds the geometry once for both).
+    `conditional`, `relation_pair_features` or `relation_other_future` set (the relation and the conditional
+    model of M2I read the same target agent of the same window, so a closed-loop replan builds the geometry
+    once for both).
     Arrays are read, never written, by `sample`.
     """
 
-    config: FeatureConfig  # neither conditional nor with pair features: `sample` accepts it or it with those set
+    config: FeatureConfig  # none of what `sample` adds: `sample` accepts it or it with those set
     scene: Scenario
     agent: int
     other: int | None
@@ -172,7 +179,7 @@ class SampleBase:
 
     def fits(self, config: FeatureConfig) -> bool:
         """Whether `sample` can finish this base for `config` (the same sizes, conditional or not, with
-        pair features or not)."""
+        pair features or the other's future or not)."""
         return _base_config(config) == self.config
 
     def sample(self, config: FeatureConfig, *, influencer_future_xy_m: np.ndarray | None = None,
@@ -180,7 +187,8 @@ class SampleBase:
         """The `AgentSample` for `config` (arguments as `build_sample`)."""
         if not self.fits(config):
             raise SpecError(f"config: this sample base was prepared for {self.config}, which differs from "
-                            f"{config} in more than `conditional` and `relation_pair_features`")
+                            f"{config} in more than `conditional`, `relation_pair_features` and "
+                            f"`relation_other_future`")
         has_influencer = influencer_future_xy_m is not None
         if has_influencer and not config.conditional:
             raise ScenarioError("influencer_future_xy_m: given, but FeatureConfig.conditional is False")
@@ -218,13 +226,17 @@ class SampleBase:
         pair = None
         if config.relation_pair_features and other is not None:  # the same call for dataset and live windows
             pair = pair_features(self.scene, self.agent, other).astype(np.float32)  # (F,)
+        other_future = other_valid = None
+        if config.relation_other_future and other is not None:
+            other_future, other_valid = _future_in_frame(self.scene, other, self.frame)  # (80, 2), (80,)
         return AgentSample(
             vectors=vectors, vector_mask=vector_mask, polyline_agent=np.asarray(owners, np.int64), raster=raster,
             goals_m=self.goals_m, speed_mps=float(tracks.speed_mps[self.agent, now]), future_m=self.future_m,
             future_valid=self.future_valid, goal_target=self.goal_target,
             relation_label=_relation_label(self.scene, self.agent, other),
             influencer_future_m=influencer_local.astype(np.float32), has_influencer=has_influencer, frame=self.frame,
-            scenario_id=self.scene.scenario_id, agent=self.agent, other=other, pair_features=pair)
+            scenario_id=self.scene.scenario_id, agent=self.agent, other=other, pair_features=pair,
+            other_future_m=other_future, other_future_valid=other_valid)
 
 
 def prepare_sample(scene: Scenario, agent: int, config: FeatureConfig, *, other: int | None = None) -> SampleBase:
@@ -281,12 +293,7 @@ def prepare_sample(scene: Scenario, agent: int, config: FeatureConfig, *, other:
 
     # --- goals and ground truth
     goals = goal_candidates(scene.road, frame, config)  # (G_s, 2)
-    future_steps = np.arange(now + 1, now + 1 + NUM_FUTURE_STEPS)  # (80,)
-    in_scene = future_steps < tracks.num_steps
-    fs = np.where(in_scene, future_steps, 0)
-    future_valid = in_scene & tracks.valid[agent, fs]  # (80,)
-    future = frame.points_to_local(np.stack([tracks.x_m[agent, fs], tracks.y_m[agent, fs]], -1))  # (80, 2)
-    future = np.where(future_valid[:, None], future, 0.0)
+    future, future_valid = _future_in_frame(scene, agent, frame)  # (80, 2), (80,)
     goal_target = nearest_goal(goals, future[np.flatnonzero(future_valid)[-1]]) if future_valid.any() else -1
 
     return SampleBase(
@@ -294,7 +301,19 @@ def prepare_sample(scene: Scenario, agent: int, config: FeatureConfig, *, other:
         pair_vectors=agent_vectors[rows], pair_mask=agent_mask[rows], pair_owners=tuple(candidates[rows].tolist()),
         context_vectors=agent_vectors[context], context_mask=agent_mask[context], context_owners=candidates[context],
         road_vectors=road_vectors[order], road_mask=road_mask[order], scene_raster=scene_raster,
-        goals_m=goals, future_m=future.astype(np.float32), future_valid=future_valid, goal_target=goal_target)
+        goals_m=goals, future_m=future, future_valid=future_valid, goal_target=goal_target)
+
+
+def _future_in_frame(scene: Scenario, agent: int, frame: AgentFrame) -> tuple[np.ndarray, np.ndarray]:
+    """The agent's ground-truth future (steps current+1 .. current+80) in `frame` -> ((80, 2) float32, zeros
+    where not valid; (80,) bool valid)."""
+    tracks, now = scene.tracks, int(scene.current_index)
+    future_steps = np.arange(now + 1, now + 1 + NUM_FUTURE_STEPS)  # (80,)
+    in_scene = future_steps < tracks.num_steps
+    fs = np.where(in_scene, future_steps, 0)
+    valid = in_scene & tracks.valid[agent, fs]  # (80,)
+    future = frame.points_to_local(np.stack([tracks.x_m[agent, fs], tracks.y_m[agent, fs]], -1))  # (80, 2)
+    return np.where(valid[:, None], future, 0.0).astype(np.float32), valid
 
 
 def _relation_label(scene: Scenario, agent: int, other: int | None) -> int:
@@ -316,6 +335,8 @@ def collate(samples: Sequence[AgentSample], config: FeatureConfig) -> FeatureBat
     goal_mask = np.zeros((B, G), bool)
     raster = np.zeros((B, *raster_shape), np.float32)
     pair = np.zeros((B, NUM_PAIR_FEATURES), np.float32)
+    other_future = np.zeros((B, NUM_FUTURE_STEPS, 2), np.float32)
+    other_valid = np.zeros((B, NUM_FUTURE_STEPS), bool)
     for b, s in enumerate(samples):
         p, v = s.vectors.shape[:2]
         if p > P or v != V or s.raster.shape != raster_shape or len(s.goals_m) > G:
@@ -332,6 +353,9 @@ def collate(samples: Sequence[AgentSample], config: FeatureConfig) -> FeatureBat
                 raise SpecError(f"samples[{b}].pair_features: expected shape ({NUM_PAIR_FEATURES},), "
                                 f"got {s.pair_features.shape}")
             pair[b] = s.pair_features
+        if config.relation_other_future and s.other_future_m is not None:
+            other_future[b] = s.other_future_m
+            other_valid[b] = s.other_future_valid
     return FeatureBatch(
         vectors=vectors,  # (B, P, V, C)
         vector_mask=vector_mask,  # (B, P, V)
@@ -347,4 +371,6 @@ def collate(samples: Sequence[AgentSample], config: FeatureConfig) -> FeatureBat
         influencer_future_m=np.stack([s.influencer_future_m for s in samples]),  # (B, T_f, 2)
         has_influencer=np.array([s.has_influencer for s in samples], bool),  # (B,)
         pair_features=pair,  # (B, F)
+        other_future_m=other_future,  # (B, T_f, 2)
+        other_future_valid=other_valid,  # (B, T_f)
     )

@@ -55,6 +55,9 @@ class FeatureConfig(NamedPresets):
         ordered pair, `pair_geometry.pair_features(scene, agent, other)` (lane paths and where they meet,
         arc length and time to it, constant-velocity closest approach, kinematics; from the history and
         the map only), for the relation model (issue 14). Off by default: the shipped models read none.
+      relation_other_future: whether a sample with an `other` agent also carries that agent's ground-truth
+        future in this sample's frame (`AgentSample.other_future_m`): a training TARGET of the relation
+        model's auxiliary head (`ModelConfig.relation_future_weight`), never an input. Off by default.
     """
 
     radius_m: float = 60.0
@@ -71,6 +74,7 @@ class FeatureConfig(NamedPresets):
     max_goals: int = 1600  # 1 m lane points reach ~190 m ahead: the end of a fast 8 s cut-in
     conditional: bool = False
     relation_pair_features: bool = False
+    relation_other_future: bool = False
 
     def __post_init__(self) -> None:
         def check(ok: bool, field: str, why: str) -> None:
@@ -93,6 +97,7 @@ class FeatureConfig(NamedPresets):
         check(self.goal_behind_m >= 0, "goal_behind_m", "must be non-negative")
         check(self.max_goals >= 1, "max_goals", "must be at least 1")
         check(isinstance(self.relation_pair_features, bool), "relation_pair_features", "must be a bool")
+        check(isinstance(self.relation_other_future, bool), "relation_other_future", "must be a bool")
 
     @classmethod
     def preset_fields(cls, preset: Preset) -> Mapping[str, Any]:

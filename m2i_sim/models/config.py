@@ -49,6 +49,10 @@ class ModelConfig(NamedPresets):
     # the relation head also reads an embedding of `FeatureBatch.pair_features` (the features must come
     # from a FeatureConfig with relation_pair_features); off in every checkpoint saved before it existed
     relation_pair_features: bool = False
+    # weight of the relation model's auxiliary loss: regress both agents' positions at 1 .. 8 s from the head's hidden
+    # layer (`predictors.RelationPredictor`; the features must come from a FeatureConfig with
+    # relation_other_future); 0: no such head (every checkpoint saved before it existed)
+    relation_future_weight: float = 0.0
     # every goal candidate also reads where it lies relative to the other agent's plan
     # (`dense_tnt.plan_goal_features`; the plan-aware reactor's option); off in every checkpoint saved before it
     goal_plan_features: bool = False
@@ -80,6 +84,10 @@ class ModelConfig(NamedPresets):
         for flag in ("relation_pair_features", "goal_plan_features", "speed_anchored_completion"):
             if not isinstance(getattr(self, flag), bool):
                 raise SpecError(f"ModelConfig.{flag}: expected a bool, got {getattr(self, flag)!r}")
+        if isinstance(self.relation_future_weight, bool) or not (
+                isinstance(self.relation_future_weight, (int, float)) and self.relation_future_weight >= 0):
+            raise SpecError(f"ModelConfig.relation_future_weight: expected a number >= 0, got "
+                            f"{self.relation_future_weight!r}")
         if self.raster_backbone not in RASTER_BACKBONES:
             raise SpecError(f"ModelConfig.raster_backbone: expected one of {RASTER_BACKBONES}, "
                             f"got {self.raster_backbone!r}")

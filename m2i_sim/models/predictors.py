@@ -37,8 +37,9 @@ from m2i_sim.models.encoder import ContextEncoder
 
 Batch = Union[FeatureBatch, dict[str, torch.Tensor]]
 
-_FLOAT = ("vectors", "raster", "goals_m", "speed_mps", "future_m", "influencer_future_m", "pair_features")
-_BOOL = ("vector_mask", "polyline_mask", "goal_mask", "future_valid", "has_influencer")
+_FLOAT = ("vectors", "raster", "goals_m", "speed_mps", "future_m", "influencer_future_m", "pair_features",
+          "other_future_m")
+_BOOL = ("vector_mask", "polyline_mask", "goal_mask", "future_valid", "has_influencer", "other_future_valid")
 _INT = ("goal_target", "relation_label")
 
 
@@ -60,7 +61,7 @@ def check_batch(batch: FeatureBatch, config: ModelConfig) -> None:
     expected = {"vector_mask": (B, P, V), "polyline_mask": (B, P), "raster": (B, R, S, S), "goal_mask": (B, G),
                 "speed_mps": (B,), "future_m": (B, T, 2), "future_valid": (B, T), "goal_target": (B,),
                 "relation_label": (B,), "influencer_future_m": (B, T, 2), "has_influencer": (B,),
-                "pair_features": (B, NUM_PAIR_FEATURES)}
+                "pair_features": (B, NUM_PAIR_FEATURES), "other_future_m": (B, T, 2), "other_future_valid": (B, T)}
     for field, shape in expected.items():
         value = getattr(batch, field)
         if value.shape != shape:
@@ -142,8 +143,18 @@ def standardise_pair_features(features: torch.Tensor) -> torch.Tensor:
     return torch.sign(features) * torch.log1p(features.abs())
 
 
+# the relation model's auxiliary target (`ModelConfig.relation_future_weight`): both agents' positions every second
+FUTURE_TARGET_STEPS = tuple(range(9, 80, 10))  # K = 8 future steps: 1 s .. 8 s at 10 Hz
+FUTURE_TARGET_SCALE_M = 10.0  # positions are regressed in units of this
+FUTURE_TARGET_BETA = 0.1  # smooth-L1 turns from quadratic to linear at 0.1 units = 1 m
+
+
 class RelationPredictor(_Predictor):
-    """Relation of the sample's ordered pair: logits over `RelationLabel` (FIRST, SECOND influences, NONE)."""
+    """Relation of the sample's ordered pair: logits over `RelationLabel` (FIRST, SECOND influences, NONE).
+
+    With `config.relation_future_weight` > 0 the head's hidden layer also regresses where both agents are at
+    1, 2, ..., 8 s (the ingredients of the label: who gets where, when), an auxiliary training loss only;
+    `forward` and `predict` return the relation logits either way."""
 
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
@@ -161,24 +172,46 @@ class RelationPredictor(_Predictor):
         self.head = nn.Sequential(nn.Linear(inputs * config.hidden, config.relation_hidden),
                                   nn.LayerNorm(config.relation_hidden), nn.ReLU(),
                                   nn.Linear(config.relation_hidden, 3))
+        if config.relation_future_weight > 0:  # only then does the module exist, so older checkpoints load
+            self.future_head = nn.Linear(config.relation_hidden, 2 * len(FUTURE_TARGET_STEPS) * 2)
 
-    def forward(self, batch: Batch) -> torch.Tensor:
-        t = self._tensors(batch)
+    def _hidden(self, t: dict[str, torch.Tensor]) -> torch.Tensor:
         context, polylines, _ = self.encoder(t)  # (B, H), (B, P, H)
         other = polylines[:, 1] if polylines.shape[1] > 1 else torch.zeros_like(context)  # (B, H)
         parts = [context, other]
         if self.config.relation_pair_features:
             parts.append(self.pair_embedding(standardise_pair_features(t["pair_features"])))  # (B, H)
-        return self.head(torch.cat(parts, dim=-1))  # (B, 3)
+        return self.head[:-1](torch.cat(parts, dim=-1))  # (B, relation_hidden)
+
+    def forward(self, batch: Batch) -> torch.Tensor:
+        return self.head[-1](self._hidden(self._tensors(batch)))  # (B, 3)
 
     def loss(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
         t = self._tensors(batch)
-        logits = self(t)  # (B, 3)
+        hidden = self._hidden(t)  # (B, relation_hidden)
+        logits = self.head[-1](hidden)  # (B, 3)
         label = t["relation_label"]
         known = label >= 0
         loss = F.cross_entropy(logits, label, ignore_index=-1) if bool(known.any()) else logits.sum() * 0.0
         accuracy = ((logits.argmax(dim=1) == label) & known).sum() / known.sum().clamp(min=1)
-        return loss, {"loss": float(loss.detach()), "relation_accuracy": float(accuracy)}
+        stats = {"relation_accuracy": float(accuracy)}
+        if self.config.relation_future_weight > 0:
+            future = self._future_loss(hidden, t)
+            stats["future_loss"] = float(future.detach())
+            loss = loss + self.config.relation_future_weight * future
+        stats["loss"] = float(loss.detach())
+        return loss, stats
+
+    def _future_loss(self, hidden: torch.Tensor, t: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Masked smooth-L1 of both agents' positions at `FUTURE_TARGET_STEPS`, in `FUTURE_TARGET_SCALE_M` units."""
+        steps = list(FUTURE_TARGET_STEPS)
+        K = len(steps)
+        predicted = self.future_head(hidden).view(-1, 2, K, 2)  # (B, 2, K, 2): agent, other
+        target = torch.stack([t["future_m"][:, steps], t["other_future_m"][:, steps]], 1)  # (B, 2, K, 2)
+        valid = torch.stack([t["future_valid"][:, steps], t["other_future_valid"][:, steps]], 1)  # (B, 2, K)
+        error = F.smooth_l1_loss(predicted, target / FUTURE_TARGET_SCALE_M, beta=FUTURE_TARGET_BETA,
+                                 reduction="none").sum(-1)  # (B, 2, K)
+        return (error * valid).sum() / valid.sum().clamp(min=1)
 
     @torch.inference_mode()
     def predict(self, batch: Batch) -> torch.Tensor:

@@ -56,6 +56,8 @@ LEADER_LATERAL_M = 1.5
 LEADER_AHEAD_M = 80.0
 LEADER_HEADING_RAD = np.pi / 4
 STANDING_MPS = 1.0
+GATE_BOTH_ORDERS = False  # the paper reactor's relation gate reads the pair from the reactor's side only: the
+# other order needs its own features every replan (`M2IPredictor.relation_log_probs(both_orders=...)`)
 
 
 class ModeChoice(enum.Enum):
@@ -419,7 +421,8 @@ class M2IReactorPolicy(LearnedPolicy):
             return PlanQuery(self._conditional_query(obs, scene, influencer, base)), debug
         if self.config.gate_by_relation:
             if relation_log_probs is None:
-                relation_log_probs = self.predictor.relation_log_probs([(scene, (self.agent, influencer))])[0]
+                relation_log_probs = self.predictor.relation_log_probs([(scene, (self.agent, influencer))],
+                                                                       both_orders=GATE_BOTH_ORDERS)[0]
             relation = Relation.from_label(RelationLabel(int(np.argmax(relation_log_probs))), self.agent, influencer)
             debug["relation"] = str(relation)
             debug["relation_log_probs"] = relation_log_probs
@@ -464,7 +467,9 @@ def act_batched(items: Sequence[tuple[LearnedPolicy, Observation]]) -> list[Poli
         window, (agent, other) = asks[i]
         bases[i] = prepare_sample(window, agent, predictor.relation_features, other=other)
     relation_lp: list[np.ndarray | None] = [None] * len(items)
-    for i, lp in zip(gated, predictor.relation_log_probs([asks[i] for i in gated], [bases[i] for i in gated])):
+    gate = predictor.relation_log_probs([asks[i] for i in gated], [bases[i] for i in gated],
+                                        both_orders=GATE_BOTH_ORDERS)
+    for i, lp in zip(gated, gate):
         relation_lp[i] = lp
     queries = [policy.query(obs, relation_lp[i], asks[i][0] if asks[i] is not None else None,  # type: ignore[attr-defined]
                             bases[i]) for i, (policy, obs) in enumerate(items)]

@@ -12,6 +12,8 @@ checkpoints live in `DEFAULT_CHECKPOINT_DIR`.
 
 from __future__ import annotations
 
+import dataclasses
+
 from pathlib import Path
 from typing import Any
 
@@ -57,6 +59,8 @@ def load_model_and_features(path: Path, kind: ModelKind, map_location: str = "cp
     try:
         features = feature_config_from_dict(extra["feature_config"])
         check_model_features(meta["config"], features, "config", conditional)
+        # the other agent's future is a training target of the relation model only: inference does not build it
+        features = dataclasses.replace(features, relation_other_future=False)
     except SpecError as error:
         raise CheckpointError(f"{path}: {error}") from error
     return model, features, meta

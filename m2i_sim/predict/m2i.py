@@ -238,9 +238,16 @@ class M2IPredictor:
     # ------------------------------------------------------------------ the steps, batched
     @torch.inference_mode()
     def relation_log_probs(self, items: Sequence[tuple[Scenario, Pair]],
-                           bases: Sequence[SampleBase | None] | None = None) -> np.ndarray:
+                           bases: Sequence[SampleBase | None] | None = None, *,
+                           both_orders: bool = True) -> np.ndarray:
         """(B, 3) log-probs over `RelationLabel` of each ordered pair (one relation forward per max_batch);
-        `bases`, optional, one per item: `prepare_sample(scene, first, ..., other=second)` already made."""
+        `bases`, optional, one per item: `prepare_sample(scene, first, ..., other=second)` already made.
+
+        `both_orders`: the model also reads each pair from its second agent (its own agent-centric sample, the
+        FIRST and SECOND log-probs swapped back) and the two views' log-probs are summed and renormalised, a
+        product of the two; on 1,000 held-out scenes this lifts the shipped model's accuracy from 0.654 to 0.687
+        (README, Measured). False: the first agent's view only, half the features and forwards (the paper
+        reactor's closed-loop gate)."""
         if not items:
             return np.zeros((0, 3))
         bases = list(bases) if bases is not None else [None] * len(items)
@@ -248,11 +255,20 @@ class M2IPredictor:
             raise SpecError(f"bases: expected {len(items)} entries (one per item), got {len(bases)}")
         samples = [sample_of(base, scene, first, self.relation_features, second)
                    for base, (scene, (first, second)) in zip(bases, items)]
+        if both_orders:
+            samples += [sample_of(None, scene, second, self.relation_features, first)
+                        for scene, (first, second) in items]
         out = []
         for start in range(0, len(samples), self.max_batch):
             batch = collate(samples[start:start + self.max_batch], self.relation_features)
             out.append(self.relation_model.predict(batch).detach().cpu().numpy().astype(np.float64))  # (B, 3)
-        return np.concatenate(out)
+        log_probs = np.concatenate(out)  # (B, 3), or (2B, 3) with both orders
+        if not both_orders:
+            return log_probs
+        forward, reverse = log_probs[:len(items)], log_probs[len(items):]
+        swapped = reverse[:, [RelationLabel.SECOND_INFLUENCES, RelationLabel.FIRST_INFLUENCES, RelationLabel.NONE]]
+        joint = forward + swapped  # (B, 3)
+        return joint - np.logaddexp.reduce(joint, axis=1, keepdims=True)
 
     def marginals(self, queries: Sequence[MarginalQuery]) -> list[AgentPrediction]:
         """N marginal samples per query, scene frame (one marginal forward per max_batch)."""

@@ -51,6 +51,9 @@ class TrainConfig(NamedPresets):
       goal_conflict_weight: reactor kind only: the weight of the loss term that teaches the goal scorer to keep
         its probability off goals whose trajectories run into the plan (`models.reactor.ReactorPredictor`);
         0: no such term.
+      relation_future_weight: relation kind only: the weight of the relation model's auxiliary loss, both agents'
+        positions at 1 .. 8 s regressed from its head (`ModelConfig.relation_future_weight`; the samples then carry
+        the other agent's future, `FeatureConfig.relation_other_future`); 0: none.
     """
 
     epochs: int = 8
@@ -66,6 +69,7 @@ class TrainConfig(NamedPresets):
     goal_plan_features: bool = False
     speed_anchored_completion: bool = False
     goal_conflict_weight: float = 0.0
+    relation_future_weight: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("epochs", "batch_size", "lr_decay_every_epochs", "num_workers"):
@@ -81,10 +85,10 @@ class TrainConfig(NamedPresets):
             raise SpecError(f"TrainConfig.lr: expected > 0, got {self.lr!r}")
         if not (isinstance(self.lr_decay_factor, (int, float)) and 0 < self.lr_decay_factor <= 1):
             raise SpecError(f"TrainConfig.lr_decay_factor: expected in (0, 1], got {self.lr_decay_factor!r}")
-        if isinstance(self.goal_conflict_weight, bool) or not (isinstance(self.goal_conflict_weight, (int, float))
-                                                               and self.goal_conflict_weight >= 0):
-            raise SpecError(f"TrainConfig.goal_conflict_weight: expected a number >= 0, got "
-                            f"{self.goal_conflict_weight!r}")
+        for name in ("goal_conflict_weight", "relation_future_weight"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not (isinstance(value, (int, float)) and value >= 0):
+                raise SpecError(f"TrainConfig.{name}: expected a number >= 0, got {value!r}")
         if self.max_samples is not None and (isinstance(self.max_samples, bool)
                                              or not isinstance(self.max_samples, int) or self.max_samples < 1):
             raise SpecError(f"TrainConfig.max_samples: expected None or a positive int, got {self.max_samples!r}")
@@ -110,8 +114,9 @@ class TrainConfig(NamedPresets):
 
 _OPTIONAL_FLAGS = ("relation_both_orders", "relation_pair_features", "goal_plan_features",
                    "speed_anchored_completion")  # TrainConfig flags added later
-_OPTIONAL_FIELDS = (*_OPTIONAL_FLAGS, "goal_conflict_weight")  # every TrainConfig field added later
-_OPTIONAL_FEATURE_FIELDS = ("relation_pair_features",)  # FeatureConfig fields added later (default False)
+# every TrainConfig field added later
+_OPTIONAL_FIELDS = (*_OPTIONAL_FLAGS, "goal_conflict_weight", "relation_future_weight")
+_OPTIONAL_FEATURE_FIELDS = ("relation_pair_features", "relation_other_future")  # FeatureConfig fields added later
 
 
 def feature_config_to_dict(config: FeatureConfig) -> dict[str, Any]:

@@ -13,7 +13,9 @@ per goal; scenario ids: one byte per row) is concatenated over samples, with an 
 length rows + 1, so that sample i owns `flat[offsets[i]:offsets[i + 1]]`. Rasters (0/1 uint8) are
 bit-packed along their last axis (`np.packbits`, 8x smaller). Scalars keep their exact values: speeds
 and frames as float64, indices as int64, `other` = -1 for None. `pair_features` has F columns when the
-feature config has `relation_pair_features` (every sample then has an `other`), none otherwise.
+feature config has `relation_pair_features` (every sample then has an `other`), none otherwise;
+`other_future_m` and `other_future_valid` have T_f rows per sample when it has `relation_other_future`
+(zeros and False for a sample without an `other`), none otherwise.
 
 `write_cache` appends the arrays chunk by chunk, hashing them as they are written, and writes
 `cache.json` last; `feature_cache.py` builds a cache in a temporary directory and renames it into
@@ -48,7 +50,7 @@ from m2i_sim.scenario.types import NUM_FUTURE_STEPS
 from m2i_sim.training.samples import check_kind
 
 FORMAT_NAME = "m2i_sim.feature_cache"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: other_future_m, other_future_valid
 MANIFEST_NAME = "cache.json"
 _HASH_BLOCK_BYTES = 1 << 24
 NO_OTHER = -1  # `other` of a sample without one
@@ -82,6 +84,14 @@ def _pair_features_shape(config: FeatureConfig) -> tuple[int, ...]:
     return (NUM_PAIR_FEATURES if config.relation_pair_features else 0,)
 
 
+def _other_future_shape(config: FeatureConfig) -> tuple[int, ...]:
+    return (NUM_FUTURE_STEPS if config.relation_other_future else 0, 2)
+
+
+def _other_valid_shape(config: FeatureConfig) -> tuple[int, ...]:
+    return (NUM_FUTURE_STEPS if config.relation_other_future else 0,)
+
+
 LAYOUT: tuple[ArraySpec, ...] = (
     ArraySpec("polyline_offsets", "int64", Rows.OFFSETS, lambda c: ()),
     ArraySpec("vectors", "float32", Rows.POLYLINE, lambda c: (c.max_vectors, NUM_CHANNELS)),
@@ -101,6 +111,8 @@ LAYOUT: tuple[ArraySpec, ...] = (
     ArraySpec("agent", "int64", Rows.SAMPLE, lambda c: ()),
     ArraySpec("other", "int64", Rows.SAMPLE, lambda c: ()),
     ArraySpec("pair_features", "float32", Rows.SAMPLE, _pair_features_shape),
+    ArraySpec("other_future_m", "float32", Rows.SAMPLE, _other_future_shape),
+    ArraySpec("other_future_valid", "bool", Rows.SAMPLE, _other_valid_shape),
     ArraySpec("scenario_id_offsets", "int64", Rows.OFFSETS, lambda c: ()),
     ArraySpec("scenario_id_utf8", "uint8", Rows.ID_BYTE, lambda c: ()),
 )
@@ -234,6 +246,15 @@ def _encode(samples: Sequence[AgentSample], config: FeatureConfig, first_row: in
         rows["pair_features"].append(
             _checked(sample, where, "pair_features", "float32", (NUM_PAIR_FEATURES,))[None]
             if config.relation_pair_features else np.zeros((1, 0), np.float32))
+        if config.relation_other_future and sample.other_future_m is not None:
+            rows["other_future_m"].append(_checked(sample, where, "other_future_m", "float32",
+                                                   (NUM_FUTURE_STEPS, 2))[None])
+            rows["other_future_valid"].append(_checked(sample, where, "other_future_valid", "bool",
+                                                       (NUM_FUTURE_STEPS,))[None])
+        else:
+            steps = NUM_FUTURE_STEPS if config.relation_other_future else 0
+            rows["other_future_m"].append(np.zeros((1, steps, 2), np.float32))
+            rows["other_future_valid"].append(np.zeros((1, steps), bool))
         rows["scenario_id_offsets"].append(np.array([len(identifier)], np.int64))
         rows["scenario_id_utf8"].append(identifier)
     out = {}

@@ -88,7 +88,9 @@ class CachedSamples(Sequence[Any]):
             has_influencer=bool(a["has_influencer"][row]), frame=AgentFrame((x_m, y_m), heading_rad),
             scenario_id=bytes(a["scenario_id_utf8"][s0:s1]).decode("utf-8"), agent=int(a["agent"][row]),
             other=None if other == NO_OTHER else other,
-            pair_features=np.array(a["pair_features"][row]) if config.relation_pair_features else None)
+            pair_features=np.array(a["pair_features"][row]) if config.relation_pair_features else None,
+            other_future_m=np.array(a["other_future_m"][row]) if config.relation_other_future else None,
+            other_future_valid=np.array(a["other_future_valid"][row]) if config.relation_other_future else None)
 
 
 def _read_manifest(path: Path) -> dict[str, Any]:

@@ -26,14 +26,15 @@ if TYPE_CHECKING:
 
 
 def model_config_for(feature_config: FeatureConfig, preset: str = "cpu", *, goal_plan_features: bool = False,
-                     speed_anchored_completion: bool = False) -> ModelConfig:
+                     speed_anchored_completion: bool = False, relation_future_weight: float = 0.0) -> ModelConfig:
     """The `ModelConfig` preset whose inputs (C, R, raster size) match `feature_config`."""
     return ModelConfig.preset(preset, vector_channels=vectors.NUM_CHANNELS,
                               raster_channels=feature_config.raster_channels,
                               raster_size_px=feature_config.raster_size_px,
                               relation_pair_features=feature_config.relation_pair_features,
                               goal_plan_features=goal_plan_features,
-                              speed_anchored_completion=speed_anchored_completion)
+                              speed_anchored_completion=speed_anchored_completion,
+                              relation_future_weight=relation_future_weight)
 
 
 def new_model(kind: str, config: ModelConfig, seed: int, goal_conflict_weight: float = 0.0) -> torch.nn.Module:
@@ -131,6 +132,10 @@ def train_kind(kind: str, data_dir: str | Path, out_dir: str | Path, *, preset: 
             if kind != "relation":
                 raise SpecError(f"relation_pair_features: only for the relation kind, not {kind}")
             features = dataclasses.replace(features, relation_pair_features=True)
+        if config.relation_future_weight:
+            if kind != "relation":
+                raise SpecError(f"relation_future_weight: only for the relation kind, not {kind}")
+            features = dataclasses.replace(features, relation_other_future=True)
         for option in ("goal_plan_features", "speed_anchored_completion", "goal_conflict_weight"):
             if getattr(config, option) and kind != "reactor":  # a flag set, or a weight above 0
                 raise SpecError(f"{option}: only for the reactor kind, not {kind}")
@@ -148,7 +153,8 @@ def train_kind(kind: str, data_dir: str | Path, out_dir: str | Path, *, preset: 
         val = _split_samples(data_dir, "val", kind, features, config, None if limit is None else max(1, limit // 4),
                              show, cache)
         model_config = model_config_for(features, preset, goal_plan_features=config.goal_plan_features,
-                                        speed_anchored_completion=config.speed_anchored_completion)
+                                        speed_anchored_completion=config.speed_anchored_completion,
+                                        relation_future_weight=config.relation_future_weight)
         model = new_model(kind, model_config, config.seed, config.goal_conflict_weight)
         initialised = None if init_from is None else initialise_from(model, init_from)
         meta: dict[str, Any] = {"feature_config": feature_config_to_dict(features), "preset": preset, "kind": kind,

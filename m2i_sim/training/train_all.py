@@ -6,7 +6,8 @@ Layout under `out_dir`:
                              scene of data/ (the plan-aware reactor's extra training data)
   train/<kind>/              each kind's run (last.pt, <kind>.pt, history.json; a rerun resumes); the
                              reactor's starts from the conditional model's weights (`train --init-from`), with
-                             the options of the shipped reactor.pt (`reactor_options`)
+                             the options of the shipped reactor.pt (`reactor_options`); the relation model's
+                             with those of the shipped relation.pt (`relation_options`)
   checkpoints/<kind>.pt      the final checkpoints
   train_all.json             seconds of every stage, sample counts and final validation metrics
                              (a rerun keeps the earlier runs' reports under "earlier_runs")
@@ -31,6 +32,7 @@ from m2i_sim.training.train import train_kind
 DEFAULT_EPISODES = 4000
 DEFAULT_COUNTERFACTUAL_VARIANTS = 1  # per scene, for the reactor kind
 SHIPPED_GOAL_CONFLICT_WEIGHT = 300.0  # the shipped reactor.pt's last fine-tuning (README, Measured)
+SHIPPED_RELATION_FUTURE_WEIGHT = 0.5  # the shipped relation.pt's auxiliary loss (README, Measured)
 SHIP_LIMIT_BYTES = 25 * 1024 * 1024
 PACKAGE_CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
 
@@ -40,6 +42,12 @@ def reactor_options(config: TrainConfig) -> TrainConfig:
     current speed, and the goal-conflict term at the weight it was fine-tuned with."""
     return dataclasses.replace(config, goal_plan_features=True, speed_anchored_completion=True,
                                goal_conflict_weight=SHIPPED_GOAL_CONFLICT_WEIGHT)
+
+
+def relation_options(config: TrainConfig) -> TrainConfig:
+    """The relation options of the shipped relation.pt: every pair in both orders, and the auxiliary loss that
+    regresses both agents' positions at 1 .. 8 s."""
+    return dataclasses.replace(config, relation_both_orders=True, relation_future_weight=SHIPPED_RELATION_FUTURE_WEIGHT)
 
 
 def ship_checkpoints(checkpoints: dict[str, Path], target: Path = PACKAGE_CHECKPOINTS,
@@ -108,8 +116,9 @@ def train_all(out_dir: str | Path, *, episodes: int = DEFAULT_EPISODES, seed: in
         t = time.perf_counter()
         # the plan-aware reactor starts from the conditional model just trained (same encoder and head)
         init_from = checkpoints["conditional"] if kind == "reactor" else None
+        options = {"reactor": reactor_options, "relation": relation_options}.get(kind)
         result = train_kind(kind, out_dir / "data", out_dir / "train" / kind, preset=preset,
-                            train_config=reactor_options(config) if kind == "reactor" else config,
+                            train_config=options(config) if options is not None else config,
                             resume=True, progress=progress, counterfactual_data=extra, init_from=init_from)
         destination = out_dir / "checkpoints" / f"{kind}.pt"
         destination.parent.mkdir(parents=True, exist_ok=True)
