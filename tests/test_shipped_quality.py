@@ -1,16 +1,18 @@
 """The shipped models' open-loop quality on fresh scenes: a regression test with floors a random model cannot reach.
 
-40 scenes generated here (seeds 2,000,000-2,000,039: never trained on, since training used seeds 0-15,999,
-and not the README's held-out set 1,000,000-1,000,999; no other test uses them), 28 of them with an
-influencer. Measured on them:
+40 scenes generated here (seeds 2,000,000-2,000,039: never trained on, since training used seeds 0-63,999,
+and not the README's held-out sets 1,000,000-1,003,999; no other test uses them), 28 of them with an
+influencer. Measured on them (relation read from both sides, `M2IPredictor.relation_log_probs`' default):
 
 | model                                  | relation accuracy | reactor minFDE@8s (conditional, true future) |
 |----------------------------------------|-------------------|----------------------------------------------|
-| shipped checkpoints                    | 0.700             | 4.27 m                                       |
+| shipped checkpoints                    | 0.875             | 4.27 m                                       |
+| the relation model shipped before      | 0.700             |                                              |
 | random init, same configs (torch 0-5)  | 0.200-0.400       | 57.7-79.2 m                                  |
 | best constant answer, const. velocity  | 0.400             | 23.8 m                                       |
 
-The floors lie between, with margin both ways (6 of 40 scenes for the accuracy, about 2x for minFDE).
+The floors lie between, with margin both ways (5 of 40 scenes for the accuracy, above the relation model shipped
+before as well; about 2x for minFDE).
 The metrics are the evaluation's (`studies.evaluation.motion_scene` into `MotionMetricsAccumulator`).
 """
 
@@ -32,7 +34,7 @@ from m2i_sim.scenario.types import RelationLabel, Scenario
 from m2i_sim.studies.evaluation import HEADLINE_HORIZON_S, motion_scene
 
 SEEDS = range(2_000_000, 2_000_040)
-MIN_RELATION_ACCURACY = 0.55
+MIN_RELATION_ACCURACY = 0.75
 MAX_REACTOR_MIN_FDE_M = 8.0
 
 

@@ -245,9 +245,9 @@ class M2IPredictor:
 
         `both_orders`: the model also reads each pair from its second agent (its own agent-centric sample, the
         FIRST and SECOND log-probs swapped back) and the two views' log-probs are summed and renormalised, a
-        product of the two; on 1,000 held-out scenes this lifts the shipped model's accuracy from 0.654 to 0.687
-        (README, Measured). False: the first agent's view only, half the features and forwards (the paper
-        reactor's closed-loop gate)."""
+        product of the two; on 1,000 held-out scenes this lifts a one-order model's accuracy from 0.654 to
+        0.687 and the shipped both-order model's from 0.750 to 0.760 (README, Measured). False: the first agent's
+        view only, half the features and forwards (the paper reactor's closed-loop gate)."""
         if not items:
             return np.zeros((0, 3))
         bases = list(bases) if bases is not None else [None] * len(items)
