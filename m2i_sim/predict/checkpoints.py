@@ -13,7 +13,6 @@ checkpoints live in `DEFAULT_CHECKPOINT_DIR`.
 from __future__ import annotations
 
 import dataclasses
-
 from pathlib import Path
 from typing import Any
 

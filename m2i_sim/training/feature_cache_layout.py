@@ -251,10 +251,9 @@ def _encode(samples: Sequence[AgentSample], config: FeatureConfig, first_row: in
                                                    (NUM_FUTURE_STEPS, 2))[None])
             rows["other_future_valid"].append(_checked(sample, where, "other_future_valid", "bool",
                                                        (NUM_FUTURE_STEPS,))[None])
-        else:
-            steps = NUM_FUTURE_STEPS if config.relation_other_future else 0
-            rows["other_future_m"].append(np.zeros((1, steps, 2), np.float32))
-            rows["other_future_valid"].append(np.zeros((1, steps), bool))
+        else:  # no target (off, or a sample without an other agent): the rows its spec gives, zeros and False
+            rows["other_future_m"].append(np.zeros((1, *_other_future_shape(config)), np.float32))
+            rows["other_future_valid"].append(np.zeros((1, *_other_valid_shape(config)), bool))
         rows["scenario_id_offsets"].append(np.array([len(identifier)], np.int64))
         rows["scenario_id_utf8"].append(identifier)
     out = {}
