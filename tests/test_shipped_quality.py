@@ -6,13 +6,13 @@ influencer. Measured on them (relation read from both sides, `M2IPredictor.relat
 
 | model                                  | relation accuracy | reactor minFDE@8s (conditional, true future) |
 |----------------------------------------|-------------------|----------------------------------------------|
-| shipped checkpoints                    | 0.875             | 4.27 m                                       |
-| the relation model shipped before      | 0.700             |                                              |
+| shipped checkpoints                    | 0.875             | 2.59 m                                       |
+| the models shipped before              | 0.700 (relation)  | 4.27 m (conditional, 16,000 scenes)          |
 | random init, same configs (torch 0-5)  | 0.200-0.400       | 57.7-79.2 m                                  |
 | best constant answer, const. velocity  | 0.400             | 23.8 m                                       |
 
 The floors lie between, with margin both ways (5 of 40 scenes for the accuracy, above the relation model shipped
-before as well; about 2x for minFDE).
+before as well; about 2x for minFDE, above the conditional model shipped before as well).
 The metrics are the evaluation's (`studies.evaluation.motion_scene` into `MotionMetricsAccumulator`).
 """
 
@@ -35,7 +35,7 @@ from m2i_sim.studies.evaluation import HEADLINE_HORIZON_S, motion_scene
 
 SEEDS = range(2_000_000, 2_000_040)
 MIN_RELATION_ACCURACY = 0.75
-MAX_REACTOR_MIN_FDE_M = 8.0
+MAX_REACTOR_MIN_FDE_M = 5.0
 
 
 @dataclasses.dataclass(frozen=True)
