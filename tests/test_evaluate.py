@@ -76,7 +76,7 @@ def test_cli_evaluate_writes_every_key(dataset, checkpoints, tmp_path, capsys):
     # each scene counted once, in the row of its true label
     assert np.array(result["relation"]["confusion"]).sum(axis=1).tolist() == [labels.count(c) for c in RelationLabel]
     assert set(result["reactor"]) == {"marginal", "conditional_gt", "conditional_p1"}
-    assert set(result["joint"]) == {"cv", "marginal", "joint", "m2i", "m2i_gt_relation"}
+    assert set(result["joint"]) == {"cv", "marginal", "joint", "m2i", "m2i_gt_relation", "m2i_paper"}
     assert result["num_interactive_scenes"] == NUM_SCENES - labels.count(RelationLabel.NONE) >= 1
     for group in ("reactor", "joint"):
         for name, entry in result[group].items():
@@ -181,6 +181,9 @@ def test_evaluate_on_predictions_worked_out_by_hand(dataset):
     product_m = (12.0 * (NUM_SCENES - interactive) + 12.025 * interactive) / NUM_SCENES
     expect(joint["marginal"], NUM_SCENES, product_m, 1.0, product_m)
     expect(joint["m2i"], NUM_SCENES, product_m, 1.0, product_m)  # NONE predicted everywhere: the product too
+    # the mixture: a FIRST or SECOND sample scores at most log 0.05 + log 0.7 + log 0.6, below NONE's
+    # log 0.9 + log 0.49 (the pair's shifted true futures never collide), so it keeps the product's too
+    expect(joint["m2i_paper"], NUM_SCENES, product_m, 1.0, product_m)
     # The true relation: NONE scenes as above; in interactive ones the likeliest joint sample is the
     # influencer's 12 m sample (0.7) with the reactor's 0.2 + 12 m one (0.6): (12 + 12.2) / 2 per step.
     expect(joint["m2i_gt_relation"], NUM_SCENES, (12.0 * (NUM_SCENES - interactive) + 12.1 * interactive) / NUM_SCENES,

@@ -12,8 +12,10 @@ from m2i_sim.errors import CheckpointError, ScenarioError, SpecError
 from m2i_sim.features import FeatureConfig
 from m2i_sim.features.vectors import NUM_CHANNELS
 from m2i_sim.models import ModelConfig, ModelKind, build_model, save_checkpoint
-from m2i_sim.predict import (AgentPrediction, ConstantVelocityPredictor, JointPrediction, M2IPredictor,
-                             MarginalBaselinePredictor, MarginalQuery, select_joint, select_product)
+from m2i_sim.predict import (PAPER_SELECTOR, AgentPrediction, ConstantVelocityPredictor, JointPrediction,
+                             M2IPredictor, MarginalBaselinePredictor, MarginalQuery, select_joint, select_product)
+from m2i_sim.predict.m2i import combine_conditional, combine_independent, combine_mixture, footprint_of
+from m2i_sim.predict.selector import JointSelector, PairFootprint, colliding, keep_best, track_headings_rad
 from m2i_sim.predict.types import logsumexp
 from m2i_sim.scenario.synthetic.generator import generate_episode
 from m2i_sim.scenario.types import Relation, RoadMap, RoadType, Scenario, Tracks
@@ -192,12 +194,99 @@ def test_reactor_conditionals_are_one_batched_forward(predictor, scenes, monkeyp
 
 def test_none_relation_is_product_of_marginals(predictor, scenes, monkeypatch):
     scene = scenes[1]
-    conditional = _count_calls(monkeypatch, predictor.conditional_model)
-    prediction = predictor.predict_pair(scene, relation_override=Relation.none())
-    baseline = MarginalBaselinePredictor.from_m2i(predictor).predict_pair(scene)
+    paper = M2IPredictor(predictor.relation_model, predictor.marginal_model, predictor.conditional_model,
+                         predictor.relation_features, predictor.marginal_features, predictor.conditional_features,
+                         selector=PAPER_SELECTOR)
+    conditional = _count_calls(monkeypatch, paper.conditional_model)
+    prediction = paper.predict_pair(scene, relation_override=Relation.none())
+    baseline = MarginalBaselinePredictor.from_m2i(paper).predict_pair(scene)
     assert conditional == [] and prediction.relation.is_none and baseline.relation.is_none
     np.testing.assert_allclose(prediction.trajectories, baseline.trajectories, atol=1e-9)
     np.testing.assert_allclose(prediction.log_probs, baseline.log_probs, atol=1e-9)
+    # the default selector keeps product samples too, the clear ones before those whose boxes overlap
+    default = predictor.predict_pair(scene, relation_override=Relation.none())
+    first, second = default.trajectories[:, 0], default.trajectories[:, 1]
+    hits = colliding(first, second, footprint_of(scene, tuple(default.agents.tolist())))
+    assert (np.diff(hits.astype(int)) >= 0).all()
+    every = combine_independent(tuple(default.agents.tolist()), *paper.marginals(
+        [MarginalQuery(scene, int(a), int(b)) for a, b in (default.agents, default.agents[::-1])]), k=36)
+    for sample in default.trajectories:
+        assert np.abs(every.trajectories - sample).max(axis=(1, 2, 3)).min() < 1e-4
+
+
+def test_default_predict_pair_is_the_relation_mixture(predictor, scenes, monkeypatch):
+    scene = scenes[0]
+    conditional = _count_calls(monkeypatch, predictor.conditional_model)
+    marginal = _count_calls(monkeypatch, predictor.marginal_model)
+    prediction = predictor.predict_pair(scene)
+    assert marginal == [2] and conditional == [12]  # both agents; both directions, one forward each
+    assert prediction.trajectories.shape == (6, 2, T_F, 2) and abs(logsumexp(prediction.log_probs)) < 1e-6
+    assert predictor.selector == JointSelector()
+
+
+# ---------------------------------------------------------------------------------------------- the mixture
+
+def _agent(agent: int, x0_m: float, speeds_mps, probs) -> AgentPrediction:
+    """Samples driving along +x from x0 at the given speeds (one per sample), y = 0."""
+    t_s = 0.1 * np.arange(1, T_F + 1)
+    xy = np.stack([np.stack([x0_m + v * t_s, np.zeros(T_F)], axis=1) for v in speeds_mps])  # (N, T_F, 2)
+    return AgentPrediction(agent, xy, np.log(np.asarray(probs, float)))
+
+
+def test_mixture_with_a_certain_relation_is_the_papers_selector():
+    a, b = _agent(3, 0.0, [10.0, 5.0], [0.7, 0.3]), _agent(8, 40.0, [8.0, 4.0, 2.0], [0.5, 0.3, 0.2])
+    b_given_a = [_agent(8, 40.0, [9.0, 1.0, 3.0], [0.6, 0.3, 0.1]), _agent(8, 40.0, [7.0, 6.0, 2.0], [0.2, 0.2, 0.6])]
+    a_given_b = [_agent(3, 0.0, [11.0, 1.0], [0.9, 0.1]) for _ in range(3)]
+    with np.errstate(divide="ignore"):
+        sure_first, sure_none = np.log([1.0, 0.0, 0.0]), np.log([0.0, 0.0, 1.0])
+    mixed = combine_mixture((3, 8), sure_first, a, b, b_given_a, a_given_b, k=4)
+    paper = combine_conditional((3, 8), Relation(3, 8), a, b_given_a, k=4)
+    np.testing.assert_array_equal(mixed.trajectories, paper.trajectories)
+    np.testing.assert_allclose(mixed.log_probs, paper.log_probs, atol=1e-12)
+    assert mixed.relation == Relation(3, 8)
+    mixed = combine_mixture((3, 8), sure_none, a, b, b_given_a, a_given_b, k=4)
+    paper = combine_independent((3, 8), a, b, k=4)
+    np.testing.assert_array_equal(mixed.trajectories, paper.trajectories)
+    assert mixed.relation.is_none
+
+
+def test_mixture_ranks_all_three_relations_by_hand():
+    a, b = _agent(0, 0.0, [10.0, 5.0], [0.8, 0.2]), _agent(1, 40.0, [8.0, 4.0], [0.5, 0.5])
+    b_given_a = [_agent(1, 40.0, [9.0, 1.0], [0.9, 0.1]), _agent(1, 40.0, [7.0, 6.0], [0.5, 0.5])]
+    a_given_b = [_agent(0, 0.0, [11.0, 3.0], [0.6, 0.4]), _agent(0, 0.0, [2.0, 12.0], [0.7, 0.3])]
+    relation = np.log([0.5, 0.2, 0.3])  # FIRST, SECOND, NONE
+    # joint probabilities: FIRST 0.5 * (0.72, 0.08, 0.1, 0.1); SECOND 0.2 * (0.3, 0.2, 0.35, 0.15);
+    # NONE 0.3 * (0.4, 0.4, 0.1, 0.1): the best three 0.36 (FIRST), 0.12, 0.12 (NONE, a's 10 m/s first)
+    mixed = combine_mixture((0, 1), relation, a, b, b_given_a, a_given_b, k=3)
+    np.testing.assert_allclose(np.exp(mixed.log_probs), np.array([0.36, 0.12, 0.12]) / 0.6, atol=1e-12)
+    speeds = mixed.trajectories[:, :, 9, 0] - mixed.trajectories[:, :, 0, 0]  # metres over 0.9 s, both agents
+    np.testing.assert_allclose(speeds / 0.9, [[10.0, 9.0], [10.0, 8.0], [10.0, 4.0]], atol=1e-9)
+    assert mixed.relation == Relation(0, 1)
+
+
+def test_colliding_samples_go_last():
+    # agent 0 drives along +x at 10 or 2 m/s; agent 1 crosses its path at x = 40 m (at y = 0 after 4 s) or waits
+    t_s = 0.1 * np.arange(1, T_F + 1)
+    a = AgentPrediction(0, np.stack([np.stack([v * t_s, np.zeros(T_F)], axis=1) for v in (10.0, 2.0)]),
+                        np.log([0.9, 0.1]))
+    crossing = np.stack([np.full(T_F, 40.0), -20.0 + 5.0 * t_s], axis=1)  # (T_F, 2): at y = 0 after 4 s
+    b = AgentPrediction(1, np.stack([crossing, np.stack([np.full(T_F, 40.0), np.full(T_F, -20.0)], axis=1)]),
+                        np.log([0.6, 0.4]))
+    footprint = PairFootprint(length_m=np.array([4.5, 4.5]), width_m=np.array([2.0, 2.0]),
+                              heading_rad=np.array([0.0, np.pi / 2]))
+    hits = colliding(np.repeat(a.trajectories, 2, axis=0), np.tile(b.trajectories, (2, 1, 1)), footprint)
+    assert hits.tolist() == [True, False, False, False]  # 10 m/s reaches x = 40 m at 4 s, as b crosses
+    plain = combine_independent((0, 1), a, b, k=4)
+    safe = combine_independent((0, 1), a, b, k=4, footprint=footprint)
+    np.testing.assert_allclose(np.exp(plain.log_probs), [0.54, 0.36, 0.06, 0.04], atol=1e-12)
+    np.testing.assert_array_equal(safe.trajectories[:3], plain.trajectories[1:])  # the collision last
+    np.testing.assert_array_equal(safe.trajectories[3], plain.trajectories[0])
+    assert keep_best(np.array([0.0, -np.inf, -1.0]), 3, np.array([True, False, False])).tolist() == [2, 0, 1]
+
+
+def test_track_headings_hold_while_standing():
+    xy = np.array([[[0.0, 0.0], [0.0, 0.0], [1.0, 1.0], [1.0, 1.0]]])  # (1, 4, 2): stands, moves, stands
+    np.testing.assert_allclose(track_headings_rad(xy, 2.0), [[2.0, 2.0, np.pi / 4, np.pi / 4]])
 
 
 def test_bad_pair_and_override(predictor, scenes):

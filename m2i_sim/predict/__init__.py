@@ -8,12 +8,13 @@ from m2i_sim.predict.baselines import (ConstantVelocityPredictor, JointBaselineP
                                        MarginalBaselinePredictor)
 from m2i_sim.predict.checkpoints import DEFAULT_CHECKPOINT_DIR, feature_config_from_dict
 from m2i_sim.predict.m2i import ConditionalQuery, M2IPredictor, MarginalQuery
-from m2i_sim.predict.selector import JointSelection, select_joint, select_product
+from m2i_sim.predict.selector import (PAPER_SELECTOR, JointSelection, JointSelector, RelationUse, select_joint,
+                                      select_product)
 from m2i_sim.predict.types import AgentPrediction, JointPrediction
 
 __all__ = [
     "AgentPrediction", "DEFAULT_CHECKPOINT_DIR", "ConditionalQuery", "ConstantVelocityPredictor",
-    "JointBaselinePairPredictor", "JointPrediction", "JointSelection",
-    "M2IPredictor", "MarginalBaselinePredictor", "MarginalQuery",
+    "JointBaselinePairPredictor", "JointPrediction", "JointSelection", "JointSelector", "PAPER_SELECTOR",
+    "M2IPredictor", "MarginalBaselinePredictor", "MarginalQuery", "RelationUse",
     "feature_config_from_dict", "select_joint", "select_product",
 ]

@@ -6,6 +6,11 @@ For an ordered pair (a, b) of a scene:
   3. otherwise the influencer's N marginal samples (mapped into the scene frame), then the reactor's
      features once per sample with that sample as the influencer future, ONE batched conditional
      forward -> N x M reactor samples and log p(R_j | I_i), then the sample selector keeps the top K.
+That is the paper's selector (`selector.PAPER_SELECTOR`). By default (`JointSelector()`) the selector ranks
+the joint samples of all three relations at once, each scored with its relation's log-probability added
+(`combine_mixture`: both agents' marginals, the conditionals in both directions), and puts samples whose
+two boxes overlap after the clear ones; on held-out scenes that beats the paper's selector on minFDE, OR
+and mAP (README, Measured).
 `predict_pairs` does the same for many pairs with one forward per model for all of them, which is
 what evaluation and the closed loop use. The lower-level steps (`relation_log_probs`, `marginals`,
 `conditionals`, `combine_*`) are public so that evaluation can reuse every forward it needs.
@@ -31,8 +36,9 @@ from m2i_sim.features import AgentSample, FeatureConfig, SampleBase, build_sampl
 from m2i_sim.models import ModelKind, ReactorPredictor, RelationPredictor, TrajectoryPredictor
 from m2i_sim.predict.checkpoints import (CHECKPOINT_FILES, REACTOR_FILE, check_model_features, checkpoint_dir,
                                          load_model_and_features)
-from m2i_sim.predict.selector import select_joint, select_product
-from m2i_sim.predict.types import AgentPrediction, JointPrediction
+from m2i_sim.predict.selector import (JointSelector, PairFootprint, RelationUse, colliding, keep_best, select_joint,
+                                      select_product)
+from m2i_sim.predict.types import AgentPrediction, JointPrediction, logsumexp
 from m2i_sim.scenario.types import Relation, RelationLabel, Scenario
 
 Pair = tuple[int, int]
@@ -115,33 +121,94 @@ def run_trajectory_model(model: TrajectoryPredictor, config: FeatureConfig,
     return out
 
 
+def footprint_of(scene: Scenario, pair: Pair) -> PairFootprint:
+    """The pair's boxes now, for the selector's collision test."""
+    t, now, rows = scene.tracks, int(scene.current_index), list(pair)
+    return PairFootprint(length_m=t.length_m[rows], width_m=t.width_m[rows], heading_rad=t.heading_rad[rows, now])
+
+
+def _kept_joint(pair: Pair, first_xy_m: np.ndarray, second_xy_m: np.ndarray, scores: np.ndarray, k: int,
+                footprint: PairFootprint | None, relation: Relation,
+                relation_log_probs: np.ndarray | None) -> JointPrediction:
+    """The K best of C candidate joint samples ((C, T_f, 2) per agent of `pair`, (C,) unnormalised log-probs),
+    renormalised over the K; with a `footprint`, colliding candidates go after every clear one."""
+    demoted = colliding(first_xy_m, second_xy_m, footprint) if footprint is not None else None
+    order = keep_best(scores, k, demoted)  # (K,)
+    kept = scores[order]
+    total = float(logsumexp(kept))
+    if not np.isfinite(total):
+        raise SpecError("joint samples: every kept joint sample has probability 0")
+    return JointPrediction(agents=np.asarray(pair, np.int64),
+                           trajectories=np.stack([first_xy_m[order], second_xy_m[order]], axis=1),  # (K, 2, T_f, 2)
+                           log_probs=kept - total, relation=relation, relation_log_probs=relation_log_probs)
+
+
+def _product_candidates(first: AgentPrediction, second: AgentPrediction) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """All N x M samples of two independent marginals, most likely first: (C, T_f, 2) twice and (C,) log p."""
+    every = select_product(first.log_probs, second.log_probs, first.num_samples * second.num_samples)
+    return first.trajectories[every.first], second.trajectories[every.second], every.joint_log_probs
+
+
+def _conditional_candidates(lead: AgentPrediction, follow: Sequence[AgentPrediction],
+                            name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """All N x M samples (lead sample i, follow[i]'s sample j), most likely first: lead's (C, T_f, 2), the
+    follower's (C, T_f, 2), (C,) log p(lead_i) + log p(follow_j | lead_i)."""
+    if len(follow) != lead.num_samples:
+        raise SpecError(f"{name}: expected {lead.num_samples} conditional predictions, got {len(follow)}")
+    follow_traj = np.stack([r.trajectories for r in follow])  # (N, M, T_f, 2)
+    follow_lp = np.stack([r.log_probs for r in follow])  # (N, M)
+    every = select_joint(lead.log_probs, follow_lp, follow_lp.size)
+    return lead.trajectories[every.first], follow_traj[every.first, every.second], every.joint_log_probs
+
+
 def combine_independent(pair: Pair, first: AgentPrediction, second: AgentPrediction, k: int,
-                        relation_log_probs: np.ndarray | None = None,
-                        relation: Relation | None = None) -> JointPrediction:
-    """Top-K of the N x M product of two marginals (the NONE branch and the Baseline Marginal)."""
-    selection = select_product(first.log_probs, second.log_probs, k)
-    trajectories = np.stack([first.trajectories[selection.first], second.trajectories[selection.second]], axis=1)
-    return JointPrediction(agents=np.asarray(pair, np.int64), trajectories=trajectories,  # (K, 2, T_f, 2)
-                           log_probs=selection.log_probs, relation=relation or Relation.none(),
-                           relation_log_probs=relation_log_probs)
+                        relation_log_probs: np.ndarray | None = None, relation: Relation | None = None,
+                        footprint: PairFootprint | None = None) -> JointPrediction:
+    """Top-K of the N x M product of two marginals (the NONE branch and the Baseline Marginal); with a
+    `footprint`, colliding joint samples go last."""
+    first_xy, second_xy, scores = _product_candidates(first, second)
+    return _kept_joint(pair, first_xy, second_xy, scores, k, footprint, relation or Relation.none(),
+                       relation_log_probs)
 
 
 def combine_conditional(pair: Pair, relation: Relation, influencer: AgentPrediction,
                         reactor: Sequence[AgentPrediction], k: int,
-                        relation_log_probs: np.ndarray | None = None) -> JointPrediction:
-    """Top-K of N x M joint samples: reactor[i] are the reactor's samples given influencer sample i."""
+                        relation_log_probs: np.ndarray | None = None,
+                        footprint: PairFootprint | None = None) -> JointPrediction:
+    """Top-K of N x M joint samples: reactor[i] are the reactor's samples given influencer sample i; with a
+    `footprint`, colliding joint samples go last."""
     if relation.is_none or {relation.influencer, relation.reactor} != set(pair):
         raise SpecError(f"relation: {relation} does not name an influencer of the pair {list(pair)}")
-    if len(reactor) != influencer.num_samples:
-        raise SpecError(f"reactor: expected {influencer.num_samples} conditional predictions, got {len(reactor)}")
-    reactor_traj = np.stack([r.trajectories for r in reactor])  # (N, M, T_f, 2)
-    reactor_lp = np.stack([r.log_probs for r in reactor])  # (N, M)
-    selection = select_joint(influencer.log_probs, reactor_lp, k)
-    inf_traj = influencer.trajectories[selection.first]  # (K, T_f, 2)
-    rea_traj = reactor_traj[selection.first, selection.second]  # (K, T_f, 2)
-    ordered = (inf_traj, rea_traj) if pair[0] == relation.influencer else (rea_traj, inf_traj)
-    return JointPrediction(agents=np.asarray(pair, np.int64), trajectories=np.stack(ordered, axis=1),
-                           log_probs=selection.log_probs, relation=relation, relation_log_probs=relation_log_probs)
+    inf_xy, rea_xy, scores = _conditional_candidates(influencer, reactor, "reactor")
+    first_xy, second_xy = (inf_xy, rea_xy) if pair[0] == relation.influencer else (rea_xy, inf_xy)
+    return _kept_joint(pair, first_xy, second_xy, scores, k, footprint, relation, relation_log_probs)
+
+
+def combine_mixture(pair: Pair, relation_log_probs: np.ndarray, first: AgentPrediction, second: AgentPrediction,
+                    second_given_first: Sequence[AgentPrediction], first_given_second: Sequence[AgentPrediction],
+                    k: int, footprint: PairFootprint | None = None) -> JointPrediction:
+    """Top-K joint samples of the relation mixture P(Y_a, Y_b) = sum over r of P(r) P(Y_a, Y_b | r).
+
+    The three hypotheses each give N x M candidates: NONE the product of the marginals, FIRST_INFLUENCES
+    `first`'s samples with `second_given_first[i]` (the second agent's samples given first's sample i),
+    SECOND_INFLUENCES the reverse; a candidate scores log P(r) + its log-probability under r, and the K best
+    of all 3 N M are kept (with a `footprint`, colliding ones last) and renormalised. With a certain relation
+    this is `combine_conditional` / `combine_independent`; with an uncertain one the kept samples hedge
+    between the hypotheses instead of betting everything on the argmax. The prediction's `relation` is the
+    argmax.
+    """
+    rel_lp = np.asarray(relation_log_probs, np.float64)
+    if rel_lp.shape != (3,) or np.isnan(rel_lp).any() or (rel_lp == np.inf).any():
+        raise SpecError(f"relation_log_probs: expected 3 log-probabilities, got {rel_lp!r}")
+    none_a, none_b, none_lp = _product_candidates(first, second)
+    a_lead, b_follow, a_lp = _conditional_candidates(first, second_given_first, "second_given_first")
+    b_lead, a_follow, b_lp = _conditional_candidates(second, first_given_second, "first_given_second")
+    first_xy = np.concatenate([none_a, a_lead, a_follow])  # (3 C, T_f, 2)
+    second_xy = np.concatenate([none_b, b_follow, b_lead])
+    scores = np.concatenate([rel_lp[RelationLabel.NONE] + none_lp, rel_lp[RelationLabel.FIRST_INFLUENCES] + a_lp,
+                             rel_lp[RelationLabel.SECOND_INFLUENCES] + b_lp])  # (3 C,)
+    relation = Relation.from_label(RelationLabel(int(np.argmax(rel_lp))), *pair)
+    return _kept_joint(pair, first_xy, second_xy, scores, k, footprint, relation, rel_lp)
 
 
 def run_marginal_queries(model: TrajectoryPredictor, config: FeatureConfig, queries: Sequence[MarginalQuery],
@@ -164,13 +231,16 @@ class M2IPredictor:
       checkpoint_dir: where the models came from (reported by evaluation), if from disk.
       reactor_model, reactor_features: the plan-aware reactor and its (conditional) feature config, or
         None when there is none (then `responses` raises).
+      selector: how `predict_pairs` forms the joint samples (default: the relation mixture, colliding
+        samples last; `selector.PAPER_SELECTOR` is the paper's argmax relation).
     """
 
     def __init__(self, relation_model: RelationPredictor, marginal_model: TrajectoryPredictor,
                  conditional_model: TrajectoryPredictor, relation_features: FeatureConfig,
                  marginal_features: FeatureConfig, conditional_features: FeatureConfig, *,
                  num_joint_samples: int = 6, max_batch: int = 512, checkpoint_dir: Path | None = None,
-                 reactor_model: ReactorPredictor | None = None, reactor_features: FeatureConfig | None = None) -> None:
+                 reactor_model: ReactorPredictor | None = None, reactor_features: FeatureConfig | None = None,
+                 selector: JointSelector = JointSelector()) -> None:
         for name, model, cls in (("relation_model", relation_model, RelationPredictor),
                                  ("marginal_model", marginal_model, TrajectoryPredictor),
                                  ("conditional_model", conditional_model, TrajectoryPredictor)):
@@ -185,6 +255,8 @@ class M2IPredictor:
             if not isinstance(reactor_model, ReactorPredictor):
                 raise SpecError(f"reactor_model: expected a ReactorPredictor, got {type(reactor_model).__name__}")
             check_model_features(reactor_model.config, reactor_features, "reactor_features", conditional=True)
+        if not isinstance(selector, JointSelector):
+            raise SpecError(f"selector: expected a JointSelector, got {type(selector).__name__}")
         for name, value in (("num_joint_samples", num_joint_samples), ("max_batch", max_batch)):
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise SpecError(f"{name}: expected a positive int, got {value!r}")
@@ -199,6 +271,7 @@ class M2IPredictor:
         self.checkpoint_dir = checkpoint_dir
         self.reactor_model = reactor_model.eval() if reactor_model is not None else None
         self.reactor_features = reactor_features
+        self.selector = selector
 
     @property
     def has_reactor(self) -> bool:
@@ -215,7 +288,8 @@ class M2IPredictor:
 
     @classmethod
     def from_checkpoints(cls, directory: str | Path | None = None, *, map_location: str = "cpu",
-                         num_joint_samples: int = 6, max_batch: int = 512) -> M2IPredictor:
+                         num_joint_samples: int = 6, max_batch: int = 512,
+                         selector: JointSelector = JointSelector()) -> M2IPredictor:
         """Load relation.pt, marginal.pt and conditional.pt from `directory` (default: the shipped ones), and
         reactor.pt, the plan-aware reactor, where the directory has one.
 
@@ -233,7 +307,7 @@ class M2IPredictor:
             reactor, reactor_f, _ = load_model_and_features(directory / REACTOR_FILE, ModelKind.REACTOR, map_location,
                                                             conditional=True)
         return cls(rel, mar, con, rel_f, mar_f, con_f, num_joint_samples=num_joint_samples, max_batch=max_batch,
-                   checkpoint_dir=directory, reactor_model=reactor, reactor_features=reactor_f)
+                   checkpoint_dir=directory, reactor_model=reactor, reactor_features=reactor_f, selector=selector)
 
     # ------------------------------------------------------------------ the steps, batched
     @torch.inference_mode()
@@ -340,37 +414,43 @@ class M2IPredictor:
                 raise SpecError(f"relation_override[{i}]: {relation} does not concern the pair {list(pairs[i])}")
             relations.append(relation)
 
-        # marginals: both agents for NONE, the influencer only otherwise; one marginal forward
+        # marginals: both agents for NONE or the mixture, the influencer only otherwise; one marginal forward
+        mixed = [self.selector.relation_use is RelationUse.MIXTURE and override is None for override in overrides]
         queries, owner = [], []
         for i, ((scene, _), (a, b), rel) in enumerate(zip(items, pairs, relations)):
-            wanted = [(a, b), (b, a)] if rel.is_none else [(rel.influencer, rel.reactor)]
+            wanted = [(a, b), (b, a)] if rel.is_none or mixed[i] else [(rel.influencer, rel.reactor)]
             for agent, other in wanted:
                 queries.append(MarginalQuery(scene, agent, other))
                 owner.append(i)
-        marginals = self.marginals(queries)
-        per_item: list[list[AgentPrediction]] = [[] for _ in items]
-        for i, prediction in zip(owner, marginals):
-            per_item[i].append(prediction)
+        per_item: list[dict[int, AgentPrediction]] = [{} for _ in items]
+        for i, prediction in zip(owner, self.marginals(queries)):
+            per_item[i][prediction.agent] = prediction
 
-        # conditionals: the reactor given each of the influencer's N samples; one conditional forward
-        cond_queries, cond_owner = [], []
-        for i, ((scene, _), rel) in enumerate(zip(items, relations)):
-            if rel.is_none:
-                continue
-            for future in per_item[i][0].trajectories:  # (T_f, 2) scene frame
-                cond_queries.append(ConditionalQuery(scene, rel.reactor, rel.influencer, future))
-                cond_owner.append(i)
-        conditionals = self.conditionals(cond_queries)
-        per_item_cond: list[list[AgentPrediction]] = [[] for _ in items]
-        for i, prediction in zip(cond_owner, conditionals):
-            per_item_cond[i].append(prediction)
+        # conditionals: the reactor given each of the influencer's N samples (both directions for the
+        # mixture); one conditional forward
+        cond_queries, cond_keys = [], []
+        for i, ((scene, _), (a, b), rel) in enumerate(zip(items, pairs, relations)):
+            directions = [(a, b), (b, a)] if mixed[i] else [] if rel.is_none else [(rel.influencer, rel.reactor)]
+            for influencer, reactor in directions:
+                for n, future in enumerate(per_item[i][influencer].trajectories):  # (T_f, 2) scene frame
+                    cond_queries.append(ConditionalQuery(scene, reactor, influencer, future))
+                    cond_keys.append((i, influencer, n))
+        given: dict[tuple[int, int], list[AgentPrediction]] = {}
+        for (i, influencer, _), prediction in zip(cond_keys, self.conditionals(cond_queries)):
+            given.setdefault((i, influencer), []).append(prediction)
 
         out = []
-        for i, (pair, rel) in enumerate(zip(pairs, relations)):
-            if rel.is_none:
-                out.append(combine_independent(pair, per_item[i][0], per_item[i][1], self.num_joint_samples,
-                                               relation_lp[i]))
+        k = self.num_joint_samples
+        for i, ((scene, _), pair, rel) in enumerate(zip(items, pairs, relations)):
+            a, b = pair
+            footprint = footprint_of(scene, pair) if self.selector.drop_colliding else None
+            if mixed[i]:
+                out.append(combine_mixture(pair, relation_lp[i], per_item[i][a], per_item[i][b], given[(i, a)],
+                                           given[(i, b)], k, footprint))
+            elif rel.is_none:
+                out.append(combine_independent(pair, per_item[i][a], per_item[i][b], k, relation_lp[i],
+                                               footprint=footprint))
             else:
-                out.append(combine_conditional(pair, rel, per_item[i][0], per_item_cond[i], self.num_joint_samples,
-                                               relation_lp[i]))
+                out.append(combine_conditional(pair, rel, per_item[i][rel.influencer], given[(i, rel.influencer)], k,
+                                               relation_lp[i], footprint))
         return out

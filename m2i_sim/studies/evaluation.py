@@ -10,9 +10,12 @@ Result keys (a nested dict that json-dumps as is; undefined numbers are None):
       reactor.plan_aware_gt (with a plan-aware reactor model): that model given the TRUE influencer future.
   relation_given_future.{accuracy, num_samples, confusion} (with a plan-aware reactor model): its relation
       head for both agents of every scene with a known relation, each given the other's TRUE future.
-  joint.{cv, marginal, joint, m2i, m2i_gt_relation}: both agents of every scene as K joint samples:
+  joint.{cv, marginal, joint, m2i, m2i_gt_relation, m2i_paper}: both agents of every scene as K joint samples:
       constant velocity, Baseline Marginal, Baseline Joint (None when unavailable, see `missing`), M2I
-      with its predicted relation, and M2I with the true relation (an oracle upper bound of the relation step).
+      with its predicted relation and the predictor's `selector` (default: the relation mixture, colliding
+      samples last), and M2I with the true relation (an oracle upper bound of the relation step; colliding
+      samples last as the selector says); joint.m2i_paper: M2I with the paper's selector (the argmax
+      relation's samples only, collisions allowed).
   Each method: {minADE, minFDE, MR, OR, mAP} at the 8 s headline horizon, `num_scenes` (scenes fed), and
       `by_horizon` {"3s", "5s", "8s"} -> the same five plus `num_scenes` (scenes valid at that horizon).
   Also: num_scenes, num_skipped, num_interactive_scenes, split, dataset, checkpoint_dir, horizons_s,
@@ -53,7 +56,10 @@ from m2i_sim.predict.m2i import (
     MarginalQuery,
     combine_conditional,
     combine_independent,
+    combine_mixture,
+    footprint_of,
 )
+from m2i_sim.predict.selector import JointSelector, PairFootprint, RelationUse
 from m2i_sim.predict.types import AgentPrediction, JointPrediction
 from m2i_sim.scenario.dataset import read_manifest
 from m2i_sim.scenario.types import NUM_FUTURE_STEPS, Relation, RelationLabel, Scenario
@@ -61,7 +67,7 @@ from m2i_sim.scenario.types import NUM_FUTURE_STEPS, Relation, RelationLabel, Sc
 HEADLINE_HORIZON_S = 8.0
 METRICS = ("minADE", "minFDE", "MR", "OR", "mAP")
 REACTOR_METHODS = ("marginal", "conditional_gt", "conditional_p1")
-JOINT_METHODS = ("cv", "marginal", "joint", "m2i", "m2i_gt_relation")
+JOINT_METHODS = ("cv", "marginal", "joint", "m2i", "m2i_gt_relation", "m2i_paper")
 
 
 def _future_slice(scene: Scenario) -> np.ndarray:
@@ -135,6 +141,7 @@ class _Evaluator:
         self.cv = ConstantVelocityPredictor()
         new = lambda: MotionMetricsAccumulator(metrics_config)
         self.plan_aware = bool(getattr(predictor, "has_reactor", False))  # a stand-in predictor may have none
+        self.selector = getattr(predictor, "selector", JointSelector())  # ... or no selector of its own
         methods = REACTOR_METHODS + (("plan_aware_gt",) if self.plan_aware else ())
         self.reactor = {name: new() for name in methods}
         self.plan_confusion = np.zeros((3, 3), np.int64)  # the plan-aware relation head, [true, predicted]
@@ -163,10 +170,9 @@ class _Evaluator:
                                      for q in (MarginalQuery(s, a, b), MarginalQuery(s, b, a))])
         marginals = [{a: marginal_list[2 * i], b: marginal_list[2 * i + 1]} for i, (a, b) in enumerate(pairs)]
 
-        # one conditional forward: each needed (influencer -> reactor) direction given the influencer's N
-        # samples (predicted and true relations, deduplicated), plus the reactor given the TRUE future
-        directions = sorted({(i, rel.influencer, rel.reactor) for i in range(len(scenes))
-                             for rel in (predicted[i], truth[i]) if rel is not None and not rel.is_none})
+        # one conditional forward: both (influencer -> reactor) directions of every pair given the influencer's
+        # N samples (the relation mixture needs both), plus the reactor given the TRUE future
+        directions = [(i, inf, rea) for i, (a, b) in enumerate(pairs) for inf, rea in ((a, b), (b, a))]
         queries, keys = [], []
         for i, inf, rea in directions:
             for n, future in enumerate(marginals[i][inf].trajectories):
@@ -194,13 +200,14 @@ class _Evaluator:
             self.plan_confusion[int(truth[i].label_for(target, query.influencer)),
                                 int(np.argmax(response.relation_log_probs))] += 1
 
-        def joint_under(i: int, relation: Relation, lp: np.ndarray | None) -> JointPrediction:
+        def joint_under(i: int, relation: Relation, lp: np.ndarray | None,
+                        footprint: PairFootprint | None) -> JointPrediction:
             a, b = pairs[i]
             if relation.is_none:
-                return combine_independent(pairs[i], marginals[i][a], marginals[i][b], k, lp)
+                return combine_independent(pairs[i], marginals[i][a], marginals[i][b], k, lp, footprint=footprint)
             rows = [conditional[(i, relation.influencer, relation.reactor, n)]
                     for n in range(marginals[i][relation.influencer].num_samples)]
-            return combine_conditional(pairs[i], relation, marginals[i][relation.influencer], rows, k, lp)
+            return combine_conditional(pairs[i], relation, marginals[i][relation.influencer], rows, k, lp, footprint)
 
         joint_baseline = (self.joint_baseline.predict_pairs([(s, pair) for s, pair in zip(scenes, pairs)])
                           if self.joint_baseline is not None else None)
@@ -214,9 +221,18 @@ class _Evaluator:
                 self.family_confusion.setdefault(scene.family, np.zeros((3, 3), np.int64))[cell] += 1
             self._add_joint("cv", scene, self.cv.predict_pair(scene, pairs[i]))
             self._add_joint("marginal", scene, combine_independent(pairs[i], marginals[i][a], marginals[i][b], k))
-            self._add_joint("m2i", scene, joint_under(i, predicted[i], rel_lp[i]))
+            footprint = footprint_of(scene, pairs[i]) if self.selector.drop_colliding else None
+            if self.selector.relation_use is RelationUse.MIXTURE:
+                m2i = combine_mixture(pairs[i], rel_lp[i], marginals[i][a], marginals[i][b],
+                                      [conditional[(i, a, b, n)] for n in range(marginals[i][a].num_samples)],
+                                      [conditional[(i, b, a, n)] for n in range(marginals[i][b].num_samples)], k,
+                                      footprint)
+            else:
+                m2i = joint_under(i, predicted[i], rel_lp[i], footprint)
+            self._add_joint("m2i", scene, m2i)
+            self._add_joint("m2i_paper", scene, joint_under(i, predicted[i], rel_lp[i], None))
             if gt is not None:
-                self._add_joint("m2i_gt_relation", scene, joint_under(i, gt, None))
+                self._add_joint("m2i_gt_relation", scene, joint_under(i, gt, None, footprint))
             if joint_baseline is not None:
                 self._add_joint("joint", scene, joint_baseline[i])
             if gt is not None and not gt.is_none:
