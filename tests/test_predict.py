@@ -284,6 +284,22 @@ def test_colliding_samples_go_last():
     assert keep_best(np.array([0.0, -np.inf, -1.0]), 3, np.array([True, False, False])).tolist() == [2, 0, 1]
 
 
+def test_selector_options_are_checked(predictor):
+    with pytest.raises(SpecError, match="relation_use"):
+        JointSelector(relation_use="mixture")
+    with pytest.raises(SpecError, match="drop_colliding"):
+        JointSelector(drop_colliding=1)
+    with pytest.raises(SpecError, match="selector"):
+        M2IPredictor(predictor.relation_model, predictor.marginal_model, predictor.conditional_model,
+                     predictor.relation_features, predictor.marginal_features, predictor.conditional_features,
+                     selector="paper")
+    a, b = _agent(0, 0.0, [10.0], [1.0]), _agent(1, 40.0, [8.0], [1.0])
+    with pytest.raises(SpecError, match="relation_log_probs"):
+        combine_mixture((0, 1), np.array([0.0, np.nan, 0.0]), a, b, [b], [a], k=1)
+    with pytest.raises(SpecError, match="second_given_first"):
+        combine_mixture((0, 1), np.log([0.2, 0.3, 0.5]), a, b, [], [a], k=1)
+
+
 def test_track_headings_hold_while_standing():
     xy = np.array([[[0.0, 0.0], [0.0, 0.0], [1.0, 1.0], [1.0, 1.0]]])  # (1, 4, 2): stands, moves, stands
     np.testing.assert_allclose(track_headings_rad(xy, 2.0), [[2.0, 2.0, np.pi / 4, np.pi / 4]])
