@@ -4,7 +4,7 @@
 the sample's frame (a training target, never an input); `ModelConfig.relation_future_weight` adds a head that
 regresses both agents' positions at 1 .. 8 s from the relation head's hidden layer. The relation logits must
 not depend on the target field; the feature cache keeps it; inference loads such a checkpoint without it.
-`M2IPredictor.relation_log_probs(both_orders=True)` is the renormalised product of the two agents' views.
+`M2IPredictor.relation_log_probs(both_orders=True)` is the renormalised geometric mean of the two agents' views.
 """
 
 from __future__ import annotations
@@ -161,14 +161,14 @@ def test_a_trained_checkpoint_loads_for_inference_without_the_target(tmp_path: P
     assert features == OFF and loaded.config.relation_future_weight == 0.5
 
 
-def test_both_orders_is_the_renormalised_product_of_the_two_views(scenes):
+def test_both_orders_is_the_renormalised_geometric_mean_of_the_two_views(scenes):
     m2i = M2IPredictor.from_checkpoints()
     items = [(s, tuple(int(i) for i in s.interacting)) for s in scenes]
     forward = m2i.relation_log_probs(items, both_orders=False)  # (B, 3)
     backward = m2i.relation_log_probs([(s, (b, a)) for s, (a, b) in items], both_orders=False)
     swap = [RelationLabel.SECOND_INFLUENCES, RelationLabel.FIRST_INFLUENCES, RelationLabel.NONE]
-    product = forward + backward[:, swap]
-    expected = product - np.log(np.exp(product).sum(axis=1, keepdims=True))
+    mean = 0.5 * (forward + backward[:, swap])
+    expected = mean - np.log(np.exp(mean).sum(axis=1, keepdims=True))
     both = m2i.relation_log_probs(items)
     np.testing.assert_allclose(both, expected, atol=1e-9)
     np.testing.assert_allclose(np.exp(both).sum(axis=1), 1.0, atol=1e-9)

@@ -318,10 +318,12 @@ class M2IPredictor:
         `bases`, optional, one per item: `prepare_sample(scene, first, ..., other=second)` already made.
 
         `both_orders`: the model also reads each pair from its second agent (its own agent-centric sample, the
-        FIRST and SECOND log-probs swapped back) and the two views' log-probs are summed and renormalised, a
-        product of the two; on 1,000 held-out scenes this lifts a one-order model's accuracy from 0.654 to
-        0.687 and the shipped both-order model's from 0.750 to 0.760 (README, Measured). False: the first agent's
-        view only, half the features and forwards (the paper reactor's closed-loop gate)."""
+        FIRST and SECOND log-probs swapped back) and the two views' log-probs are averaged and renormalised,
+        their geometric mean; on 1,000 held-out scenes this lifts a one-order model's accuracy from 0.654 to
+        0.687 and the shipped both-order model's from 0.750 to 0.760 (README, Measured). The two views are one
+        model's reads of one scene, so their product would count its evidence twice: the product's mean
+        confidence is 0.866 where it is right in 0.760, the geometric mean's 0.764 (the same argmax). False: the
+        first agent's view only, half the features and forwards (the paper reactor's closed-loop gate)."""
         if not items:
             return np.zeros((0, 3))
         bases = list(bases) if bases is not None else [None] * len(items)
@@ -341,7 +343,7 @@ class M2IPredictor:
             return log_probs
         forward, reverse = log_probs[:len(items)], log_probs[len(items):]
         swapped = reverse[:, [RelationLabel.SECOND_INFLUENCES, RelationLabel.FIRST_INFLUENCES, RelationLabel.NONE]]
-        joint = forward + swapped  # (B, 3)
+        joint = 0.5 * (forward + swapped)  # (B, 3) the geometric mean of the two views
         return joint - np.logaddexp.reduce(joint, axis=1, keepdims=True)
 
     def marginals(self, queries: Sequence[MarginalQuery]) -> list[AgentPrediction]:
