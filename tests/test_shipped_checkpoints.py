@@ -15,8 +15,9 @@ from m2i_sim.scenario.types import Scenario
 from m2i_sim.studies.evaluation import HEADLINE_HORIZON_S, motion_scene
 
 # Joint minFDE@8s of both agents on 8 fresh scenes (seeds 2,100,000-2,100,007, never trained on), measured:
-# constant velocity 41.5 m; M2I 24.0 m (0.58x; 23.7 m, 0.57x, with the paper's selector), Baseline Joint
-# 36.7 m (0.88x); with randomly initialised weights of the same configs M2I 130 m (3.1x, the paper's
+# constant velocity 41.5 m; M2I 18.8 m (0.45x; with the conditional model of training seed 0 24.0 m, 0.58x, and
+# 23.7 m, 0.57x, with the paper's selector), Baseline Joint 36.7 m (0.88x); with randomly initialised weights
+# of the same configs M2I 130 m (3.1x, the paper's
 # selector) and Baseline Joint 61.7 m (1.5x; 2.4-3.7x on 16 scenes).
 M2I_MAX_SHARE_OF_CV = 0.8
 JOINT_BASELINE_MAX_SHARE_OF_CV = 1.0

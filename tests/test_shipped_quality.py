@@ -6,7 +6,7 @@ influencer. Measured on them (relation read from both sides, `M2IPredictor.relat
 
 | model                                  | relation accuracy | reactor minFDE@8s (conditional, true future) |
 |----------------------------------------|-------------------|----------------------------------------------|
-| shipped checkpoints                    | 0.875             | 2.59 m                                       |
+| shipped checkpoints                    | 0.875             | 2.59 m (training seed 1; 2.59 m seed 0)      |
 | the models shipped before              | 0.700 (relation)  | 4.27 m (conditional, 16,000 scenes)          |
 | random init, same configs (torch 0-5)  | 0.200-0.400       | 57.7-79.2 m                                  |
 | best constant answer, const. velocity  | 0.400             | 23.8 m                                       |
