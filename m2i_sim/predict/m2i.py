@@ -23,7 +23,7 @@ three models stay for joint prediction and as the `paper` reactor (`--reactor pa
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import NamedTuple
 
@@ -209,6 +209,24 @@ def combine_mixture(pair: Pair, relation_log_probs: np.ndarray, first: AgentPred
                              rel_lp[RelationLabel.SECOND_INFLUENCES] + b_lp])  # (3 C,)
     relation = Relation.from_label(RelationLabel(int(np.argmax(rel_lp))), *pair)
     return _kept_joint(pair, first_xy, second_xy, scores, k, footprint, relation, rel_lp)
+
+
+def combine_joint(selector: JointSelector, scene: Scenario, pair: Pair, relation: Relation,
+                  relation_log_probs: np.ndarray | None, marginals: Mapping[int, AgentPrediction],
+                  given: Mapping[int, Sequence[AgentPrediction]], k: int) -> JointPrediction:
+    """The K joint samples `selector` makes of one pair's predictions.
+
+    `marginals[agent]`: an agent's marginal samples (both agents for NONE or the mixture); `given[agent]`: the
+    other agent's samples given each of `agent`'s N samples (the influencer's, or both for the mixture). The
+    mixture needs `relation_log_probs`; without them (a relation given, not predicted) `relation` decides."""
+    footprint = footprint_of(scene, pair) if selector.drop_colliding else None
+    a, b = pair
+    if selector.relation_use is RelationUse.MIXTURE and relation_log_probs is not None:
+        return combine_mixture(pair, relation_log_probs, marginals[a], marginals[b], given[a], given[b], k, footprint)
+    if relation.is_none:
+        return combine_independent(pair, marginals[a], marginals[b], k, relation_log_probs, footprint=footprint)
+    return combine_conditional(pair, relation, marginals[relation.influencer], given[relation.influencer], k,
+                               relation_log_probs, footprint)
 
 
 def run_marginal_queries(model: TrajectoryPredictor, config: FeatureConfig, queries: Sequence[MarginalQuery],
@@ -437,22 +455,9 @@ class M2IPredictor:
                 for n, future in enumerate(per_item[i][influencer].trajectories):  # (T_f, 2) scene frame
                     cond_queries.append(ConditionalQuery(scene, reactor, influencer, future))
                     cond_keys.append((i, influencer, n))
-        given: dict[tuple[int, int], list[AgentPrediction]] = {}
+        given: list[dict[int, list[AgentPrediction]]] = [{} for _ in items]
         for (i, influencer, _), prediction in zip(cond_keys, self.conditionals(cond_queries)):
-            given.setdefault((i, influencer), []).append(prediction)
-
-        out = []
-        k = self.num_joint_samples
-        for i, ((scene, _), pair, rel) in enumerate(zip(items, pairs, relations)):
-            a, b = pair
-            footprint = footprint_of(scene, pair) if self.selector.drop_colliding else None
-            if mixed[i]:
-                out.append(combine_mixture(pair, relation_lp[i], per_item[i][a], per_item[i][b], given[(i, a)],
-                                           given[(i, b)], k, footprint))
-            elif rel.is_none:
-                out.append(combine_independent(pair, per_item[i][a], per_item[i][b], k, relation_lp[i],
-                                               footprint=footprint))
-            else:
-                out.append(combine_conditional(pair, rel, per_item[i][rel.influencer], given[(i, rel.influencer)], k,
-                                               relation_lp[i], footprint))
-        return out
+            given[i].setdefault(influencer, []).append(prediction)
+        return [combine_joint(self.selector, scene, pair, rel, relation_lp[i], per_item[i], given[i],
+                              self.num_joint_samples)
+                for i, ((scene, _), pair, rel) in enumerate(zip(items, pairs, relations))]

@@ -54,12 +54,10 @@ from m2i_sim.predict.m2i import (
     ConditionalQuery,
     M2IPredictor,
     MarginalQuery,
-    combine_conditional,
     combine_independent,
-    combine_mixture,
-    footprint_of,
+    combine_joint,
 )
-from m2i_sim.predict.selector import JointSelector, PairFootprint, RelationUse
+from m2i_sim.predict.selector import PAPER_SELECTOR, JointSelector
 from m2i_sim.predict.types import AgentPrediction, JointPrediction
 from m2i_sim.scenario.dataset import read_manifest
 from m2i_sim.scenario.types import NUM_FUTURE_STEPS, Relation, RelationLabel, Scenario
@@ -200,15 +198,6 @@ class _Evaluator:
             self.plan_confusion[int(truth[i].label_for(target, query.influencer)),
                                 int(np.argmax(response.relation_log_probs))] += 1
 
-        def joint_under(i: int, relation: Relation, lp: np.ndarray | None,
-                        footprint: PairFootprint | None) -> JointPrediction:
-            a, b = pairs[i]
-            if relation.is_none:
-                return combine_independent(pairs[i], marginals[i][a], marginals[i][b], k, lp, footprint=footprint)
-            rows = [conditional[(i, relation.influencer, relation.reactor, n)]
-                    for n in range(marginals[i][relation.influencer].num_samples)]
-            return combine_conditional(pairs[i], relation, marginals[i][relation.influencer], rows, k, lp, footprint)
-
         joint_baseline = (self.joint_baseline.predict_pairs([(s, pair) for s, pair in zip(scenes, pairs)])
                           if self.joint_baseline is not None else None)
         for i, scene in enumerate(scenes):
@@ -221,18 +210,14 @@ class _Evaluator:
                 self.family_confusion.setdefault(scene.family, np.zeros((3, 3), np.int64))[cell] += 1
             self._add_joint("cv", scene, self.cv.predict_pair(scene, pairs[i]))
             self._add_joint("marginal", scene, combine_independent(pairs[i], marginals[i][a], marginals[i][b], k))
-            footprint = footprint_of(scene, pairs[i]) if self.selector.drop_colliding else None
-            if self.selector.relation_use is RelationUse.MIXTURE:
-                m2i = combine_mixture(pairs[i], rel_lp[i], marginals[i][a], marginals[i][b],
-                                      [conditional[(i, a, b, n)] for n in range(marginals[i][a].num_samples)],
-                                      [conditional[(i, b, a, n)] for n in range(marginals[i][b].num_samples)], k,
-                                      footprint)
-            else:
-                m2i = joint_under(i, predicted[i], rel_lp[i], footprint)
-            self._add_joint("m2i", scene, m2i)
-            self._add_joint("m2i_paper", scene, joint_under(i, predicted[i], rel_lp[i], None))
-            if gt is not None:
-                self._add_joint("m2i_gt_relation", scene, joint_under(i, gt, None, footprint))
+            given = {inf: [conditional[(i, inf, rea, n)] for n in range(marginals[i][inf].num_samples)]
+                     for inf, rea in (pairs[i], pairs[i][::-1])}  # the other's samples given each of inf's
+            for name, selector in (("m2i", self.selector), ("m2i_paper", PAPER_SELECTOR)):
+                self._add_joint(name, scene, combine_joint(selector, scene, pairs[i], predicted[i], rel_lp[i],
+                                                           marginals[i], given, k))
+            if gt is not None:  # no log-probs: the true relation's samples, colliding ones as the selector says
+                self._add_joint("m2i_gt_relation", scene, combine_joint(self.selector, scene, pairs[i], gt, None,
+                                                                        marginals[i], given, k))
             if joint_baseline is not None:
                 self._add_joint("joint", scene, joint_baseline[i])
             if gt is not None and not gt.is_none:
