@@ -17,7 +17,7 @@ import time
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-from m2i_sim.scenario.synthetic.generator import generate_episode  # noqa: E402
+from m2i_sim.scenario.synthetic.generator import DEFAULT_FAMILIES, generate_episode  # noqa: E402
 from m2i_sim.scenario.synthetic.layouts import Family  # noqa: E402
 from m2i_sim.scenario.synthetic.routes import route_tables  # noqa: E402
 
@@ -40,7 +40,8 @@ def main() -> None:
         route_tables(family)
     print(f"route tables for {len(Family)} families: {time.perf_counter() - start:.2f} s (once per process)")
     print(f"{'families':<14} {'scenes/s/core':>14}  rejected draws per scene (median of {args.repeats}, {args.scenes} scenes each)")
-    for name, families in [(f.value, (f,)) for f in Family] + [("default mix", tuple(Family))]:
+    mixes = [(f.value, (f,)) for f in Family] + [("default mix", DEFAULT_FAMILIES)]
+    for name, families in mixes:
         rejections: collections.Counter[str] = collections.Counter()
         rates = [rate(families, args.scenes, args.seed + r * args.scenes, rejections) for r in range(args.repeats)]
         total = args.scenes * args.repeats

@@ -15,12 +15,13 @@ from m2i_sim.errors import M2ISimError, SpecError
 def _generate(args: argparse.Namespace) -> int:
     from m2i_sim.scenario.dataset import describe, generate_dataset
     from m2i_sim.scenario.synthetic.generator import (
+        DEFAULT_FAMILIES,
         GENERATOR_VERSION,
         SyntheticEpisodes,
     )
     from m2i_sim.scenario.synthetic.layouts import Family
 
-    families = tuple(Family.parse(name) for name in args.families) if args.families else tuple(Family)
+    families = tuple(Family.parse(name) for name in args.families) if args.families else DEFAULT_FAMILIES
     maker = SyntheticEpisodes(families)
     if args.counterfactual is not None:
         from m2i_sim.scenario.synthetic.counterfactual import CounterfactualEpisodes
@@ -277,7 +278,8 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--seed", type=int, required=True, help="first episode seed; scenes use seeds [seed, seed + episodes)")
     gen.add_argument("--out", type=Path, required=True, help="dataset directory (new or empty, or one to --resume)")
     gen.add_argument("--families", nargs="+", metavar="FAMILY",
-                     help="scene families (default: all of intersection roundabout merge cut_in)")
+                     help="scene families (default: intersection roundabout merge cut_in; arterial, an urban "
+                          "two-way road with a T-junction, is opt-in)")
     gen.add_argument("--counterfactual", type=int, metavar="K",
                      help="write the K-th (>= 1) counterfactual variant of each scene instead: the same history, one "
                           "of the pair's plans changed from now on, the oracle's response (training data of the "

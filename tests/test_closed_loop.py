@@ -65,7 +65,7 @@ def _forced_truth(scene):
 
 
 @pytest.mark.parametrize("name, stop_m", [("unprotected_left", 30.0), ("four_way_crossing", 30.0),
-                                          ("onramp_merge", 70.0)])
+                                          ("onramp_merge", 70.0), ("arterial/side_street_left", 30.0)])
 def test_perfect_tracking_oracle_is_the_generators_counterfactual(name, stop_m):
     scene = load_spec(SCENARIOS / f"{name}.toml")
     scene = scene.with_plan(StopAndWait(at_m=stop_m, wait_s=2.0).apply(scene.influencer_plan))

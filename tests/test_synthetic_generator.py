@@ -9,7 +9,7 @@ import pytest
 
 from m2i_sim.errors import SpecError
 from m2i_sim.scenario.geometry import Boxes, boxes_overlap
-from m2i_sim.scenario.synthetic.generator import (ACCEL_LIMIT_MPS2, WARMUP_STEPS, SyntheticEpisodes,
+from m2i_sim.scenario.synthetic.generator import (ACCEL_LIMIT_MPS2, DEFAULT_FAMILIES, WARMUP_STEPS, SyntheticEpisodes,
                                                   episode_rng, generate_episode, generate_scene,
                                                   physics_problem, simulate, tracks_from_simulation)
 from m2i_sim.scenario.synthetic.layouts import Family
@@ -64,8 +64,52 @@ def test_label_mix_within_bounds(scenes):
         assert 0.15 <= share <= 0.70, (label, share)
 
 
-def test_every_family_appears(scenes):
-    assert {scene.family for scene in scenes} == {f.value for f in Family}
+def test_every_default_family_appears(scenes):
+    assert {scene.family for scene in scenes} == {f.value for f in DEFAULT_FAMILIES}
+
+
+def test_the_arterial_family_is_opt_in():
+    """A new family stays out of the default mix, so that an episode seed keeps its scene."""
+    assert [f.value for f in DEFAULT_FAMILIES] == ["intersection", "roundabout", "merge", "cut_in"]
+    assert SyntheticEpisodes().config()["families"] == ["intersection", "roundabout", "merge", "cut_in"]
+    assert SyntheticEpisodes((Family.ARTERIAL,))(3).family == "arterial"
+
+
+def test_arterial_layout_geometry():
+    """Two 3.5 m lanes each way and a side street 15 degrees off square; the turns conflict with the traffic
+    they cross or join, and the side street is the minor road where it merges."""
+    from m2i_sim.scenario.synthetic.layouts import layout_for
+    from m2i_sim.scenario.synthetic.routes import ZoneKind
+
+    layout = layout_for(Family.ARTERIAL)
+    assert layout.network.get_lane(("ea", "e1", 0)).width_at(0.0) == pytest.approx(3.5)
+    side = layout.network.get_lane(("sa", "sb", 0))
+    heading = np.degrees(side.heading_at(0.0))
+    assert heading == pytest.approx(105.0, abs=1e-6)  # driving in towards the arterial, 15 degrees off north
+    tables = route_tables(Family.ARTERIAL)
+    idx = tables.route_index
+    assert tables.zone_kind[idx("west-inner-left"), idx("east-outer"), 0] == ZoneKind.CROSSING
+    assert tables.zone_kind[idx("side-left"), idx("east-inner"), 0] == ZoneKind.CROSSING
+    assert tables.zone_kind[idx("side-right"), idx("east-outer"), 0] == ZoneKind.MERGE
+    assert tables.zone_a_minor[idx("side-right"), idx("east-outer"), 0]
+    assert not tables.zone_a_minor[idx("east-outer"), idx("side-right"), 0]
+    assert tables.zone_kind[idx("east-inner-to-outer"), idx("east-outer"), 0] == ZoneKind.MERGE
+    assert not tables.zone_kind[idx("east-inner"), idx("west-inner")].any()  # opposite directions never meet
+    assert tables.priority[idx("east-outer")] > tables.priority[idx("side-left")]
+
+
+def test_arterial_scenes_cruise_and_interact():
+    """Arterial scenes: urban speeds, car following and junction conflicts, all three relation labels."""
+    scenes = [generate_scene(Family.ARTERIAL, episode_rng(seed), seed)[0] for seed in range(60)]
+    labels = collections.Counter(scene.relation_label for scene in scenes)
+    assert set(labels) == set(RelationLabel), labels
+    speed_now = np.array([np.hypot(s.tracks.vx_mps[a, CURRENT_INDEX], s.tracks.vy_mps[a, CURRENT_INDEX])
+                          for s in scenes for a in s.interacting])
+    assert 6.0 < float(np.median(speed_now)) < 16.0
+    headings = np.array([s.tracks.heading_rad[a, -1] - s.tracks.heading_rad[a, 0]
+                         for s in scenes for a in s.interacting])
+    turned = np.abs(np.angle(np.exp(1j * headings))) > np.deg2rad(45.0)
+    assert 0.05 < turned.mean() < 0.8  # some of the pair turn at the junction, most drive on
 
 
 def test_influencer_reaches_conflict_first(scenes):
@@ -163,3 +207,4 @@ def test_episode_maker_is_deterministic_and_restricted():
     maker = SyntheticEpisodes((Family.MERGE,))
     assert maker(5).family == "merge"
     np.testing.assert_array_equal(maker(5).tracks.x_m, maker(5).tracks.x_m)
+

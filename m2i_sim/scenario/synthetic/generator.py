@@ -29,7 +29,9 @@ from m2i_sim.scenario.types import ACCEL_LIMIT_MPS2, CURRENT_INDEX, DT_S, NUM_ST
 GENERATOR_VERSION = "synthetic-1"
 WARMUP_STEPS = 10  # simulated before the recorded window, so the history is already settled
 MAX_ATTEMPTS = 50
-DEFAULT_FAMILIES = tuple(Family)
+# The families a dataset draws from unless told otherwise. Newer families are opt-in (`--families`), so that
+# an episode seed keeps giving the scene it gave before they existed.
+DEFAULT_FAMILIES = (Family.INTERSECTION, Family.ROUNDABOUT, Family.MERGE, Family.CUT_IN)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -43,6 +45,7 @@ FAMILY_CONFIGS = {
     Family.ROUNDABOUT: FamilyConfig((7.0, 11.0), 6),
     Family.MERGE: FamilyConfig((17.0, 25.0), 6),
     Family.CUT_IN: FamilyConfig((20.0, 30.0), 8),
+    Family.ARTERIAL: FamilyConfig((9.0, 16.0), 10),
 }
 
 BEHAVIOUR_MIX = {Behaviour.FREE: 0.3, Behaviour.HESITATE: 0.15, Behaviour.STOP: 0.2,
@@ -136,6 +139,9 @@ def _pick_pair(family: Family, tables: RouteTables, rng: np.random.Generator) ->
         return idx("ramp"), idx("main-right")
     if family is Family.CUT_IN and rng.uniform() < 0.3:
         lane = idx(f"lane{int(rng.integers(3))}")
+        return lane, lane
+    if family is Family.ARTERIAL and rng.uniform() < 0.35:  # car following on a through lane
+        lane = idx(str(rng.choice(["east-inner", "east-outer", "west-inner", "west-outer"])))
         return lane, lane
     if family is Family.CUT_IN:
         changers = [i for i, r in enumerate(tables.routes) if r.spec.maneuver is Maneuver.LANE_CHANGE]

@@ -29,6 +29,7 @@ class Family(enum.Enum):
     ROUNDABOUT = "roundabout"  # single-lane roundabout entries against circulating traffic
     MERGE = "merge"  # on-ramp merging into the right lane of a two-lane road
     CUT_IN = "cut_in"  # three-lane highway: lane changes in front of a follower, braking leads
+    ARTERIAL = "arterial"  # urban two-way road, 2 x 2 lanes of 3.5 m, a skewed T-junction (opt-in)
 
     @staticmethod
     def parse(name: str) -> Family:
@@ -256,11 +257,87 @@ def _cut_in() -> RoadLayout:
     return RoadLayout(Family.CUT_IN, net, tuple(routes), _road_map(net, edges))
 
 
+def _arterial() -> RoadLayout:
+    """A straight urban arterial along x, two lanes each way (3.5 m, narrower than the other families'), with
+    a side street joining from the south at x = 0, skewed 15 degrees off square (a T-junction, no signals).
+
+    Eastbound lanes lie south of the centre line (y = -1.75 inner, -5.25 outer), westbound north of it.
+    The arterial is split at x = +-150, +-110 (lane changes over those 40 m) and +-10 m (the junction box).
+    """
+    width, end_m, junction_m, side_m, near_m = 3.5, 220.0, 10.0, 150.0, 8.0
+    change_from_m, change_to_m = 110.0, 150.0  # |x| of the lane-change pieces (upstream of the junction)
+    net = RoadNetwork()
+    east_x = (-end_m, -change_to_m, -change_from_m, -junction_m, junction_m, end_m)
+    east_nodes, west_nodes = ("ea", "e1", "e2", "eb", "ec", "ed"), ("wa", "w1", "w2", "wb", "wc", "wd")
+    east_y, west_y = (-width / 2, -1.5 * width), (width / 2, 1.5 * width)  # lane 0 inner, lane 1 outer
+    for p in range(len(east_x) - 1):
+        for lane in range(2):
+            net.add_lane(east_nodes[p], east_nodes[p + 1],
+                         StraightLane([east_x[p], east_y[lane]], [east_x[p + 1], east_y[lane]], width=width))
+            net.add_lane(west_nodes[p], west_nodes[p + 1],
+                         StraightLane([-east_x[p], west_y[lane]], [-east_x[p + 1], west_y[lane]], width=width))
+    changes: dict[tuple[str, int], int] = {}  # (direction, source lane) -> index of its lane-change lane
+    t = np.linspace(0.0, 1.0, 41)
+    blend = 0.5 - 0.5 * np.cos(np.pi * t)
+    for direction, nodes, ys, sign in (("east", east_nodes, east_y, 1.0), ("west", west_nodes, west_y, -1.0)):
+        x0, x1 = -sign * change_to_m, -sign * change_from_m
+        for src in range(2):
+            y0, y1 = ys[src], ys[1 - src]
+            pts = [(float(x0 + (x1 - x0) * ti), float(y0 + (y1 - y0) * bi)) for ti, bi in zip(t, blend)]
+            changes[(direction, src)] = len(net.graph[nodes[1]][nodes[2]])
+            net.add_lane(nodes[1], nodes[2], PolyLaneFixedWidth(pts, width=width))
+    # The side street: its axis leaves the arterial's south edge at (0, -2 * width) along `away`.
+    away = _unit(np.deg2rad(-75.0))
+    side_n = _unit(np.deg2rad(15.0))  # to the right of a car driving in towards the arterial
+    mouth = np.array([0.0, -2 * width])
+    inbound_near, outbound_near = mouth + away * near_m + side_n * width / 2, mouth + away * near_m - side_n * width / 2
+    net.add_lane("sa", "sb", StraightLane(inbound_near + away * side_m, inbound_near, width=width))
+    net.add_lane("sc", "sd", StraightLane(outbound_near, outbound_near + away * side_m, width=width))
+    east_x_in, west_x_in = -junction_m, junction_m
+    turns = {  # (from node, to node): (start, heading in, end, heading out)
+        ("sb", "ec"): (inbound_near, -away, np.array([junction_m, east_y[1]]), _unit(0.0)),  # side street right
+        ("sb", "wc"): (inbound_near, -away, np.array([-junction_m, west_y[0]]), _unit(np.pi)),  # side street left
+        ("eb", "sc"): (np.array([east_x_in, east_y[1]]), _unit(0.0), outbound_near, away),  # arterial right turn
+        ("wb", "sc"): (np.array([west_x_in, west_y[0]]), _unit(np.pi), outbound_near, away),  # arterial left turn
+    }
+    for (a, b), (p0, d0, p1, d1) in turns.items():
+        net.add_lane(a, b, PolyLaneFixedWidth(_bezier(p0, d0, p1, d1, handle=0.4), width=width))
+
+    def along(nodes: tuple[str, ...], lanes: tuple[int, ...]) -> tuple[LaneIndex, ...]:
+        return tuple((nodes[p], nodes[p + 1], lane) for p, lane in enumerate(lanes))
+
+    routes: list[RouteSpec] = []
+    for direction, nodes in (("east", east_nodes), ("west", west_nodes)):
+        for lane, name in ((0, "inner"), (1, "outer")):
+            routes.append(RouteSpec(f"{direction}-{name}", along(nodes, (lane,) * 5), Maneuver.STRAIGHT,
+                                    f"{direction}-{name}", priority=1))
+            other = ("inner", "outer")[1 - lane]
+            routes.append(RouteSpec(f"{direction}-{name}-to-{other}",
+                                    along(nodes, (lane, changes[(direction, lane)], 1 - lane, 1 - lane, 1 - lane)),
+                                    Maneuver.LANE_CHANGE, f"{direction}-{name}", priority=0))
+    routes.append(RouteSpec("east-outer-right", along(east_nodes[:4], (1, 1, 1)) + (("eb", "sc", 0), ("sc", "sd", 0)),
+                            Maneuver.RIGHT, "east-outer", priority=1))
+    routes.append(RouteSpec("west-inner-left", along(west_nodes[:4], (0, 0, 0)) + (("wb", "sc", 0), ("sc", "sd", 0)),
+                            Maneuver.LEFT, "west-inner", priority=0))
+    routes.append(RouteSpec("side-right", (("sa", "sb", 0), ("sb", "ec", 0), ("ec", "ed", 1)), Maneuver.RIGHT,
+                            "side", priority=0))
+    routes.append(RouteSpec("side-left", (("sa", "sb", 0), ("sb", "wc", 0), ("wc", "wd", 0)), Maneuver.LEFT,
+                            "side", priority=0))
+    mouth_west, mouth_east = mouth - side_n * width, mouth + side_n * width
+    edges = [np.array([[-end_m, 2 * width], [end_m, 2 * width]]),  # north kerb (no junction on that side)
+             np.array([[-end_m, -2 * width], [mouth_west[0] - 6.0, -2 * width]]),
+             np.array([[mouth_east[0] + 6.0, -2 * width], [end_m, -2 * width]]),
+             np.stack([mouth_west + away * 6.0, mouth_west + away * (near_m + side_m)]),
+             np.stack([mouth_east + away * 6.0, mouth_east + away * (near_m + side_m)])]
+    return RoadLayout(Family.ARTERIAL, net, tuple(routes), _road_map(net, edges))
+
+
 _BUILDERS = {
     Family.INTERSECTION: _intersection,
     Family.ROUNDABOUT: _roundabout,
     Family.MERGE: _merge,
     Family.CUT_IN: _cut_in,
+    Family.ARTERIAL: _arterial,
 }
 
 
