@@ -13,6 +13,7 @@ for each collision who the reactor first touched (`first_contact`: a car ahead, 
                                              [--traffic log|idm|oracle] [--reactor paper|plan_aware]
                                              [--mode clear_of_plans|most_likely] [--replan-hz 2]
                                              [--route-choice by_modes|given] [--no-leader-guard] [--json OUT]
+                                             [--checkpoints DIR]
 """
 
 from __future__ import annotations
@@ -90,6 +91,7 @@ def main() -> None:
     parser.add_argument("--route-choice", default=LearnedPolicyConfig.route_choice.value,
                         choices=[c.value for c in RouteChoice])
     parser.add_argument("--json", type=Path)
+    parser.add_argument("--checkpoints", type=Path, help="model directory (default: the shipped checkpoints)")
     args = parser.parse_args()
     files = args.files or sorted(SHARED.glob("*.tfrecord"))
     kinds = [PolicyKind(name) for name in args.policies.split(",")]
@@ -97,7 +99,7 @@ def main() -> None:
     if any(k in (PolicyKind.M2I, PolicyKind.MARGINAL) for k in kinds):
         from m2i_sim.predict.m2i import M2IPredictor
 
-        predictor = M2IPredictor.from_checkpoints()
+        predictor = M2IPredictor.from_checkpoints(args.checkpoints)
     config = RolloutConfig()
     learned = LearnedPolicyConfig(replan_hz=args.replan_hz, mode=ModeChoice(args.mode), reactor=Reactor(args.reactor),
                                   route_choice=RouteChoice(args.route_choice),
@@ -146,7 +148,9 @@ def main() -> None:
         args.json.write_text(json.dumps({"traffic": args.traffic, "horizon_s": args.horizon_s, "reactor": args.reactor,
                                          "mode": args.mode, "replan_hz": args.replan_hz,
                                          "route_choice": args.route_choice,
-                                         "leader_guard": not args.no_leader_guard, "summary": summary,
+                                         "leader_guard": not args.no_leader_guard,
+                                         "checkpoints": str(args.checkpoints) if args.checkpoints else "shipped",
+                                         "summary": summary,
                                          "rows": rows}, indent=1))
 
 

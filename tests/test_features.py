@@ -80,6 +80,28 @@ def test_invalid_history_step_is_masked_not_zero(scenes):
     assert (a.vectors[0, 4] == 0).all()  # masked slot carries nothing, and the mask says so
 
 
+def test_goal_candidates_reach_far_on_a_dense_real_map(shared_scenes):
+    """On the shared Scenario-proto file's arterial (5,200 lane points within 200 m) the nearest 1600 lane points
+    stop 53-73 m ahead, short of where its cruising cars are 8 s later (81-87 m); thinned beyond 40 m, the
+    candidates reach past that, with the near ones untouched, still nearest first and at most max_goals."""
+    from m2i_sim.features.goals import DENSE_GOAL_RADIUS_M, goal_candidates
+
+    scene = next(s for s in shared_scenes if s.scenario_id == "637f20cafde22ff8")
+    t, ci = scene.tracks, scene.current_index
+    legacy = dataclasses.replace(CPU, goal_min_reach_m=0.0)
+    for track in (1645, 1670, 1678):
+        a = int(np.flatnonzero(t.track_id == track)[0])
+        frame = AgentFrame.of(float(t.x_m[a, ci]), float(t.y_m[a, ci]), float(t.heading_rad[a, ci]))
+        old, new = goal_candidates(scene.road, frame, legacy), goal_candidates(scene.road, frame, CPU)
+        logged_end = frame.points_to_local(np.array([[t.x_m[a, ci + 80], t.y_m[a, ci + 80]]]))[0]
+        assert len(old) == CPU.max_goals and old[:, 0].max() < logged_end[0] - 5.0
+        assert len(new) <= CPU.max_goals and new[:, 0].max() > logged_end[0] + 20.0
+        assert np.hypot(*(new - logged_end).T).min() < 3.0  # a candidate near where the car drove to (was > 10 m)
+        dist_new, dist_old = np.hypot(*new.T), np.hypot(*old.T)
+        assert (np.diff(dist_new) >= 0).all()
+        np.testing.assert_array_equal(new[dist_new <= DENSE_GOAL_RADIUS_M], old[dist_old <= DENSE_GOAL_RADIUS_M])
+
+
 def test_goal_candidates_spacing_and_radius(scenes):
     rng = np.random.default_rng(0)
     for _ in range(20):

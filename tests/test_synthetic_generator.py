@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import collections
+import dataclasses
 
 import numpy as np
 import pytest
@@ -208,3 +209,21 @@ def test_episode_maker_is_deterministic_and_restricted():
     assert maker(5).family == "merge"
     np.testing.assert_array_equal(maker(5).tracks.x_m, maker(5).tracks.x_m)
 
+
+@pytest.mark.parametrize("family", list(Family))
+def test_goal_thinning_never_fires_on_a_synthetic_layout(family):
+    """Dense goal candidates: on every synthetic layout, anywhere along any route and facing along it, the
+    nearest `max_goals` lane points reach at least `goal_min_reach_m` (or all fit), so the thinning meant
+    for dense real maps leaves the synthetic features, and the models trained on them, as they were."""
+    from m2i_sim.features.config import FeatureConfig
+    from m2i_sim.features.frame import AgentFrame
+    from m2i_sim.features.goals import goal_candidates
+    from m2i_sim.scenario.synthetic.layouts import layout_for
+
+    config = FeatureConfig()
+    legacy = dataclasses.replace(config, goal_min_reach_m=0.0)
+    road = layout_for(family).road_map
+    for route in route_tables(family).routes:
+        for k in range(0, len(route.xy_m), 7):
+            frame = AgentFrame.of(float(route.xy_m[k, 0]), float(route.xy_m[k, 1]), float(route.heading_rad[k]))
+            np.testing.assert_array_equal(goal_candidates(road, frame, config), goal_candidates(road, frame, legacy))

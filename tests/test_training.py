@@ -83,6 +83,27 @@ def test_feature_config_round_trip_names_bad_fields():
         feature_config_from_dict({**data, "radius_m": -1.0})
 
 
+def test_feature_configs_saved_before_the_goal_thinning_read_as_they_were_built():
+    """A feature dict without `goal_min_reach_m` (every checkpoint saved before it) reads back with the thinning
+    off, the features it was trained on; a new config writes the field, and the shipped checkpoints record it."""
+    from m2i_sim.predict.checkpoints import DEFAULT_CHECKPOINT_DIR, load_model_and_features
+    from m2i_sim.features.config import FeatureConfig
+    from m2i_sim.models import ModelKind
+
+    data = feature_config_to_dict(FeatureConfig())
+    assert data["goal_min_reach_m"] == 150.0
+    old = {k: v for k, v in data.items() if k != "goal_min_reach_m"}
+    assert feature_config_from_dict(old).goal_min_reach_m == 0.0
+    assert "goal_min_reach_m" not in feature_config_to_dict(feature_config_from_dict(old))
+    with pytest.raises(SpecError, match="FeatureConfig.goal_min_reach_m"):
+        feature_config_from_dict({**data, "goal_min_reach_m": -1.0})
+    for kind in (ModelKind.MARGINAL, ModelKind.CONDITIONAL, ModelKind.REACTOR):
+        conditional = kind is not ModelKind.MARGINAL
+        _, features, _ = load_model_and_features(DEFAULT_CHECKPOINT_DIR / f"{kind.value}.pt", kind,
+                                                 conditional=conditional)
+        assert features.goal_min_reach_m == 150.0, kind
+
+
 def test_samples_do_not_depend_on_the_number_of_workers(dataset):
     features = feature_config_for("conditional")
     scenes = list(iter_dataset(dataset, "train"))[:20]

@@ -49,6 +49,10 @@ class FeatureConfig(NamedPresets):
       goal_behind_m: candidates more than this far behind the agent (x < -goal_behind_m) are dropped:
         vehicles do not reverse 10 m in 8 s, and the points are better spent ahead.
       max_goals: G, candidates after padding; the nearest ones are kept (deterministic).
+      goal_min_reach_m: when the nearest G candidates all lie within this distance of the agent (a dense
+        real map: many overlapping lanes), the ones beyond `goals.DENSE_GOAL_RADIUS_M` are thinned on a
+        coarser grid instead, so that the candidates still reach where a car can be in 8 s (0: off, the
+        nearest G, as checkpoints saved before this field read).
       conditional: whether samples carry the influencer-future conditioning (the raster then has the
         extra influencer channels, and a sample may carry an influencer-future polyline).
       relation_pair_features: whether a sample with an `other` agent carries the hand-made geometry of its
@@ -72,6 +76,7 @@ class FeatureConfig(NamedPresets):
     goal_radius_m: float = 200.0
     goal_behind_m: float = 10.0
     max_goals: int = 1600  # 1 m lane points reach ~190 m ahead: the end of a fast 8 s cut-in
+    goal_min_reach_m: float = 150.0  # never reached on the synthetic layouts (their nearest 1600 reach >= 163 m)
     conditional: bool = False
     relation_pair_features: bool = False
     relation_other_future: bool = False
@@ -96,6 +101,7 @@ class FeatureConfig(NamedPresets):
         check(self.goal_radius_m > 0, "goal_radius_m", "must be positive")
         check(self.goal_behind_m >= 0, "goal_behind_m", "must be non-negative")
         check(self.max_goals >= 1, "max_goals", "must be at least 1")
+        check(self.goal_min_reach_m >= 0, "goal_min_reach_m", "must be non-negative (0: off)")
         check(isinstance(self.relation_pair_features, bool), "relation_pair_features", "must be a bool")
         check(isinstance(self.relation_other_future, bool), "relation_other_future", "must be a bool")
 

@@ -3,8 +3,12 @@
 Stage one (here, per sample): every lane centre is resampled at <= goal_spacing_m, moved into the agent
 frame and kept within goal_radius_m (and no more than goal_behind_m behind the agent); when more than
 G remain, the nearest G are kept (ties broken by map order, so the result is deterministic), sorted by
-distance. Stage two (the model, at inference): around the best-scoring candidates, `local_grid` lays a
-finer square grid so the goal is not tied to lane centres.
+distance. On a dense real map the nearest G can all lie within 53-73 m (1600 of the 5,200 lane points of
+the shared Scenario-proto file), short of where a car at 10 m/s is in 8 s; when they fall short of
+goal_min_reach_m, every candidate within DENSE_GOAL_RADIUS_M is kept and the farther ones are thinned to
+the nearest one per grid cell, on the finest grid of THINNING_CELLS_M that leaves G or fewer. Stage two
+(the model, at inference): around the best-scoring candidates, `local_grid` lays a finer square grid so
+the goal is not tied to lane centres.
 """
 
 from __future__ import annotations
@@ -15,6 +19,9 @@ from m2i_sim.features import map_cache
 from m2i_sim.features.config import FeatureConfig
 from m2i_sim.features.frame import AgentFrame
 from m2i_sim.scenario.types import RoadMap, RoadType
+
+DENSE_GOAL_RADIUS_M = 40.0  # candidates this near are never thinned
+THINNING_CELLS_M = (1.5, 2.0, 3.0, 4.0, 6.0, 8.0)  # grids tried for the farther ones, finest first
 
 
 def resample_polyline(points_m: np.ndarray, spacing_m: float) -> np.ndarray:
@@ -45,8 +52,26 @@ def goal_candidates(road: RoadMap, frame: AgentFrame, config: FeatureConfig) -> 
     dist = np.hypot(points[:, 0], points[:, 1])  # (M,)
     keep = (dist <= config.goal_radius_m) & (points[:, 0] >= -config.goal_behind_m)
     points, dist = points[keep], dist[keep]
-    order = np.argsort(dist, kind="stable")[: config.max_goals]
+    order = np.argsort(dist, kind="stable")  # (M_kept,) nearest first
+    if len(order) > config.max_goals and dist[order[config.max_goals - 1]] < config.goal_min_reach_m:
+        order = _thinned(points, dist, order, config.max_goals)
+    order = order[: config.max_goals]
     return points[order].astype(np.float32)  # (G_s, 2)
+
+
+def _thinned(points: np.ndarray, dist: np.ndarray, order: np.ndarray, max_goals: int) -> np.ndarray:
+    """`order` (nearest first) with the candidates beyond DENSE_GOAL_RADIUS_M thinned to the nearest one per
+    cell of the finest `THINNING_CELLS_M` grid (agent frame) that leaves `max_goals` or fewer in all (the
+    coarsest when none does; the caller then keeps the nearest `max_goals`); still nearest first."""
+    near, far = order[dist[order] <= DENSE_GOAL_RADIUS_M], order[dist[order] > DENSE_GOAL_RADIUS_M]
+    kept = far
+    for cell_m in THINNING_CELLS_M:
+        cells = np.floor(points[far] / cell_m).astype(np.int64)  # (F, 2)
+        _, first = np.unique(cells, axis=0, return_index=True)  # the first, i.e. nearest, of each cell
+        kept = far[np.sort(first)]
+        if len(near) + len(kept) <= max_goals:
+            break
+    return np.concatenate([near, kept])
 
 
 def nearest_goal(goals_m: np.ndarray, target_xy_m: np.ndarray) -> int:

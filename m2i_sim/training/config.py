@@ -116,28 +116,30 @@ _OPTIONAL_FLAGS = ("relation_both_orders", "relation_pair_features", "goal_plan_
                    "speed_anchored_completion")  # TrainConfig flags added later
 # every TrainConfig field added later
 _OPTIONAL_FIELDS = (*_OPTIONAL_FLAGS, "goal_conflict_weight", "relation_future_weight")
-_OPTIONAL_FEATURE_FIELDS = ("relation_pair_features", "relation_other_future")  # FeatureConfig fields added later
+# FeatureConfig fields added later, with the value that reproduces the features of checkpoints saved before them
+_LEGACY_FEATURE_VALUES: dict[str, Any] = {"relation_pair_features": False, "relation_other_future": False,
+                                          "goal_min_reach_m": 0.0}
+_OPTIONAL_FEATURE_FIELDS = tuple(_LEGACY_FEATURE_VALUES)
 
 
 def feature_config_to_dict(config: FeatureConfig) -> dict[str, Any]:
     """Every `FeatureConfig` field as plain types (what a checkpoint's extra["feature_config"] holds); the
-    `_OPTIONAL_FEATURE_FIELDS` only when set, so that a default run writes (and resumes from) the same dict
-    as before they existed."""
+    `_OPTIONAL_FEATURE_FIELDS` only where they differ from their legacy value, so that a run with them at
+    those values writes (and resumes from) the same dict as before they existed."""
     out = dataclasses.asdict(config)
-    for name in _OPTIONAL_FEATURE_FIELDS:
-        if out[name] is False:
+    for name, legacy in _LEGACY_FEATURE_VALUES.items():
+        if out[name] == legacy and type(out[name]) is type(legacy):
             del out[name]
     return out
 
 
 def feature_config_from_dict(data: Any) -> FeatureConfig:
     """Inverse of `feature_config_to_dict`: every field must be present (but `_OPTIONAL_FEATURE_FIELDS`,
-    which checkpoints saved before them lack: their defaults); an unknown, missing or invalid field is a
-    `SpecError` naming it."""
+    which checkpoints saved before them lack: their legacy values, the features those checkpoints were
+    trained on); an unknown, missing or invalid field is a `SpecError` naming it."""
     values = dataclass_kwargs(FeatureConfig, data, required=[f.name for f in dataclasses.fields(FeatureConfig)
                                                              if f.name not in _OPTIONAL_FEATURE_FIELDS])
-    defaults = {f.name: f.default for f in dataclasses.fields(FeatureConfig)}
-    values = {**{name: defaults[name] for name in _OPTIONAL_FEATURE_FIELDS}, **values}
+    values = {**_LEGACY_FEATURE_VALUES, **values}
     for field in dataclasses.fields(FeatureConfig):
         value, default = values[field.name], field.default
         if isinstance(default, bool):
