@@ -68,6 +68,9 @@ class OracleWorlds(Protocol):
     def world(self, drivers: tuple[int, ...]) -> OracleWorld: ...
 
 
+SIGNAL_STEPS_AHEAD = 1200  # a synthetic scene's signal states are laid out this far past its history (120 s)
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class SyntheticRoutes:
     """What the oracle driver needs of a synthetic scene: the family's route tables, the agents'
@@ -85,8 +88,19 @@ class SyntheticRoutes:
     @functools.cached_property
     def _world(self) -> OracleWorld:
         setup = self.setup
+        signals = None
+        if setup.signals is not None:  # every agent's stop line, red or amber from the history's first step on
+            from m2i_sim.scenario.synthetic.layouts import layout_for
+            from m2i_sim.scenario.synthetic.signals import stop_arc_lengths_m
+            from m2i_sim.scenario.types import DT_S
+
+            arms, stop_s = stop_arc_lengths_m(layout_for(setup.family), self.tables, setup.route_index)
+            steps = self.history.s_m.shape[0] + SIGNAL_STEPS_AHEAD
+            signals = SignalStops(member=np.arange(setup.num_agents), s_m=stop_s,
+                                  red=setup.signals.must_stop(steps, DT_S)[:, arms])
         return OracleWorld(self.tables, np.arange(setup.num_agents), setup.route_index, setup.length_m,
-                           setup.width_m, setup.driver, np.ones(setup.num_agents, bool), always_present=True)
+                           setup.width_m, setup.driver, np.ones(setup.num_agents, bool), always_present=True,
+                           signals=signals)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

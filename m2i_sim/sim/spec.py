@@ -34,6 +34,11 @@ Other agents take `role = "other"` (the default) and `policy = "oracle" | "idm" 
 pair (chains of reactors). The history (the 1 s before "now") is each agent's constant-speed
 approach along its route. Any error names the file, the field and why.
 
+A `signalised` spec (the intersection's roads under traffic signals) needs a `[signals]` table: `green_s`
+(each phase's green), optional `amber_s` (3), `all_red_s` (1) and `offset_s` (where in the two-phase cycle,
+arms 0 and 2 first, the history's first step falls; 0); the oracle drivers stop at red and amber
+(`scenario.synthetic.signals`).
+
 A spec with a `[womd]` table instead runs a real scene from a WOMD file (see `_womd_scene`).
 """
 
@@ -51,6 +56,7 @@ from m2i_sim.errors import SpecError
 from m2i_sim.policies.perturbations import PerturbationContext
 from m2i_sim.policies.plan import Plan
 from m2i_sim.policies.types import SceneContext, SyntheticRoutes
+from m2i_sim.scenario.synthetic.signals import SignalPlan
 from m2i_sim.scenario.synthetic.generator import (
     FAMILY_CONFIGS,
     SceneSetup,
@@ -324,13 +330,30 @@ def _womd_scene(data: Mapping[str, Any], where: str) -> SimScene:
         raise SpecError((at if message.startswith("horizon_s") else table).field(message)) from None
 
 
+def _signals(top: _Table, family: Family, where: str) -> SignalPlan | None:
+    """The `[signals]` table of a signalised spec (required there, refused elsewhere)."""
+    if family is not Family.SIGNALISED:
+        if "signals" in top.data:
+            raise SpecError(f"{top.field('signals')}: only the signalised family has traffic signals")
+        return None
+    if "signals" not in top.data:
+        raise SpecError(f"{top.field('signals')}: missing (a signalised scene needs green_s, and may give "
+                        f"amber_s, all_red_s, offset_s)")
+    table = _Table(top.get("signals", dict), f"{where}: signals", ("green_s", "amber_s", "all_red_s", "offset_s"))
+    defaults = SignalPlan(green_s=1.0)
+    return SignalPlan(green_s=table.get("green_s", float, positive=True),
+                      amber_s=table.get("amber_s", float, defaults.amber_s, positive=True),
+                      all_red_s=table.get("all_red_s", float, defaults.all_red_s),
+                      offset_s=table.get("offset_s", float, defaults.offset_s))
+
+
 def scene_from_spec(data: Mapping[str, Any], where: str = "spec") -> SimScene:
     """A `SimScene` from a parsed spec (see the module docstring for the fields; a spec with a
     `[womd]` table is a real scene, see `_womd_scene`)."""
     if "womd" in data:
         return _womd_scene(data, where)
     top = _Table(data, f"{where}:", ("name", "description", "family", "horizon_s", "seed", "agents", "plan",
-                                     "relations"))
+                                     "relations", "signals"))
     family_name = top.get("family", str)
     try:
         family = Family.parse(family_name)
@@ -376,7 +399,8 @@ def scene_from_spec(data: Mapping[str, Any], where: str = "spec") -> SimScene:
     history = _history(agents, tables)
     setup = SceneSetup(family=family, route_index=route_index, s0_m=history.s_m[0], v0_mps=history.v_mps[0],
                        length_m=length, width_m=width, driver=_driver_params(agents, family, seed),
-                       behaviour=BehaviourSpec(), pair=(influencer, reactor))
+                       behaviour=BehaviourSpec(), pair=(influencer, reactor),
+                       signals=_signals(top, family, where))
 
     raw_plan = top.get("plan", dict, {"kind": "oracle"})
     plan_table = _Table(raw_plan, f"{where}: plan", ("kind", "times_s", "speeds_mps"))

@@ -24,6 +24,8 @@ from m2i_sim.scenario.synthetic.layouts import Family, Maneuver, layout_for
 from m2i_sim.scenario.synthetic.oracle import (Behaviour, BehaviourSpec, DriverParams,
                                                OracleDriver)
 from m2i_sim.scenario.synthetic.routes import MAX_ROUTE_SPEED_MPS, RouteTables, route_tables
+from m2i_sim.scenario.synthetic.signals import (SignalPlan, SignalState, arm_of_route, green_on_arrival,
+                                                 sample_signal_plan, stop_lines_m, traffic_lights)
 from m2i_sim.scenario.types import ACCEL_LIMIT_MPS2, CURRENT_INDEX, DT_S, NUM_STEPS, AgentType, Scenario, Tracks
 
 GENERATOR_VERSION = "synthetic-1"
@@ -46,6 +48,7 @@ FAMILY_CONFIGS = {
     Family.MERGE: FamilyConfig((17.0, 25.0), 6),
     Family.CUT_IN: FamilyConfig((20.0, 30.0), 8),
     Family.ARTERIAL: FamilyConfig((9.0, 16.0), 10),
+    Family.SIGNALISED: FamilyConfig((8.0, 13.0), 8),
 }
 
 BEHAVIOUR_MIX = {Behaviour.FREE: 0.3, Behaviour.HESITATE: 0.15, Behaviour.STOP: 0.2,
@@ -57,6 +60,7 @@ class SceneSetup:
     """Everything needed to (re-)simulate a scene; (A,) arrays.
 
     `pair` is the designated interacting pair in scene order (the first is the behaving agent).
+    `signals`: the junction's signal cycle (the `signalised` family), None where there are no signals.
     """
 
     family: Family
@@ -68,6 +72,7 @@ class SceneSetup:
     driver: DriverParams
     behaviour: BehaviourSpec
     pair: tuple[int, int]
+    signals: SignalPlan | None = None
 
     @property
     def num_agents(self) -> int:
@@ -93,7 +98,8 @@ def simulate(setup: SceneSetup, tables: RouteTables, num_steps: int = WARMUP_STE
     arc lengths (which differ from the speeds the oracle integrated: replaying a simulation's own
     arc lengths reproduces it exactly only with its speeds too). `history`, when given,
     fixes everyone's first steps ((H, A) arc lengths and speeds; the setup's s0 / v0 are then
-    unused) and the oracle drives from its last step on.
+    unused) and the oracle drives from its last step on. Under the setup's `signals` every free driver
+    stops at its arm's stop line while it is red or amber, unless it can no longer stop comfortably.
     """
     forced_s_m = forced_s_m or {}
     forced_v_mps = forced_v_mps or {}
@@ -113,9 +119,12 @@ def simulate(setup: SceneSetup, tables: RouteTables, num_steps: int = WARMUP_STE
         s_hist[:, agent] = s_plan
         v_hist[:, agent] = forced_v_mps[agent] if agent in forced_v_mps else np.gradient(s_plan, DT_S)
     free = np.array([a not in forced_s_m for a in range(num)])
+    stop_lines = None if setup.signals is None else stop_lines_m(setup.signals, layout_for(setup.family), tables,
+                                                                 setup.route_index, num_steps, DT_S)  # (T, A)
     state = driver.initial_state()
     for step in range(first, num_steps - 1):
-        accel, go_locked = driver.accelerations(step, s_hist, v_hist, state)
+        accel, go_locked = driver.accelerations(step, s_hist, v_hist, state,
+                                                stop_line_m=None if stop_lines is None else stop_lines[step])
         v, s = v_hist[step], s_hist[step]
         v_next = np.maximum(v + accel * DT_S, 0.0)
         s_hist[step + 1, free] = (s + 0.5 * (v + v_next) * DT_S)[free]
@@ -128,13 +137,15 @@ def _pick_pair(family: Family, tables: RouteTables, rng: np.random.Generator) ->
     """Routes of the designated pair: conflicting (or, on the highway, sometimes one following the other)."""
     names = [r.spec.name for r in tables.routes]
     idx = names.index
-    if family is Family.INTERSECTION:
+    if family in (Family.INTERSECTION, Family.SIGNALISED):
         k = int(rng.integers(4))
         roll = rng.uniform()
-        if roll < 0.4:
+        # under signals crossing straight paths rarely meet (one of them has a red): mostly the permissive
+        # left turn against the oncoming traffic of the same green
+        if roll < (0.15 if family is Family.SIGNALISED else 0.4):
             return idx(f"arm{k}-straight"), idx(f"arm{(k + int(rng.choice([1, 3]))) % 4}-straight")
         if roll < 0.8:
-            return idx(f"arm{k}-left"), idx(f"arm{(k + 2) % 4}-straight")
+            return idx(f"arm{k}-left"), idx(f"arm{(k + 2) % 4}-straight")  # the oncoming arm shares the phase
     if family is Family.MERGE:
         return idx("ramp"), idx("main-right")
     if family is Family.CUT_IN and rng.uniform() < 0.3:
@@ -253,8 +264,14 @@ def sample_setup(family: Family, rng: np.random.Generator) -> SceneSetup | None:
         # Following pair: the lead (agent 0) brakes or dawdles; a braking lead is a HESITATE to near zero.
         behaviour = BehaviourSpec(Behaviour.HESITATE, 0, 1, start_s=now_s + rng.uniform(-0.5, 4.0),
                                   duration_s=rng.uniform(1.0, 4.0), factor=rng.uniform(0.0, 0.4))
+    signals = None
+    if family is Family.SIGNALISED:
+        signals = sample_signal_plan(rng)
+        if zone.size and rng.uniform() < 0.75:  # mostly a green for the pair's first arrival, else anywhere
+            signals = green_on_arrival(signals, tables.routes[route_a].spec.name, now_s + arrive[0], rng)
     return SceneSetup(
         family=family,
+        signals=signals,
         route_index=np.array(routes, np.int64),
         s0_m=np.array(s0, float),
         v0_mps=np.array(v0, float),
@@ -290,6 +307,20 @@ def physics_problem(tracks: Tracks) -> str | None:
             k = int(np.argmax(hit))
             return f"overlap of agents {a[k]} and {b[k]} at step {t[k]}"
     return None
+
+
+def runs_a_red(setup: SceneSetup, tables: RouteTables, sim: Simulation) -> bool:
+    """Whether some vehicle's front crosses its stop line while its signal is red (not amber: a driver who can
+    no longer stop when it turns amber goes on). Such a scene is redrawn: its drivers keep the law."""
+    if setup.signals is None:
+        return False
+    layout = layout_for(setup.family)
+    stop_s = np.array([layout.network.get_lane(tables.routes[r].spec.lanes[0]).length for r in setup.route_index])
+    front = sim.s_m + 0.5 * setup.length_m  # (T, A)
+    crossing = (front[:-1] < stop_s) & (front[1:] >= stop_s)  # (T - 1, A) the front passes its line
+    arms = [arm_of_route(tables.routes[r].spec.name) for r in setup.route_index]
+    red = setup.signals.states(sim.s_m.shape[0], DT_S)[:-1, arms] == int(SignalState.STOP)
+    return bool((crossing & red).any())
 
 
 def tracks_from_simulation(setup: SceneSetup, tables: RouteTables, sim: Simulation, first_step: int = WARMUP_STEPS,
@@ -328,6 +359,9 @@ def generate_scene(family: Family, rng: np.random.Generator, scene_seed: int = 0
         if (sim.s_m.max(axis=0) > np.array([tables.routes[r].length_m for r in setup.route_index]) - 1.0).any():
             rejections["route end"] += 1
             continue
+        if setup.signals is not None and runs_a_red(setup, tables, sim):
+            rejections["red light"] += 1
+            continue
         tracks = tracks_from_simulation(setup, tables, sim)
         problem = physics_problem(tracks)
         if problem is not None:
@@ -343,6 +377,8 @@ def generate_scene(family: Family, rng: np.random.Generator, scene_seed: int = 0
             interacting=np.array(order, np.int64),
             relation=relation,
             tracks_to_predict=np.array(order, np.int64),
+            traffic_lights=None if setup.signals is None else traffic_lights(
+                setup.signals, layout_for(family), WARMUP_STEPS, NUM_STEPS, DT_S),
         )
         return scene, setup
     raise ScenarioError(f"generator: no physically clean {family.value} scene in {MAX_ATTEMPTS} attempts (seed {scene_seed})")

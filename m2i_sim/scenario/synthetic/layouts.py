@@ -30,6 +30,7 @@ class Family(enum.Enum):
     MERGE = "merge"  # on-ramp merging into the right lane of a two-lane road
     CUT_IN = "cut_in"  # three-lane highway: lane changes in front of a follower, braking leads
     ARTERIAL = "arterial"  # urban two-way road, 2 x 2 lanes of 3.5 m, a skewed T-junction (opt-in)
+    SIGNALISED = "signalised"  # the intersection's roads under a two-phase fixed-time signal (opt-in)
 
     @staticmethod
     def parse(name: str) -> Family:
@@ -332,12 +333,18 @@ def _arterial() -> RoadLayout:
     return RoadLayout(Family.ARTERIAL, net, tuple(routes), _road_map(net, edges))
 
 
+def _signalised() -> RoadLayout:
+    """The intersection's roads, run by traffic signals (`scenario.synthetic.signals`)."""
+    return dataclasses.replace(_intersection(), family=Family.SIGNALISED)
+
+
 _BUILDERS = {
     Family.INTERSECTION: _intersection,
     Family.ROUNDABOUT: _roundabout,
     Family.MERGE: _merge,
     Family.CUT_IN: _cut_in,
     Family.ARTERIAL: _arterial,
+    Family.SIGNALISED: _signalised,
 }
 
 
