@@ -236,7 +236,8 @@ def _train_config(args: argparse.Namespace):
     overrides = {name: getattr(args, name) for name in ("epochs", "num_workers", "max_samples", "seed", "lr",
                                                          "goal_conflict_weight", "relation_future_weight")
                  if getattr(args, name, None) is not None}
-    for flag in ("relation_both_orders", "relation_pair_features", "goal_plan_features", "speed_anchored_completion"):
+    for flag in ("relation_both_orders", "relation_pair_features", "goal_plan_features", "speed_anchored_completion",
+                 "signal_features"):
         if getattr(args, flag, False):
             overrides[flag] = True
     return TrainConfig.preset(args.preset, **overrides)
@@ -339,6 +340,10 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--speed-anchored-completion", action="store_true",
                        help="reactor: complete each mode's trajectory from the agent's current speed (constant "
                             "acceleration to the goal) instead of from uniform progress")
+    train.add_argument("--signal-features", action="store_true",
+                       help="one more raster channel: the stop points of the traffic signals that are red or amber "
+                            "now (the signalised family's, a WOMD scene's); from a checkpoint without it, its "
+                            "weights start at zero")
     train.add_argument("--goal-conflict-weight", type=float, metavar="W",
                        help="reactor: weight of the loss term that keeps the goal scorer's probability off goals "
                             "whose trajectories run into the other agent's plan (default 0: none)")

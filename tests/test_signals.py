@@ -119,3 +119,71 @@ def test_signals_belong_to_the_signalised_family_only():
         scene_from_spec({**data, "family": "intersection"}, "x.toml")
     with pytest.raises(SpecError, match="signals.green_s"):
         scene_from_spec({**data, "signals": {"green_s": -3.0}}, "x.toml")
+
+
+def test_the_signal_channel_marks_the_red_and_amber_stop_points(signalised):
+    """`FeatureConfig.signal_raster`: one more raster channel, last, with a disc at each stop point whose signal
+    is red or amber now; the windows carry the states, so a live window's sample is the recorded scene's."""
+    import dataclasses
+
+    from m2i_sim.features import FeatureConfig, build_sample, window_from_scenario
+    from m2i_sim.features.raster import raster_channel_names, signal_channel
+
+    plain = FeatureConfig.cpu(conditional=True)
+    config = dataclasses.replace(plain, signal_raster=True)
+    assert config.raster_channels == plain.raster_channels + 1
+    assert raster_channel_names(config)[-1] == "signals/stop" and len(raster_channel_names(config)) == 24
+    for scene, _ in signalised[:8]:
+        agent = int(scene.interacting[0])
+        with_signals, without = build_sample(scene, agent, config), build_sample(scene, agent, plain)
+        np.testing.assert_array_equal(with_signals.raster[:-1], without.raster)  # the other channels as they were
+        plane = with_signals.raster[signal_channel(config)]
+        red = np.isin(scene.traffic_lights.state[scene.current_index], (CAUTION, STOP))
+        assert (plane.sum() > 0) == bool(red.any())
+        np.testing.assert_array_equal(build_sample(window_from_scenario(scene), agent, config).raster,
+                                      with_signals.raster)
+    green_only = dataclasses.replace(signalised[0][0], traffic_lights=dataclasses.replace(
+        signalised[0][0].traffic_lights, state=np.full_like(signalised[0][0].traffic_lights.state, GO)))
+    sample = build_sample(green_only, int(green_only.interacting[0]), config)
+    assert sample.raster[signal_channel(config)].sum() == 0
+
+
+def test_a_window_refuses_signal_states_of_other_steps(signalised):
+    import dataclasses
+
+    from m2i_sim.errors import ScenarioError
+    from m2i_sim.features import window_from_states
+
+    scene = signalised[0][0]
+    lights = dataclasses.replace(scene.traffic_lights, state=scene.traffic_lights.state[:5])
+    with pytest.raises(ScenarioError, match="traffic_lights"):
+        window_from_states(scene.tracks.upto(10), scene.road, traffic_lights=lights)
+
+
+def test_fine_tuning_with_the_signal_channel_starts_from_the_checkpoint(tmp_path):
+    """A model with the signal channel initialised from a checkpoint without it: the first raster convolution is
+    widened with zero weights for the new channel, every other weight is the checkpoint's."""
+    import dataclasses
+
+    import torch
+
+    from m2i_sim.errors import CheckpointError
+    from m2i_sim.models import load_checkpoint
+    from m2i_sim.models.checkpoint import build_model, initialise_from
+    from m2i_sim.predict.checkpoints import DEFAULT_CHECKPOINT_DIR
+
+    shipped = DEFAULT_CHECKPOINT_DIR / "reactor.pt"
+    source, meta = load_checkpoint(shipped)
+    wider = dataclasses.replace(meta["config"], raster_channels=meta["config"].raster_channels + 1)
+    model = build_model("reactor", wider)
+    initialise_from(model, shipped, added_raster_channels=1)
+    theirs, ours = source.state_dict(), model.state_dict()
+    widened = [name for name in ours if ours[name].shape != theirs[name].shape]
+    assert len(widened) == 1
+    (name,) = widened
+    assert torch.equal(ours[name][:, :-1], theirs[name]) and not ours[name][:, -1].any()
+    assert all(torch.equal(ours[k], theirs[k]) for k in ours if k != name)
+    with pytest.raises(CheckpointError, match="raster_channels"):
+        initialise_from(build_model("reactor", wider), shipped)
+    with pytest.raises(CheckpointError, match="not 2 more"):
+        initialise_from(build_model("reactor", wider), shipped, added_raster_channels=2)

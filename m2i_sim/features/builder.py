@@ -172,6 +172,7 @@ class SampleBase:
     road_vectors: np.ndarray  # (L_r, V, C) road pieces, nearest first (all of them)
     road_mask: np.ndarray  # (L_r, V)
     scene_raster: np.ndarray  # (R_scene, H, W) uint8: road and history channels
+    red_signals_m: np.ndarray  # (K, 2) agent-frame stop points of the signals red or amber now (signal_raster)
     goals_m: np.ndarray  # (G_s, 2)
     future_m: np.ndarray  # (T_f, 2) float32
     future_valid: np.ndarray  # (T_f,)
@@ -222,6 +223,8 @@ class SampleBase:
         raster = raster_lib.with_influencer(
             self.scene_raster, config, influencer_local if has_influencer else None, influencer_valid,
             float(tracks.width_m[other]) if other is not None else 2.0)  # (R, H, W)
+        if config.signal_raster:
+            raster_lib.draw_signals(raster, self.red_signals_m, config)
         now = int(self.scene.current_index)
         pair = None
         if config.relation_pair_features and other is not None:  # the same call for dataset and live windows
@@ -301,7 +304,22 @@ def prepare_sample(scene: Scenario, agent: int, config: FeatureConfig, *, other:
         pair_vectors=agent_vectors[rows], pair_mask=agent_mask[rows], pair_owners=tuple(candidates[rows].tolist()),
         context_vectors=agent_vectors[context], context_mask=agent_mask[context], context_owners=candidates[context],
         road_vectors=road_vectors[order], road_mask=road_mask[order], scene_raster=scene_raster,
+        red_signals_m=_red_signals(scene, frame) if config.signal_raster else np.zeros((0, 2)),
         goals_m=goals, future_m=future, future_valid=future_valid, goal_target=goal_target)
+
+
+# WOMD lane states a driver must stop for: ARROW_STOP, ARROW_CAUTION, STOP, CAUTION (flashing ones are stop
+# signs or warnings, not a phase)
+STOP_SIGNAL_STATES = (1, 2, 4, 5)
+
+
+def _red_signals(scene: Scenario, frame: AgentFrame) -> np.ndarray:
+    """(K, 2) the stop points, in `frame`, of the scene's signals that are red or amber at its current step."""
+    lights = scene.traffic_lights
+    if lights is None:
+        return np.zeros((0, 2))
+    red = np.isin(lights.state[int(scene.current_index)], STOP_SIGNAL_STATES)  # (S,)
+    return frame.points_to_local(lights.stop_point_m[red].astype(np.float64))
 
 
 def _future_in_frame(scene: Scenario, agent: int, frame: AgentFrame) -> tuple[np.ndarray, np.ndarray]:

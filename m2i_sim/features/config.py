@@ -55,6 +55,10 @@ class FeatureConfig(NamedPresets):
         nearest G, as checkpoints saved before this field read).
       conditional: whether samples carry the influencer-future conditioning (the raster then has the
         extra influencer channels, and a sample may carry an influencer-future polyline).
+      signal_raster: whether the raster has one more channel, after all the others: a disc at the stop point
+        of every traffic signal that is red or amber now (WOMD's STOP and CAUTION states, arrows included),
+        from the scene's `traffic_lights`; all zero in a scene without signals. Off by default (and in
+        checkpoints saved before it).
       relation_pair_features: whether a sample with an `other` agent carries the hand-made geometry of its
         ordered pair, `pair_geometry.pair_features(scene, agent, other)` (lane paths and where they meet,
         arc length and time to it, constant-velocity closest approach, kinematics; from the history and
@@ -78,6 +82,7 @@ class FeatureConfig(NamedPresets):
     max_goals: int = 1600  # 1 m lane points reach ~190 m ahead: the end of a fast 8 s cut-in
     goal_min_reach_m: float = 150.0  # never reached on the synthetic layouts (their nearest 1600 reach >= 163 m)
     conditional: bool = False
+    signal_raster: bool = False
     relation_pair_features: bool = False
     relation_other_future: bool = False
 
@@ -102,6 +107,7 @@ class FeatureConfig(NamedPresets):
         check(self.goal_behind_m >= 0, "goal_behind_m", "must be non-negative")
         check(self.max_goals >= 1, "max_goals", "must be at least 1")
         check(self.goal_min_reach_m >= 0, "goal_min_reach_m", "must be non-negative (0: off)")
+        check(isinstance(self.signal_raster, bool), "signal_raster", "must be a bool")
         check(isinstance(self.relation_pair_features, bool), "relation_pair_features", "must be a bool")
         check(isinstance(self.relation_other_future, bool), "relation_other_future", "must be a bool")
 
@@ -115,7 +121,8 @@ class FeatureConfig(NamedPresets):
 
     @property
     def raster_channels(self) -> int:
-        """R: road channels + history groups x agent groups (+ influencer groups when conditional)."""
+        """R: road channels + history groups x agent groups (+ influencer groups when conditional) (+ the signal
+        channel)."""
         road, agent_groups = 5, 5  # raster.ROAD_GROUPS, raster.AGENT_GROUPS (a test checks they agree)
         extra = self.raster_influencer_groups if self.conditional else 0
-        return road + self.raster_history_groups * agent_groups + extra
+        return road + self.raster_history_groups * agent_groups + extra + int(self.signal_raster)

@@ -77,6 +77,8 @@ def raster_channel_names(config: FeatureConfig) -> list[str]:
         names += [f"history{g}[{slots[0]}..{slots[-1]}]/{who}" for who in AGENT_GROUPS]
     if config.conditional:
         names += [f"influencer[{s[0]}..{s[-1]}]" for s in influencer_step_groups(config)]
+    if config.signal_raster:
+        names.append("signals/stop")
     return names
 
 
@@ -258,14 +260,37 @@ def draw_history(planes: np.ndarray, agents: RasterAgents, config: FeatureConfig
             cv2.fillConvexPoly(planes[channel], box, 1, cv2.LINE_8, _SHIFT)
 
 
+SIGNAL_DISC_RADIUS_M = 2.0  # a red or amber signal's stop point is drawn as a disc of this radius
+
+
+def signal_channel(config: FeatureConfig) -> int:
+    """Index of the signal channel (the last; only with `signal_raster`)."""
+    return config.raster_channels - 1
+
+
+def draw_signals(planes: np.ndarray, stop_points_m: np.ndarray, config: FeatureConfig) -> None:
+    """Discs at the (K, 2) agent-frame stop points of the signals that are red or amber now, into the signal
+    channel of planes ((R, H, W) uint8, in place)."""
+    if not len(stop_points_m):
+        return
+    radius = _disc_radius(SIGNAL_DISC_RADIUS_M, config)
+    pixels, inside = _disc_pixels(stop_points_m, radius, config)  # (K, 2), (K,)
+    plane = planes[signal_channel(config)]
+    for p in pixels[inside].tolist():
+        cv2.circle(plane, (p[0], p[1]), radius, 1, -1, cv2.LINE_8, _SHIFT)
+
+
 def with_influencer(scene: np.ndarray, config: FeatureConfig, influencer_future_m: np.ndarray | None = None,
                     influencer_valid: np.ndarray | None = None, influencer_width_m: float = 2.0) -> np.ndarray:
     """The full (R, H, W) raster: a copy of `scene` ((R_scene, H, W), left as it is) with, when the config
-    is conditional, the influencer channels after it (discs at the future positions, if given)."""
-    if not config.conditional:
+    is conditional, the influencer channels after it (discs at the future positions, if given), and, with
+    `signal_raster`, an empty signal channel last (`draw_signals` fills it)."""
+    if not config.conditional and not config.signal_raster:
         return scene.copy()
     planes = empty_planes(config)  # (R, H, W) uint8
     planes[:len(scene)] = scene
+    if not config.conditional:
+        return planes
     if influencer_future_m is not None:
         radius = _disc_radius(influencer_width_m / 2.0, config)
         pixels, inside = _disc_pixels(influencer_future_m, radius, config)  # (T_f, 2), (T_f,)

@@ -173,7 +173,7 @@ ADDED_INPUTS = ("goal_plan_features",)
 REFITTED_CHOICES = ("speed_anchored_completion",)
 
 
-def initialise_from(model: nn.Module, path: str | Path) -> dict[str, Any]:
+def initialise_from(model: nn.Module, path: str | Path, added_raster_channels: int = 0) -> dict[str, Any]:
     """Copy the weights of the checkpoint at `path` into a freshly built `model` (in place) -> a summary
     for the run's metadata: {"path", "kind", "fresh_parameters"}.
 
@@ -183,24 +183,43 @@ def initialise_from(model: nn.Module, path: str | Path) -> dict[str, Any]:
     parameter it holds must exist in the model with the same shape; the model's parameters it lacks keep
     their fresh initialisation (zero for an added input) and are listed. Raises `CheckpointError` naming
     what does not fit.
+
+    `added_raster_channels`: the model's raster has this many channels more than the checkpoint's, after all
+    of them (the signal channel, `FeatureConfig.signal_raster`): the first raster convolution's weights for them
+    start at zero, so the model starts as the checkpoint's.
     """
     source, meta = load_checkpoint(path)
     config = getattr(model, "config", None)
     if config is not None:
         differences = meta["config"].differences(config)
         added = [name for name in differences if name in ADDED_INPUTS + REFITTED_CHOICES and getattr(config, name)]
+        if added_raster_channels and "raster_channels" in differences:
+            if config.raster_channels != meta["config"].raster_channels + added_raster_channels:
+                raise CheckpointError(f"{path}: its raster has {meta['config'].raster_channels} channels, the model's "
+                                      f"{config.raster_channels}, not {added_raster_channels} more")
+            added.append("raster_channels")
         if len(added) < len(differences):
             raise CheckpointError(f"{path}: cannot initialise from it: its config differs in "
                                   f"{[name for name in differences if name not in added]}")
-    own, state = model.state_dict(), source.state_dict()
+    own, state = model.state_dict(), dict(source.state_dict())
     foreign = sorted(set(state) - set(own))
     if foreign:
         raise CheckpointError(f"{path}: cannot initialise a {type(model).__name__} from it: the model has no "
                               f"parameter {foreign[0]!r} ({len(foreign)} such)")
+    widened = []
     for name, tensor in state.items():
-        if own[name].shape != tensor.shape:
+        want = own[name].shape
+        if (added_raster_channels and tensor.dim() == 4 and want[1] == tensor.shape[1] + added_raster_channels
+                and (want[0], *want[2:]) == (tensor.shape[0], *tensor.shape[2:]) and not widened):
+            wide = torch.zeros(want, dtype=tensor.dtype)
+            wide[:, :tensor.shape[1]] = tensor  # the added input channels (last) start with zero weights
+            state[name] = wide
+            widened.append(name)
+        elif want != tensor.shape:
             raise CheckpointError(f"{path}: parameter {name!r} has shape {tuple(tensor.shape)}, the model's is "
-                                  f"{tuple(own[name].shape)}")
+                                  f"{tuple(want)}")
+    if added_raster_channels and len(widened) != 1:
+        raise CheckpointError(f"{path}: no raster convolution to widen by {added_raster_channels} input channels")
     model.load_state_dict({**own, **state})
     return {"path": str(Path(path).resolve()), "kind": meta["kind"].value,
             "fresh_parameters": sorted(set(own) - set(state))}

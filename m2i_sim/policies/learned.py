@@ -174,7 +174,8 @@ class LearnedPolicy:
     def window(self, obs: Observation, other: int) -> Scenario:
         """The 11-step window ending now, with (this agent, other) as the interacting pair."""
         c = self._scene()
-        return window_from_states(obs.tracks, c.road, interacting=(self.agent, other), dt_s=c.dt_s)
+        return window_from_states(obs.tracks, c.road, interacting=(self.agent, other), dt_s=c.dt_s,
+                                  traffic_lights=c.traffic_lights_upto(obs.step))
 
     def _other(self, obs: Observation) -> int:
         """The agent whose role the features mark as "the other interacting agent"."""

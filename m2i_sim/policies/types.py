@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 import numpy as np
 
 from m2i_sim.policies.plan import Plan
-from m2i_sim.scenario.types import RoadMap, Tracks
+from m2i_sim.scenario.types import RoadMap, Tracks, TrafficLights
 
 if TYPE_CHECKING:  # annotations only: importing the policy interface does not load the synthetic generator
     from m2i_sim.scenario.synthetic.generator import SceneSetup, Simulation
@@ -120,6 +120,7 @@ class SceneContext:
       route_candidates: agent -> the routes it could take from where it is now, its own (`routes`) first,
                    where the scene offers a choice (a real scene's reactor: the branches of the lane graph);
                    a learned policy may drive the one its model's modes follow.
+      traffic_lights: the scene's signals, their states by scene step from 0 (the first history step), or None.
     """
 
     road: RoadMap
@@ -132,6 +133,16 @@ class SceneContext:
     synthetic: SyntheticRoutes | None = None
     oracle: OracleWorlds | None = None
     route_candidates: Mapping[int, tuple[Route, ...]] = dataclasses.field(default_factory=dict)
+    traffic_lights: TrafficLights | None = None
+
+    def traffic_lights_upto(self, step: int) -> TrafficLights | None:
+        """The signals with their states at scene steps 0 .. `step` (a step past the last known repeats it), for
+        a window ending at `step`; None in a scene without signals."""
+        lights = self.traffic_lights
+        if lights is None:
+            return None
+        rows = np.minimum(np.arange(step + 1), lights.state.shape[0] - 1)
+        return TrafficLights(lane_id=lights.lane_id, state=lights.state[rows], stop_point_m=lights.stop_point_m)
 
     @property
     def num_agents(self) -> int:

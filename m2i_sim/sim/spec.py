@@ -57,6 +57,7 @@ from m2i_sim.policies.perturbations import PerturbationContext
 from m2i_sim.policies.plan import Plan
 from m2i_sim.policies.types import SceneContext, SyntheticRoutes
 from m2i_sim.scenario.synthetic.signals import SignalPlan
+from m2i_sim.scenario.synthetic.signals import traffic_lights as signal_lights
 from m2i_sim.scenario.synthetic.generator import (
     FAMILY_CONFIGS,
     SceneSetup,
@@ -417,7 +418,9 @@ def scene_from_spec(data: Mapping[str, Any], where: str = "spec") -> SimScene:
     synthetic = SyntheticRoutes(tables, setup, history)
     context = SceneContext(road=layout.road_map, length_m=length.astype(np.float32), width_m=width.astype(np.float32),
                            agent_type=np.full(len(agents), int(AgentType.VEHICLE), np.int8), routes=routes,
-                           dt_s=DT_S, current_index=CURRENT_INDEX, synthetic=synthetic, oracle=synthetic)
+                           dt_s=DT_S, current_index=CURRENT_INDEX, synthetic=synthetic, oracle=synthetic,
+                           traffic_lights=None if setup.signals is None else signal_lights(
+                               setup.signals, layout, 0, history.s_m.shape[0] + horizon_steps, DT_S))
     return SimScene(name=top.get("name", str, Path(where).stem), context=context, network=layout.network,
                     history=tracks_from_simulation(setup, tables, history, first_step=0, dtype=np.float64),
                     influencer=influencer, reactor=reactor, influencer_plan=plan, relations=tuple(relations),

@@ -450,7 +450,7 @@ def scene_from_womd(scenario: Scenario, *, influencer: int | None = None, reacto
     context = SceneContext(road=scenario.road, length_m=log.length_m.astype(np.float32),
                            width_m=log.width_m.astype(np.float32), agent_type=log.agent_type.copy(),
                            routes=routes, dt_s=dt, current_index=ci, synthetic=None, oracle=oracle,
-                           route_candidates={where[rea]: reactor_routes})
+                           route_candidates={where[rea]: reactor_routes}, traffic_lights=scenario.traffic_lights)
     return SimScene(name=name or scenario.scenario_id, context=context,
                     network=road.network, history=history,
                     influencer=where[inf], reactor=where[rea], influencer_plan=plan,

@@ -46,6 +46,9 @@ class TrainConfig(NamedPresets):
         (`FeatureConfig.relation_pair_features`) and the model reads it (`ModelConfig.relation_pair_features`).
       goal_plan_features: reactor kind only: every goal candidate reads where it lies relative to the other
         agent's plan (`ModelConfig.goal_plan_features`, `models.dense_tnt.plan_goal_features`).
+      signal_features: the samples' raster has the signal channel (`FeatureConfig.signal_raster`: the stop points
+        of the signals red or amber now), which the model reads as one more raster channel; a run started from a
+        checkpoint without it (`init_from`) starts that channel's weights at zero.
       speed_anchored_completion: reactor kind only: trajectories are completed from the agent's current speed
         (`ModelConfig.speed_anchored_completion`, `models.dense_tnt.speed_anchored_progress`).
       goal_conflict_weight: reactor kind only: the weight of the loss term that teaches the goal scorer to keep
@@ -68,6 +71,7 @@ class TrainConfig(NamedPresets):
     relation_pair_features: bool = False
     goal_plan_features: bool = False
     speed_anchored_completion: bool = False
+    signal_features: bool = False
     goal_conflict_weight: float = 0.0
     relation_future_weight: float = 0.0
 
@@ -113,12 +117,12 @@ class TrainConfig(NamedPresets):
 
 
 _OPTIONAL_FLAGS = ("relation_both_orders", "relation_pair_features", "goal_plan_features",
-                   "speed_anchored_completion")  # TrainConfig flags added later
+                   "speed_anchored_completion", "signal_features")  # TrainConfig flags added later
 # every TrainConfig field added later
 _OPTIONAL_FIELDS = (*_OPTIONAL_FLAGS, "goal_conflict_weight", "relation_future_weight")
 # FeatureConfig fields added later, with the value that reproduces the features of checkpoints saved before them
 _LEGACY_FEATURE_VALUES: dict[str, Any] = {"relation_pair_features": False, "relation_other_future": False,
-                                          "goal_min_reach_m": 0.0}
+                                          "goal_min_reach_m": 0.0, "signal_raster": False}
 _OPTIONAL_FEATURE_FIELDS = tuple(_LEGACY_FEATURE_VALUES)
 
 

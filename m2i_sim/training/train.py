@@ -16,7 +16,7 @@ from m2i_sim.models.checkpoint import build_model, initialise_from
 from m2i_sim.models.config import ModelConfig
 from m2i_sim.models.joint_baseline import JointBaselinePredictor
 from m2i_sim.training import distributed
-from m2i_sim.training.config import TrainConfig, feature_config_to_dict
+from m2i_sim.training.config import TrainConfig, feature_config_from_dict, feature_config_to_dict
 from m2i_sim.training.loop import FitResult, fit
 from m2i_sim.training.samples import (ChainedSamples, check_kind, collate_fn_for, feature_config_for,
                                      load_split_samples)
@@ -92,6 +92,19 @@ def _check_counterfactual_data(kind: str, data_dir: Path, extra: Sequence[Path])
     return extra
 
 
+def _added_raster_channels(features: FeatureConfig, init_from: str | Path) -> int:
+    """How many raster channels `features` has beyond those of the checkpoint a run starts from: the signal
+    channel, where the run reads it and the checkpoint did not."""
+    from m2i_sim.models import load_checkpoint
+
+    _, meta = load_checkpoint(init_from)
+    try:
+        before = feature_config_from_dict(meta["extra"].get("feature_config"))
+    except SpecError as error:
+        raise SpecError(f"init_from: {init_from}: {error}") from None
+    return int(features.signal_raster and not before.signal_raster)
+
+
 def _train_range(manifest: Manifest, directory: Path) -> SplitRange:
     """The seed range of a dataset's train split."""
     for split in manifest.split_ranges:
@@ -136,6 +149,8 @@ def train_kind(kind: str, data_dir: str | Path, out_dir: str | Path, *, preset: 
             if kind != "relation":
                 raise SpecError(f"relation_future_weight: only for the relation kind, not {kind}")
             features = dataclasses.replace(features, relation_other_future=True)
+        if config.signal_features:
+            features = dataclasses.replace(features, signal_raster=True)
         for option in ("goal_plan_features", "speed_anchored_completion", "goal_conflict_weight"):
             if getattr(config, option) and kind != "reactor":  # a flag set, or a weight above 0
                 raise SpecError(f"{option}: only for the reactor kind, not {kind}")
@@ -156,7 +171,8 @@ def train_kind(kind: str, data_dir: str | Path, out_dir: str | Path, *, preset: 
                                         speed_anchored_completion=config.speed_anchored_completion,
                                         relation_future_weight=config.relation_future_weight)
         model = new_model(kind, model_config, config.seed, config.goal_conflict_weight)
-        initialised = None if init_from is None else initialise_from(model, init_from)
+        initialised = None if init_from is None else initialise_from(
+            model, init_from, added_raster_channels=_added_raster_channels(features, init_from))
         meta: dict[str, Any] = {"feature_config": feature_config_to_dict(features), "preset": preset, "kind": kind,
                                 "dataset": identity, "data_dir": str(data_dir.resolve()),
                                 "num_train_samples": len(train), "num_val_samples": len(val)}
