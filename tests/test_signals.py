@@ -187,3 +187,37 @@ def test_fine_tuning_with_the_signal_channel_starts_from_the_checkpoint(tmp_path
         initialise_from(build_model("reactor", wider), shipped)
     with pytest.raises(CheckpointError, match="not 2 more"):
         initialise_from(build_model("reactor", wider), shipped, added_raster_channels=2)
+
+
+def test_train_reactor_with_the_signal_channel_from_the_shipped_reactor(tmp_path):
+    """`train reactor --signal-features --init-from reactor.pt` on a few signalised scenes: the checkpoint reads the
+    signal channel, records it in its features, and loads back into a predictor that drives a signalised scene."""
+    import shutil
+
+    from m2i_sim.predict.checkpoints import DEFAULT_CHECKPOINT_DIR
+    from m2i_sim.predict.m2i import M2IPredictor
+    from m2i_sim.scenario.dataset import generate_dataset
+    from m2i_sim.scenario.synthetic.generator import GENERATOR_VERSION, SyntheticEpisodes
+    from m2i_sim.training.config import TrainConfig
+    from m2i_sim.training.train import train_kind
+
+    maker = SyntheticEpisodes((Family.SIGNALISED,))
+    generate_dataset(tmp_path / "data", 12, 0, maker, workers=1, config=maker.config(),
+                     generator_version=GENERATOR_VERSION, progress=False)
+    config = TrainConfig.cpu(epochs=1, num_workers=1, max_samples=8, goal_plan_features=True,
+                             speed_anchored_completion=True, signal_features=True)
+    result = train_kind("reactor", tmp_path / "data", tmp_path / "run", train_config=config, progress=False,
+                        init_from=DEFAULT_CHECKPOINT_DIR / "reactor.pt")
+    checkpoints = tmp_path / "checkpoints"
+    shutil.copytree(DEFAULT_CHECKPOINT_DIR, checkpoints)
+    shutil.copyfile(result.checkpoint, checkpoints / "reactor.pt")
+    predictor = M2IPredictor.from_checkpoints(checkpoints)
+    assert predictor.reactor_features.signal_raster
+    from m2i_sim.sim.rollout import rollout
+    from m2i_sim.sim.scene import PolicyKind
+    from m2i_sim.sim.scene_policies import make_policies
+    from m2i_sim.sim.spec import load_spec
+
+    scene = load_spec(SPEC)
+    outcome = rollout(scene, make_policies(scene, PolicyKind.M2I, predictor=predictor))
+    assert np.isfinite(outcome.tracks.xy_m[scene.reactor]).all()
