@@ -142,7 +142,7 @@ def _rollout(args: argparse.Namespace) -> int:
     if args.rrd:
         from m2i_sim.viz.recording import write_recording
 
-        write_recording(args.rrd, scene.context.road, run.runs)
+        write_recording(args.rrd, scene.context.road, run.runs, traffic_lights=scene.context.traffic_lights)
         print(f"recording written to {args.rrd} (open it with: m2i-sim view {args.rrd})")
     return 0
 

@@ -221,3 +221,22 @@ def test_train_reactor_with_the_signal_channel_from_the_shipped_reactor(tmp_path
     scene = load_spec(SPEC)
     outcome = rollout(scene, make_policies(scene, PolicyKind.M2I, predictor=predictor))
     assert np.isfinite(outcome.tracks.xy_m[scene.reactor]).all()
+
+
+def test_recordings_show_the_signals_in_their_states_colours(tmp_path):
+    from m2i_sim.sim.rollout import rollout
+    from m2i_sim.sim.scene import PolicyKind
+    from m2i_sim.sim.scene_policies import make_policies
+    from m2i_sim.sim.spec import load_spec
+    from m2i_sim.viz.recording import SIGNAL_COLOURS, recording_content, write_recording
+
+    scene = load_spec(SPEC)
+    result = rollout(scene, make_policies(scene, PolicyKind.ORACLE))
+    path = write_recording(tmp_path / "x.rrd", scene.context.road, {"base": result},
+                           traffic_lights=scene.context.traffic_lights)
+    rows = next(v for k, v in recording_content(path).items() if k.strip("/") == "world/map/signals")
+    assert [row["step"] for row in rows] == list(range(result.tracks.num_steps))
+    packed = {code: int.from_bytes(bytes((*rgb, 255)), "big") for code, rgb in SIGNAL_COLOURS.items()}
+    states = scene.context.traffic_lights.state
+    for row in rows[::10]:
+        assert row["Points2D:colors"] == [packed[int(code)] for code in states[row["step"]]]

@@ -353,7 +353,8 @@ def write_sweep_recording(layout: SweepLayout, scene: SimScene, rows: Sequence[M
     if not runs:
         return None, missing
     overview = sweep_overview(rows, axes, policy)
-    return write_recording(layout.file("sweep.rrd"), scene.context.road, runs, overview=overview), missing
+    return write_recording(layout.file("sweep.rrd"), scene.context.road, runs, overview=overview,
+                           traffic_lights=scene.context.traffic_lights), missing
 
 
 # ----------------------------------------------------------------------------------------------

@@ -67,7 +67,7 @@ import shapely
 from m2i_sim.atomic_write import temporary_path
 from m2i_sim.metrics.compliance import time_to_collision_s
 from m2i_sim.metrics.rollout_events import fallback_events, yield_events
-from m2i_sim.scenario.types import STATE_FIELDS, RelationLabel, RoadMap, RoadType
+from m2i_sim.scenario.types import STATE_FIELDS, RelationLabel, RoadMap, RoadType, TrafficLights
 from m2i_sim.sim.types import EventKind, Replan, Rollout
 from m2i_sim.viz.entities import MAP_BACKGROUND, TIMELINE, closed_footprints, part, send_strips, variant_path
 from m2i_sim.viz.overview import SweepOverview, log_overview, order_overview, overview_view
@@ -161,6 +161,27 @@ def log_map(rec: rr.RecordingStream, road: RoadMap) -> None:
         if lines:
             rec.log(f"world/map/{name}", rr.LineStrips2D([p[:, :2] for p in lines], colors=[colour], radii=radius,
                                                          draw_order=ORDER_MAP), static=True)
+
+
+# WOMD lane-state codes -> colour: arrows and flashing states as their plain ones
+SIGNAL_COLOURS = {1: (230, 40, 40), 4: (230, 40, 40), 7: (230, 40, 40),  # stop (arrow, plain, flashing)
+                  2: (240, 180, 20), 5: (240, 180, 20), 8: (240, 180, 20),  # caution
+                  3: (40, 200, 80), 6: (40, 200, 80)}  # go
+SIGNAL_UNKNOWN_COLOUR = (110, 110, 110)
+
+
+def log_signals(rec: rr.RecordingStream, lights: TrafficLights | None, num_steps: int) -> None:
+    """Each traffic signal's stop point in its state's colour at every step 0 .. num_steps - 1 (a step past the
+    last known state repeats it); nothing for a scene without signals."""
+    if lights is None or not len(lights.lane_id):
+        return
+    steps = np.arange(num_steps)
+    states = lights.state[np.minimum(steps, lights.state.shape[0] - 1)]  # (T, S)
+    count = len(lights.lane_id)
+    colours = [SIGNAL_COLOURS.get(int(code), SIGNAL_UNKNOWN_COLOUR) for code in states.reshape(-1)]
+    columns = rr.Points2D.columns(positions=np.tile(lights.stop_point_m.astype(np.float32), (num_steps, 1)),
+                                  colors=colours, radii=[0.9] * (num_steps * count)).partition([count] * num_steps)
+    rec.send_columns("world/map/signals", indexes=[rr.TimeColumn(TIMELINE, sequence=steps)], columns=columns)
 
 
 # ------------------------------------------------------------------------------------------ agents
@@ -365,11 +386,13 @@ def recording_id(rollouts: Mapping[str, Rollout]) -> str:
 
 
 def write_recording(path: str | Path, road: RoadMap, rollouts: Mapping[str, Rollout],
-                    application: str = APPLICATION_ID, overview: SweepOverview | None = None) -> Path:
+                    application: str = APPLICATION_ID, overview: SweepOverview | None = None,
+                    traffic_lights: TrafficLights | None = None) -> Path:
     """Write rollouts (variant label -> Rollout) of one scene to an .rrd file, atomically, readable
     like the other outputs (the process's umask, not a private temporary file's 0600). `overview`:
     where each variant sits in a sweep (`viz.overview.sweep_overview`); without one, more than
-    `MAX_OVERLAID` variants get an overview in recording order."""
+    `MAX_OVERLAID` variants get an overview in recording order. `traffic_lights`: the scene's signals by
+    scene step (`SceneContext.traffic_lights`), drawn at their stop points in their states' colours."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     if overview is not None:
@@ -386,6 +409,8 @@ def write_recording(path: str | Path, road: RoadMap, rollouts: Mapping[str, Roll
         if rollouts:
             rec.send_recording_name(next(iter(rollouts.values())).scene_name)
         log_map(rec, road)
+        if rollouts:
+            log_signals(rec, traffic_lights, max(r.tracks.num_steps for r in rollouts.values()))
         for index, (variant, result) in enumerate(rollouts.items()):
             log_rollout(rec, result, variant, index)
         if overview is not None:
