@@ -119,6 +119,8 @@ def test_signals_belong_to_the_signalised_family_only():
         scene_from_spec({**data, "family": "intersection"}, "x.toml")
     with pytest.raises(SpecError, match="signals.green_s"):
         scene_from_spec({**data, "signals": {"green_s": -3.0}}, "x.toml")
+    with pytest.raises(SpecError, match=r"^x\.toml: signals\.offset_s"):
+        scene_from_spec({**data, "signals": {"green_s": 10.0, "offset_s": -1.0}}, "x.toml")
 
 
 def test_the_signal_channel_marks_the_red_and_amber_stop_points(signalised):

@@ -342,10 +342,14 @@ def _signals(top: _Table, family: Family, where: str) -> SignalPlan | None:
                         f"amber_s, all_red_s, offset_s)")
     table = _Table(top.get("signals", dict), f"{where}: signals", ("green_s", "amber_s", "all_red_s", "offset_s"))
     defaults = SignalPlan(green_s=1.0)
-    return SignalPlan(green_s=table.get("green_s", float, positive=True),
-                      amber_s=table.get("amber_s", float, defaults.amber_s, positive=True),
-                      all_red_s=table.get("all_red_s", float, defaults.all_red_s),
-                      offset_s=table.get("offset_s", float, defaults.offset_s))
+    try:
+        return SignalPlan(green_s=table.get("green_s", float, positive=True),
+                          amber_s=table.get("amber_s", float, defaults.amber_s, positive=True),
+                          all_red_s=table.get("all_red_s", float, defaults.all_red_s),
+                          offset_s=table.get("offset_s", float, defaults.offset_s))
+    except SpecError as err:
+        message = str(err)
+        raise SpecError(message if message.startswith(where) else f"{where}: {message}") from None
 
 
 def scene_from_spec(data: Mapping[str, Any], where: str = "spec") -> SimScene:
