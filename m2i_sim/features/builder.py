@@ -24,7 +24,7 @@ from m2i_sim.features.goals import goal_candidates, nearest_goal
 from m2i_sim.features.pair_geometry import pair_features
 from m2i_sim.features.vectors import (NUM_CHANNELS, ROLE_CONTEXT, ROLE_OTHER, ROLE_TARGET, agent_polylines,
                                       influencer_future_polyline, road_pieces, road_polylines)
-from m2i_sim.scenario.types import NUM_FUTURE_STEPS, Scenario
+from m2i_sim.scenario.types import NUM_FUTURE_STEPS, RED_SIGNAL_STATES, Scenario
 
 POLYLINE_ROAD = -1  # `AgentSample.polyline_agent` of a road polyline
 POLYLINE_INFLUENCER_FUTURE = -2  # ... of the influencer-future polyline
@@ -308,17 +308,12 @@ def prepare_sample(scene: Scenario, agent: int, config: FeatureConfig, *, other:
         goals_m=goals, future_m=future, future_valid=future_valid, goal_target=goal_target)
 
 
-# WOMD lane states a driver must stop for: ARROW_STOP, ARROW_CAUTION, STOP, CAUTION (flashing ones are stop
-# signs or warnings, not a phase)
-STOP_SIGNAL_STATES = (1, 2, 4, 5)
-
-
 def _red_signals(scene: Scenario, frame: AgentFrame) -> np.ndarray:
     """(K, 2) the stop points, in `frame`, of the scene's signals that are red or amber at its current step."""
     lights = scene.traffic_lights
     if lights is None:
         return np.zeros((0, 2))
-    red = np.isin(lights.state[int(scene.current_index)], STOP_SIGNAL_STATES)  # (S,)
+    red = np.isin(lights.state[int(scene.current_index)], RED_SIGNAL_STATES)  # (S,)
     return frame.points_to_local(lights.stop_point_m[red].astype(np.float64))
 
 

@@ -250,6 +250,11 @@ class RoadMap:
         )
 
 
+# WOMD TrafficSignalLaneState codes a driver must stop for: ARROW_STOP, ARROW_CAUTION, STOP, CAUTION (the flashing
+# ones are a stop sign's or a warning's, not a phase)
+RED_SIGNAL_STATES = (1, 2, 4, 5)
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class TrafficLights:
     """Traffic-signal states per controlled lane.

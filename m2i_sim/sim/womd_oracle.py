@@ -34,7 +34,7 @@ from m2i_sim.policies.types import OracleWorld, SignalStops
 from m2i_sim.scenario.synthetic.layouts import Maneuver, RouteSpec
 from m2i_sim.scenario.synthetic.oracle import DriverParams
 from m2i_sim.scenario.synthetic.routes import MAX_ROUTE_SPEED_MPS, Route, route_through, tables_for
-from m2i_sim.scenario.types import AgentType, RoadMap, RoadType, Tracks, TrafficLights
+from m2i_sim.scenario.types import RED_SIGNAL_STATES, AgentType, RoadMap, RoadType, Tracks, TrafficLights
 
 MEMBER_RADIUS_M = 10.0
 STILL_PATH_M = 2.0
@@ -44,7 +44,6 @@ SIGNAL_RADIUS_M = 2.0
 MIN_DESIRED_SPEED_MPS = {AgentType.VEHICLE: 6.0, AgentType.CYCLIST: 3.0}  # other types: MIN_WALKING_SPEED_MPS
 MIN_WALKING_SPEED_MPS = 0.5
 LOG_SMOOTHING_STEPS = 5  # a logged path is smoothed over this many steps before it becomes a route
-RED_STATES = (1, 2, 4, 5)  # WOMD TrafficSignalLaneState: ARROW_STOP, ARROW_CAUTION, STOP, CAUTION
 
 # The synthetic drivers' parameters near aggressiveness 0.5 (`DriverParams.sample`), copied by hand: its
 # middle headway is 1.4 s, this one 1.3 s (deriving these from the sampler changes every real-scene oracle
@@ -176,5 +175,5 @@ class RealOracle:
                     columns.append(k)
         if not member:
             return None
-        red = np.isin(lights.state[:, columns], RED_STATES)  # (T, K)
+        red = np.isin(lights.state[:, columns], RED_SIGNAL_STATES)  # (T, K)
         return SignalStops(np.array(member, np.int64), np.array(s_m), red)

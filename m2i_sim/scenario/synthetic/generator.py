@@ -24,8 +24,8 @@ from m2i_sim.scenario.synthetic.layouts import Family, Maneuver, layout_for
 from m2i_sim.scenario.synthetic.oracle import (Behaviour, BehaviourSpec, DriverParams,
                                                OracleDriver)
 from m2i_sim.scenario.synthetic.routes import MAX_ROUTE_SPEED_MPS, RouteTables, route_tables
-from m2i_sim.scenario.synthetic.signals import (SignalPlan, SignalState, arm_of_route, green_on_arrival,
-                                                 sample_signal_plan, stop_lines_m, traffic_lights)
+from m2i_sim.scenario.synthetic.signals import (SignalPlan, SignalState, green_on_arrival, sample_signal_plan,
+                                                 stop_arc_lengths_m, stop_lines_m, traffic_lights)
 from m2i_sim.scenario.types import ACCEL_LIMIT_MPS2, CURRENT_INDEX, DT_S, NUM_STEPS, AgentType, Scenario, Tracks
 
 GENERATOR_VERSION = "synthetic-1"
@@ -314,11 +314,9 @@ def runs_a_red(setup: SceneSetup, tables: RouteTables, sim: Simulation) -> bool:
     no longer stop when it turns amber goes on). Such a scene is redrawn: its drivers keep the law."""
     if setup.signals is None:
         return False
-    layout = layout_for(setup.family)
-    stop_s = np.array([layout.network.get_lane(tables.routes[r].spec.lanes[0]).length for r in setup.route_index])
+    arms, stop_s = stop_arc_lengths_m(layout_for(setup.family), tables, setup.route_index)  # (A,), (A,)
     front = sim.s_m + 0.5 * setup.length_m  # (T, A)
     crossing = (front[:-1] < stop_s) & (front[1:] >= stop_s)  # (T - 1, A) the front passes its line
-    arms = [arm_of_route(tables.routes[r].spec.name) for r in setup.route_index]
     red = setup.signals.states(sim.s_m.shape[0], DT_S)[:-1, arms] == int(SignalState.STOP)
     return bool((crossing & red).any())
 
