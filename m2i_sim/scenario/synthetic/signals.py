@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import functools
 
 import numpy as np
 
@@ -131,6 +132,15 @@ def traffic_lights(plan: SignalPlan, layout: RoadLayout, first_step: int, num_st
                    dt_s: float) -> TrafficLights:
     """The scene's signals over its recorded window (simulation steps first_step .. first_step + num_steps - 1):
     one per arm, on the arm's approach lane (its `RoadMap` polyline id), the stop point at the lane's end."""
+    lane_ids, stop_points = _approach_signals(layout)
+    state = plan.states(first_step + num_steps, dt_s)[first_step:]  # (T, 4)
+    return TrafficLights(lane_id=lane_ids.copy(), state=state, stop_point_m=stop_points.copy())
+
+
+@functools.cache
+def _approach_signals(layout: RoadLayout) -> tuple[np.ndarray, np.ndarray]:
+    """(4,) the `RoadMap` polyline id of each arm's approach lane and (4, 2) float32 its end, the stop point
+    (a layout's own, found once per layout: the polyline whose ends lie on the lane's)."""
     road = layout.road_map
     lanes, points = [], []
     for k in range(NUM_ARMS):
@@ -141,6 +151,4 @@ def traffic_lights(plan: SignalPlan, layout: RoadLayout, first_step: int, num_st
                for p in range(road.num_polylines)]
         lanes.append(int(road.polyline_id[int(np.argmin(fit))]))
         points.append(end)
-    state = plan.states(first_step + num_steps, dt_s)[first_step:]  # (T, 4)
-    return TrafficLights(lane_id=np.array(lanes, np.int64), state=state,
-                         stop_point_m=np.array(points, np.float32))
+    return np.array(lanes, np.int64), np.array(points, np.float32)
