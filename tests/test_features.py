@@ -98,7 +98,7 @@ def test_goal_candidates_reach_far_on_a_dense_real_map(shared_scenes):
         assert len(new) <= CPU.max_goals and new[:, 0].max() > logged_end[0] + 20.0
         assert np.hypot(*(new - logged_end).T).min() < 3.0  # a candidate near where the car drove to (was > 10 m)
         dist_new, dist_old = np.hypot(*new.T), np.hypot(*old.T)
-        assert (np.diff(dist_new) >= 0).all()
+        assert (np.diff(dist_new) >= -1e-4).all()  # nearest first (float32 candidates, as the spacing test reads them)
         np.testing.assert_array_equal(new[dist_new <= DENSE_GOAL_RADIUS_M], old[dist_old <= DENSE_GOAL_RADIUS_M])
 
 
